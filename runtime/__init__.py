@@ -1,0 +1,1 @@
+"""cade runtime: torch-free deployment of a CADE model bundle."""

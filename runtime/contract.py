@@ -1,0 +1,186 @@
+"""The observation and action contract shared by the worlds, training and the runtime.
+
+This module is the single implementation of the rules in DESIGN.md §3:
+
+* water mask -> 16x16 patchified observation (:func:`patchify`),
+* the ``MultiDiscrete([3, 3, 3, 3])`` waypoint action, its one-hot encoding
+  (:func:`one_hot`) and the action -> waypoint rule (:func:`apply_action`).
+
+It depends on numpy only, so ``sim`` (and anything else) can import it without
+pulling in onnxruntime, OpenCV or torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+# --- observation -----------------------------------------------------------------------------
+
+MASK_SIZE = 128
+"""Side of the square water mask in pixels."""
+PATCH_GRID = 16
+"""Patches per side of the patchified observation."""
+PATCH_SIZE = MASK_SIZE // PATCH_GRID
+"""Pixels per patch side (8)."""
+OBS_DIM = PATCH_GRID * PATCH_GRID
+"""Length of the flat observation (256)."""
+WATER_PROB_THRESHOLD = 0.5
+"""A mask pixel is water when its probability is strictly above this value."""
+PATCH_WATER_FRACTION = 0.5
+"""A patch is water when strictly more than this fraction of its pixels are water."""
+
+
+def water_mask(prob: np.ndarray) -> np.ndarray:
+    """Threshold a water probability map (any shape) into a boolean mask."""
+    return np.asarray(prob) > WATER_PROB_THRESHOLD
+
+
+def patchify(mask: np.ndarray, grid: int = PATCH_GRID) -> np.ndarray:
+    """Patchify a boolean water mask into the flat ``grid*grid`` observation.
+
+    ``mask`` has shape ``(..., H, W)`` with ``H`` and ``W`` divisible by ``grid``
+    (128x128 for the contract); boolean, or 0/1 integers. A patch is water (1)
+    when strictly more than half of its pixels are water. The result is
+    ``float32`` in {0, 1}, shape ``(..., grid*grid)``, row-major over patches.
+    """
+    m = np.asarray(mask)
+    if m.ndim < 2:
+        raise ValueError(f"mask must have at least 2 dimensions, got shape {m.shape}")
+    h, w = m.shape[-2:]
+    if h % grid or w % grid:
+        raise ValueError(f"mask of {h}x{w} pixels does not split into {grid}x{grid} patches")
+    ph, pw = h // grid, w // grid
+    if m.dtype != np.bool_:
+        m = m > 0
+    lead = m.shape[:-2]
+    counts = m.reshape(*lead, grid, ph, grid, pw).sum(axis=(-3, -1), dtype=np.int32)
+    return (counts > PATCH_WATER_FRACTION * ph * pw).reshape(*lead, grid * grid).astype(np.float32)
+
+
+# --- action ----------------------------------------------------------------------------------
+
+ACTION_NVEC = (3, 3, 3, 3)
+"""Choices per action axis: vertical, yaw, longitudinal, lateral."""
+ACTION_AXES = ("vertical", "yaw", "longitudinal", "lateral")
+"""Axis names in contract order."""
+ACTION_CHOICES = {
+    "vertical": ("up", "hold", "down"),
+    "yaw": ("rotate_left", "hold", "rotate_right"),
+    "longitudinal": ("forward", "hold", "backward"),
+    "lateral": ("left", "hold", "right"),
+}
+"""Meaning of each choice on each axis."""
+NOOP = (1, 1, 1, 1)
+"""The no-op action (hold on every axis); also the first previous action of an episode."""
+ONE_HOT_DIM = sum(ACTION_NVEC)
+"""Length of the concatenated per-axis one-hot encoding (12)."""
+BACKWARD = 2
+"""Index of the backward choice on the longitudinal axis."""
+
+
+@dataclass(frozen=True)
+class StepSizes:
+    """Size of one waypoint step per axis (recorded in the model bundle)."""
+
+    vertical_m: float = 1.0
+    """Climb / descent per step in metres."""
+    yaw_deg: float = 10.0
+    """Rotation per step in degrees (positive = clockwise seen from above)."""
+    longitudinal_m: float = 1.0
+    """Forward / backward translation per step in metres."""
+    lateral_m: float = 0.5
+    """Left / right translation per step in metres."""
+    block_backward: bool = False
+    """When true, the backward choice is replaced by hold (as in the paper's river runs)."""
+
+    def to_dict(self) -> dict[str, float | bool]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StepSizes:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(
+                f"unknown step size keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}"
+            )
+        return cls(**d)
+
+
+def validate_action(action: np.ndarray | tuple[int, ...] | list[int]) -> np.ndarray:
+    """Return the action as an int64 array of shape (4,), or raise ``ValueError``."""
+    a = np.asarray(action)
+    if a.shape != (4,):
+        raise ValueError(f"action must have 4 entries (vertical, yaw, longitudinal, lateral), got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.integer):
+        if not np.all(np.equal(np.mod(a, 1), 0)):
+            raise ValueError(f"action entries must be integers, got {a.tolist()}")
+    a = a.astype(np.int64)
+    if np.any(a < 0) or np.any(a > 2):
+        raise ValueError(f"action entries must be in {{0, 1, 2}}, got {a.tolist()}")
+    return a
+
+
+def one_hot(actions: np.ndarray) -> np.ndarray:
+    """Per-axis one-hot encoding: ``(..., 4)`` int -> ``(..., 12)`` float32."""
+    a = np.asarray(actions, dtype=np.int64)
+    if a.shape[-1:] != (4,):
+        raise ValueError(f"actions must end in an axis of 4, got shape {a.shape}")
+    out = np.zeros(a.shape[:-1] + (ONE_HOT_DIM,), dtype=np.float32)
+    offsets = np.array([0, 3, 6, 9], dtype=np.int64)
+    np.put_along_axis(out, a + offsets, 1.0, axis=-1)
+    return out
+
+
+@dataclass(frozen=True)
+class Pose:
+    """4-DoF vehicle pose in a local north-east frame."""
+
+    north: float
+    """Metres north of the origin."""
+    east: float
+    """Metres east of the origin."""
+    altitude: float
+    """Metres above the ground (NED down = -altitude)."""
+    yaw_deg: float
+    """Heading in degrees, 0 = north, clockwise positive, wrapped to [-180, 180)."""
+
+    @property
+    def down(self) -> float:
+        return -self.altitude
+
+
+def wrap_deg(angle: float) -> float:
+    """Wrap an angle in degrees to [-180, 180)."""
+    return (angle + 180.0) % 360.0 - 180.0
+
+
+def body_delta(action: np.ndarray, steps: StepSizes) -> tuple[float, float, float, float]:
+    """Body-frame delta ``(forward_m, right_m, up_m, yaw_deg)`` of a validated action."""
+    v, y, lon, lat = (int(x) for x in action)
+    up = (1 - v) * steps.vertical_m  # 0 up -> +1, 2 down -> -1
+    dyaw = (y - 1) * steps.yaw_deg  # 0 left -> -1, 2 right -> +1
+    if lon == BACKWARD and steps.block_backward:
+        lon = 1
+    fwd = (1 - lon) * steps.longitudinal_m  # 0 forward -> +1, 2 backward -> -1
+    right = (lat - 1) * steps.lateral_m  # 0 left -> -1, 2 right -> +1
+    return fwd, right, up, dyaw
+
+
+def apply_action(pose: Pose, action: np.ndarray | tuple[int, ...], steps: StepSizes) -> Pose:
+    """The waypoint an action commands: ``pose`` composed with the body-frame delta.
+
+    Translation is along the current yaw (forward) and the current yaw + 90°
+    (right); the yaw step is applied after the translation.
+    """
+    a = validate_action(action)
+    fwd, right, up, dyaw = body_delta(a, steps)
+    psi = np.deg2rad(pose.yaw_deg)
+    c, s = float(np.cos(psi)), float(np.sin(psi))
+    return Pose(
+        north=pose.north + fwd * c - right * s,
+        east=pose.east + fwd * s + right * c,
+        altitude=pose.altitude + up,
+        yaw_deg=wrap_deg(pose.yaw_deg + dyaw),
+    )

@@ -1,0 +1,1 @@
+"""cade shield package."""

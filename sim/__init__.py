@@ -1,0 +1,1 @@
+"""cade sim package."""
