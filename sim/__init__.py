@@ -1,1 +1,9 @@
-"""cade sim package."""
+"""cade simulated worlds: CliffCircular-v1 and RiverFollow (numpy only), camera renderer,
+SITL helpers. Importing this package registers the Gymnasium ids."""
+
+from gymnasium.envs.registration import register, registry
+
+if "CliffCircular-v1" not in registry:
+    register(id="CliffCircular-v1", entry_point="sim.cliff_circular:CliffCircularEnv")
+if "RiverFollow-v0" not in registry:
+    register(id="RiverFollow-v0", entry_point="sim.river.env:RiverFollowEnv")
