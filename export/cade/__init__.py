@@ -1,0 +1,1 @@
+"""CADE training: network, advantages, FOCOPS losses, safety layer and the training loop."""
