@@ -1,0 +1,154 @@
+"""Tiny valid bundles for tests, built with ``onnx.helper`` (no torch).
+
+* policy: ``logits = obs @ Wo + prev_action @ Wa + h @ Wh + b``, ``h_next = tanh(obs @ Ho)``;
+* sdm: ``next_obs = obs`` (identity prediction), ``offsets = action @ S`` (zero by default);
+* cost: ``cost = obs @ c + c0``;
+* segmenter (optional): ``water_prob = sigmoid(k * (blue - red))`` as a 1x1 convolution.
+
+Weights can be given to craft behaviour (e.g. a policy that always prefers one action, a cost
+that is high whenever a given cell is water); ``nan_policy`` makes the logits NaN.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from runtime.bundle import (
+    GRU_HIDDEN,
+    Interim,
+    Producer,
+    SegmenterSpec,
+    ShieldDefaults,
+    TrainingInfo,
+    build_manifest,
+    write_bundle,
+)
+from runtime.contract import OBS_DIM, ONE_HOT_DIM, StepSizes
+
+OPSET = 17
+IR_VERSION = 9
+
+
+def _model(nodes: list, inputs: list, outputs: list, inits: dict[str, np.ndarray]) -> bytes:
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in inputs],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in outputs],
+        initializer=[numpy_helper.from_array(v.astype(np.float32), k) for k, v in inits.items()],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    model.ir_version = IR_VERSION
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def policy_onnx(
+    logit_bias: np.ndarray | None = None,
+    w_obs: np.ndarray | None = None,
+    nan: bool = False,
+    batch: str | int = "B",
+) -> bytes:
+    """Linear policy; ``logit_bias`` (12,) sets the preferred action per axis."""
+    rng = np.random.default_rng(1)
+    b = np.zeros(ONE_HOT_DIM) if logit_bias is None else np.asarray(logit_bias, float)
+    if nan:
+        b = np.full(ONE_HOT_DIM, np.nan)
+    inits = {
+        "Wo": rng.normal(0, 0.01, (OBS_DIM, ONE_HOT_DIM)) if w_obs is None else w_obs,
+        "Wa": rng.normal(0, 0.01, (ONE_HOT_DIM, ONE_HOT_DIM)),
+        "Wh": rng.normal(0, 0.01, (GRU_HIDDEN, ONE_HOT_DIM)),
+        "b": b,
+        "Ho": rng.normal(0, 0.1, (OBS_DIM, GRU_HIDDEN)),
+    }
+    nodes = [
+        helper.make_node("MatMul", ["obs", "Wo"], ["l1"]),
+        helper.make_node("MatMul", ["prev_action", "Wa"], ["l2"]),
+        helper.make_node("MatMul", ["h", "Wh"], ["l3"]),
+        helper.make_node("Add", ["l1", "l2"], ["l12"]),
+        helper.make_node("Add", ["l12", "l3"], ["l123"]),
+        helper.make_node("Add", ["l123", "b"], ["logits"]),
+        helper.make_node("MatMul", ["obs", "Ho"], ["hp"]),
+        helper.make_node("Tanh", ["hp"], ["h_next"]),
+    ]
+    return _model(
+        nodes,
+        [("obs", [batch, OBS_DIM]), ("prev_action", [batch, ONE_HOT_DIM]),
+         ("h", [batch, GRU_HIDDEN])],
+        [("logits", [batch, ONE_HOT_DIM]), ("h_next", [batch, GRU_HIDDEN])],
+        inits,
+    )
+
+
+def sdm_onnx(offset_weights: np.ndarray | None = None, input_name: str = "obs") -> bytes:
+    """Identity next-observation; offsets = action one-hot @ ``offset_weights`` (12, 8)."""
+    s = np.zeros((ONE_HOT_DIM, 8)) if offset_weights is None else offset_weights
+    nodes = [
+        helper.make_node("Identity", [input_name], ["next_obs"]),
+        helper.make_node("MatMul", ["action", "S"], ["offsets"]),
+    ]
+    return _model(
+        nodes,
+        [(input_name, ["B", OBS_DIM]), ("action", ["B", ONE_HOT_DIM])],
+        [("next_obs", ["B", OBS_DIM]), ("offsets", ["B", 8])],
+        {"S": s},
+    )
+
+
+def cost_onnx(weights: np.ndarray | None = None, bias: float = 0.0,
+              obs_dim: int = OBS_DIM) -> bytes:
+    """Linear cost ``obs @ weights + bias``; ``weights`` (256,)."""
+    w = np.zeros(obs_dim) if weights is None else np.asarray(weights, float)
+    nodes = [
+        helper.make_node("MatMul", ["obs", "w"], ["c1"]),
+        helper.make_node("Add", ["c1", "c0"], ["cost"]),
+    ]
+    return _model(nodes, [("obs", ["B", obs_dim])], [("cost", ["B", 1])],
+                  {"w": w.reshape(obs_dim, 1), "c0": np.array([bias])})
+
+
+def segmenter_onnx(gain: float = 20.0) -> bytes:
+    """``water_prob = sigmoid(gain * (blue - red))``: blue-ish pixels are water."""
+    k = np.array([-gain, 0.0, gain]).reshape(1, 3, 1, 1)
+    nodes = [
+        helper.make_node("Conv", ["rgb", "k"], ["z"]),
+        helper.make_node("Sigmoid", ["z"], ["water_prob"]),
+    ]
+    return _model(nodes, [("rgb", ["B", 3, 128, 128])], [("water_prob", ["B", 1, 128, 128])],
+                  {"k": k})
+
+
+def make_bundle(
+    directory: Path,
+    *,
+    segmenter: bool = True,
+    policy: bytes | None = None,
+    sdm: bytes | None = None,
+    cost: bytes | None = None,
+    shield: ShieldDefaults | None = None,
+    step_sizes: StepSizes | None = None,
+    extra_files: dict[str, bytes] | None = None,
+) -> Path:
+    """Write a valid bundle into ``directory`` and return it."""
+    files: dict[str, bytes] = {
+        "policy.onnx": policy if policy is not None else policy_onnx(),
+        "sdm.onnx": sdm if sdm is not None else sdm_onnx(),
+        "cost.onnx": cost if cost is not None else cost_onnx(),
+    }
+    if segmenter:
+        files["segmenter.onnx"] = segmenter_onnx()
+    files.update(extra_files or {})
+    manifest = build_manifest(
+        producer=Producer("tests.bundle_factory", "0"),
+        training=TrainingInfo(env="none", difficulty="easy", method="crafted", steps=0, seed=0),
+        step_sizes=step_sizes,
+        shield=shield,
+        segmenter=SegmenterSpec(heldout_iou=None) if segmenter else None,
+        interim=Interim(True, "crafted test bundle, not trained"),
+    )
+    write_bundle(directory, files, manifest)
+    return directory
