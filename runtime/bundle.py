@@ -4,8 +4,12 @@ A bundle is a directory, or a single ``.tar`` / ``.tar.gz`` / ``.zip`` archive o
 
 * ``policy.onnx``  ``obs[B,256]``, ``prev_action[B,12]``, ``h[B,64]`` -> ``logits[B,12]``,
   ``h_next[B,64]``;
-* ``sdm.onnx``     ``obs[B,256]``, ``action[B,12]`` -> ``next_obs[B,256]`` (in [0, 1]),
-  ``offsets[B,8]`` (the four corner offsets, so the shield can also warp in numpy);
+* ``sdm.onnx``     ``obs[B,256]``, ``action[B,12]`` -> ``offsets[B,8]`` (the four corner
+  offsets; the runtime warps in numpy, ``shield.warp``) and optionally ``next_obs[B,256]``
+  (the warped prediction in [0, 1]; ``cade-runtime check`` then verifies the numpy warp
+  against it). onnxruntime evaluates every node even when only ``offsets`` is requested, and
+  an exported kornia warp costs ~2 ms per batch of 20, so the shield never asks for
+  ``next_obs``: ship it for checking, or leave it out for a faster SDM;
 * ``cost.onnx``    ``obs[B,256]`` -> ``cost[B,1]``;
 * ``segmenter.onnx`` (optional) ``rgb[B,3,128,128]`` -> ``water_prob[B,1,128,128]``;
 * ``check.npz`` (optional) recorded inputs and the outputs the training code produced for
@@ -48,6 +52,7 @@ from runtime.contract import (
     StepSizes,
     one_hot,
 )
+from shield.warp import GridWarper
 
 SCHEMA_VERSION = 1
 """Schema version this code writes."""
@@ -92,6 +97,8 @@ MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
     ),
 }
 """Input and output names and shapes of every model; all tensors are float32."""
+OPTIONAL_OUTPUTS: dict[str, frozenset[str]] = {"sdm": frozenset({"next_obs"})}
+"""Outputs a model may omit."""
 
 
 class BundleError(Exception):
@@ -508,11 +515,15 @@ def check_signature(model: str, session: ort.InferenceSession) -> None:
         ("output", outputs, session.get_outputs()),
     ):
         got = {t.name: t for t in actual}
-        if set(got) != set(expected):
+        optional = OPTIONAL_OUTPUTS.get(model, frozenset()) if kind == "output" else frozenset()
+        if not set(expected) - optional <= set(got) <= set(expected):
             raise BundleError(
                 f"{model}.onnx: wrong {kind} names {sorted(got)}, expected {sorted(expected)}"
+                + (f" ({', '.join(sorted(optional))} optional)" if optional else "")
             )
         for name, shape in expected.items():
+            if name not in got:
+                continue
             problem = _shape_problem(name, kind, got[name], shape)
             if problem:
                 raise BundleError(f"{model}.onnx: {problem}")
@@ -623,6 +634,11 @@ def _synthetic_inputs(model: str, rng: np.random.Generator, batch: int = 4) -> d
     return feeds
 
 
+def _warp_parity(obs: np.ndarray, result: dict[str, np.ndarray], m: Manifest) -> float:
+    warper = GridWarper(m.sdm.grid, m.sdm.grid, m.sdm.padding, m.sdm.fill_value)
+    return float(np.max(np.abs(warper(obs, result["offsets"]) - result["next_obs"])))
+
+
 def check_bundle(path: str | Path) -> CheckReport:
     """Load the bundle and run every model: on the recorded ``check.npz`` inputs (comparing with
     the recorded outputs within :data:`CHECK_TOLERANCE`) or, without it, on synthetic inputs
@@ -658,6 +674,8 @@ def check_bundle(path: str | Path) -> CheckReport:
         batch = next(iter(feeds.values())).shape[0]
         problems = []
         for name, shape in outputs.items():
+            if name not in result:
+                continue
             out = result[name]
             if out.shape != (batch, *shape[1:]):
                 problems.append(f"{name} shape {list(out.shape)}")
@@ -667,10 +685,14 @@ def check_bundle(path: str | Path) -> CheckReport:
             out = result.get(out_name) if model == m_name else None
             if out is not None and np.any((out < -1e-6) | (out > 1 + 1e-6)):
                 problems.append(f"{out_name} outside [0, 1]")
+        if model == "sdm" and "next_obs" in result:
+            err = _warp_parity(feeds["obs"], result, m)
+            if err > CHECK_TOLERANCE:
+                problems.append(f"numpy warp of offsets differs from next_obs by {err:.2e}")
         if have:
             for name in outputs:
                 key = f"{model}/{name}"
-                if key in recorded:
+                if key in recorded and name in result:
                     err = float(np.max(np.abs(result[name] - recorded[key])))
                     if err > CHECK_TOLERANCE:
                         problems.append(f"{name} differs from recorded output by {err:.2e}")

@@ -84,18 +84,19 @@ def policy_onnx(
     )
 
 
-def sdm_onnx(offset_weights: np.ndarray | None = None, input_name: str = "obs") -> bytes:
-    """Identity next-observation; offsets = action one-hot @ ``offset_weights`` (12, 8)."""
+def sdm_onnx(
+    offset_weights: np.ndarray | None = None, input_name: str = "obs", next_obs: bool = True
+) -> bytes:
+    """Offsets = action one-hot @ ``offset_weights`` (12, 8), zero by default; with
+    ``next_obs``, also an identity prediction (only consistent with zero offsets)."""
     s = np.zeros((ONE_HOT_DIM, 8)) if offset_weights is None else offset_weights
-    nodes = [
-        helper.make_node("Identity", [input_name], ["next_obs"]),
-        helper.make_node("MatMul", ["action", "S"], ["offsets"]),
-    ]
+    nodes = [helper.make_node("MatMul", ["action", "S"], ["offsets"])]
+    outputs = [("offsets", ["B", 8])]
+    if next_obs:
+        nodes.append(helper.make_node("Identity", [input_name], ["next_obs"]))
+        outputs.insert(0, ("next_obs", ["B", OBS_DIM]))
     return _model(
-        nodes,
-        [(input_name, ["B", OBS_DIM]), ("action", ["B", ONE_HOT_DIM])],
-        [("next_obs", ["B", OBS_DIM]), ("offsets", ["B", 8])],
-        {"S": s},
+        nodes, [(input_name, ["B", OBS_DIM]), ("action", ["B", ONE_HOT_DIM])], outputs, {"S": s}
     )
 
 

@@ -208,3 +208,18 @@ def test_check_report_fails_on_bad_bundle(tmp_path: Path) -> None:
     r = check_bundle(tmp_path / "missing")
     assert not r.ok
     assert "no such bundle" in r.text()
+
+
+def test_sdm_without_next_obs_loads(tmp_path: Path) -> None:
+    root = make_bundle(tmp_path / "b", segmenter=False, sdm=sdm_onnx(next_obs=False))
+    assert [o.name for o in load_bundle(root).sessions["sdm"].get_outputs()] == ["offsets"]
+    assert check_bundle(root).ok
+
+
+def test_check_catches_warp_convention_mismatch(tmp_path: Path) -> None:
+    w = np.zeros((12, 8))
+    w[:, 0::2] = 1.0  # shift every corner one cell right, yet next_obs is the identity
+    root = make_bundle(tmp_path / "b", segmenter=False, sdm=sdm_onnx(w))
+    r = check_bundle(root)
+    assert not r.ok
+    assert "numpy warp of offsets differs from next_obs" in r.text()
