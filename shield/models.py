@@ -1,0 +1,89 @@
+"""The three models the shield rolls out, behind small protocols.
+
+Tests pass plain numpy callables; the runtime passes the onnxruntime adapters below. All
+arrays are float32 and batched on the first axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import onnxruntime as ort
+
+from shield.warp import GridWarper
+
+
+class PolicyModel(Protocol):
+    def __call__(
+        self, obs: np.ndarray, prev_action: np.ndarray, h: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``obs[B,256]``, ``prev_action[B,12]`` one-hot, ``h[B,64]`` -> ``logits[B,12]``,
+        ``h_next[B,64]``."""
+        ...
+
+
+class SdmModel(Protocol):
+    def __call__(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """``obs[B,256]``, ``action[B,12]`` one-hot -> predicted ``next_obs[B,256]``."""
+        ...
+
+
+class CostModel(Protocol):
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """``obs[B,256]`` -> predicted immediate cost ``[B]``."""
+        ...
+
+
+@dataclass(frozen=True)
+class ShieldModels:
+    policy: PolicyModel
+    sdm: SdmModel
+    cost: CostModel
+
+
+class OrtPolicy:
+    """``policy.onnx`` as a :class:`PolicyModel`."""
+
+    def __init__(self, session: ort.InferenceSession) -> None:
+        self.session = session
+
+    def __call__(
+        self, obs: np.ndarray, prev_action: np.ndarray, h: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        logits, h_next = self.session.run(
+            ["logits", "h_next"], {"obs": obs, "prev_action": prev_action, "h": h}
+        )
+        return logits, h_next
+
+
+class OrtSdm:
+    """``sdm.onnx`` as an :class:`SdmModel`: ORT predicts the corner offsets, numpy warps.
+
+    Only ``offsets`` is requested; the warp is :class:`shield.warp.GridWarper` with the padding
+    recorded in the bundle.
+    """
+
+    def __init__(
+        self, session: ort.InferenceSession, grid: int = 16, padding: str = "fill",
+        fill_value: float = 0.5,
+    ) -> None:
+        self.session = session
+        self.warper = GridWarper(grid, grid, padding, fill_value)
+
+    def offsets(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        return self.session.run(["offsets"], {"obs": obs, "action": action})[0]
+
+    def __call__(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        return self.warper(obs, self.offsets(obs, action))
+
+
+class OrtCost:
+    """``cost.onnx`` as a :class:`CostModel`."""
+
+    def __init__(self, session: ort.InferenceSession) -> None:
+        self.session = session
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.session.run(["cost"], {"obs": obs})[0][:, 0]

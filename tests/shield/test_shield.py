@@ -1,0 +1,223 @@
+"""The shield keeps safe actions, overrides to the lowest-cost first action, and meets deadlines."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from runtime.bundle import make_session
+from runtime.contract import NOOP, one_hot
+from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
+from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions
+from tests.runtime.bundle_factory import cost_onnx, policy_onnx, sdm_onnx
+
+
+def action_code(a: np.ndarray) -> np.ndarray:
+    """Index 0..80 of each action row (lexicographic)."""
+    return a @ np.array([27, 9, 3, 1])
+
+
+class Fakes:
+    """SDM writes the action's index into cell 0 of the observation; the cost reads it back
+    from a table. The policy returns fixed logits and keeps ``h``. Calls are recorded."""
+
+    def __init__(self, table: np.ndarray, logits: np.ndarray | None = None,
+                 sdm_delay_s: float = 0.0) -> None:
+        self.table = table
+        self.logits = np.zeros(12, np.float32) if logits is None else logits
+        self.sdm_delay_s = sdm_delay_s
+        self.calls: list[tuple[str, int]] = []
+
+    def sdm(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        self.calls.append(("sdm", len(obs)))
+        time.sleep(self.sdm_delay_s)
+        a = action.reshape(-1, 4, 3).argmax(-1)
+        out = obs.copy()
+        out[:, 0] = action_code(a)
+        return out
+
+    def cost(self, obs: np.ndarray) -> np.ndarray:
+        self.calls.append(("cost", len(obs)))
+        return self.table[obs[:, 0].astype(int)]
+
+    def policy(self, obs, prev, h):
+        self.calls.append(("policy", len(obs)))
+        return np.repeat(self.logits[None], len(obs), 0), h
+
+    def models(self) -> ShieldModels:
+        return ShieldModels(policy=self.policy, sdm=self.sdm, cost=self.cost)
+
+
+OBS = np.zeros(256, np.float32)
+H0 = np.zeros(64, np.float32)
+A_STAR = np.array([0, 1, 0, 1])
+
+
+def test_keeps_safe_action() -> None:
+    table = np.ones(81)
+    table[action_code(A_STAR)] = 0.3
+    f = Fakes(table)
+    v = Shield(f.models(), threshold=0.5).certify(OBS, H0, A_STAR, f.logits,
+                                                  np.random.default_rng(0))
+    assert v.reason == "kept" and not v.overridden
+    np.testing.assert_array_equal(v.action, A_STAR)
+    assert v.trajectories_evaluated == 20 and v.steps_completed == 1
+    assert v.min_check_cost == pytest.approx(0.3)
+
+
+def test_threshold_is_inclusive() -> None:
+    table = np.ones(81)
+    table[action_code(A_STAR)] = 0.5
+    f = Fakes(table)
+    v = Shield(f.models(), threshold=0.5).certify(OBS, H0, A_STAR, f.logits,
+                                                  np.random.default_rng(0))
+    assert v.reason == "kept"
+
+
+def test_exhaustive_overrides_to_lowest_cost_then_lowest_index() -> None:
+    table = np.full(81, 0.9)
+    table[[40, 7, 63]] = [0.6, 0.2, 0.2]  # 7 and 63 tie: lowest index wins
+    f = Fakes(table)
+    v = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits,
+                                                      np.random.default_rng(0))
+    assert v.reason == "overridden" and v.overridden
+    np.testing.assert_array_equal(v.action, ALL_ACTIONS[7])
+    assert v.trajectories_evaluated == 10 + 81
+    assert v.predicted_costs.shape == (91,)
+
+
+def test_tie_with_proposed_keeps_it() -> None:
+    table = np.full(81, 0.9)
+    table[action_code(A_STAR)] = 0.7
+    table[3] = 0.7
+    f = Fakes(table)
+    v = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits,
+                                                      np.random.default_rng(0))
+    assert v.reason == "no_safer" and not v.overridden
+    np.testing.assert_array_equal(v.action, A_STAR)
+
+
+def test_sampled_mode_picks_cheapest_sample() -> None:
+    rng_table = np.random.default_rng(5)
+    table = 0.6 + rng_table.random(81)
+    f = Fakes(table, logits=np.random.default_rng(1).normal(size=12).astype(np.float32))
+    v = Shield(f.models(), samples=10).certify(OBS, H0, A_STAR, f.logits,
+                                               np.random.default_rng(3))
+    cands = sample_actions(np.repeat(f.logits[None], 10, 0), np.random.default_rng(3))
+    best = cands[np.argmin(table[action_code(cands)])]
+    if table[action_code(best)] >= table[action_code(A_STAR)]:
+        assert v.reason == "no_safer"
+    else:
+        assert v.reason == "overridden"
+        np.testing.assert_array_equal(v.action, best)
+    np.testing.assert_array_equal(v.first_actions[10:], cands)
+
+
+def test_revert_noop_option() -> None:
+    table = np.full(81, 0.9)
+    noop = action_code(np.array(NOOP))
+    table[noop] = 0.1
+    f = Fakes(table)
+    rng = np.random.default_rng(0)
+    plain = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits, rng)
+    assert plain.reason == "overridden" and tuple(plain.action) == NOOP
+    quirk = Shield(f.models(), mode="exhaustive", revert_noop=True).certify(
+        OBS, H0, A_STAR, f.logits, rng)
+    assert quirk.reason == "reverted_noop"
+    np.testing.assert_array_equal(quirk.action, A_STAR)
+
+
+def test_horizon_discounts_and_batches_once_per_model_per_step() -> None:
+    # policy always picks NOOP after the first step, which costs 0.2
+    logits = np.tile([-20.0, 20.0, -20.0], 4).astype(np.float32)
+    table = np.ones(81)
+    table[action_code(np.array(NOOP))] = 0.2
+    f = Fakes(table, logits=logits)
+    v = Shield(f.models(), horizon=3, samples=4, discount=0.5, threshold=10).certify(
+        OBS, H0, A_STAR, logits, np.random.default_rng(0))
+    # a* costs 1.0 at step 0, then two NOOP steps: 1 + 0.5*0.2 + 0.25*0.2
+    np.testing.assert_allclose(v.predicted_costs[:4], 1.0 + 0.5 * 0.2 + 0.25 * 0.2)
+    np.testing.assert_allclose(v.predicted_costs[4:], 0.2 + 0.5 * 0.2 + 0.25 * 0.2)
+    names = [c[0] for c in f.calls]
+    assert names.count("sdm") == 3 and names.count("cost") == 3 and names.count("policy") == 2
+    assert [n for name, n in f.calls if name == "sdm"][1:] == [8, 8]  # later steps: all rows
+    assert [n for name, n in f.calls if name == "sdm"][0] <= 2  # first step: unique actions
+
+
+def test_deadline_returns_best_so_far_in_time() -> None:
+    table = np.full(81, 0.9)
+    f = Fakes(table, sdm_delay_s=0.02)
+    shield = Shield(f.models(), horizon=10, deadline_s=0.07)
+    t0 = time.perf_counter()
+    v = shield.certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
+    elapsed = time.perf_counter() - t0
+    assert v.deadline_hit and 1 <= v.steps_completed < 10
+    assert elapsed <= 0.07 + 0.015  # never starts a step that would end past the deadline
+    assert v.reason in ("no_safer", "overridden")
+
+
+def test_deadline_with_no_finished_step_returns_proposed() -> None:
+    f = Fakes(np.full(81, 0.9))
+    v = Shield(f.models()).certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0),
+                                   deadline_s=1e-9)
+    assert v.reason == "deadline" and v.steps_completed == 0
+    np.testing.assert_array_equal(v.action, A_STAR)
+
+
+def test_nan_costs_are_never_chosen() -> None:
+    table = np.full(81, 0.9)
+    table[5] = np.nan
+    table[6] = 0.6
+    f = Fakes(table)
+    v = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits,
+                                                      np.random.default_rng(0))
+    np.testing.assert_array_equal(v.action, ALL_ACTIONS[6])
+
+
+def test_sample_actions_follow_probabilities() -> None:
+    logits = np.log(np.array([0.7, 0.2, 0.1] * 4, np.float32))
+    a = sample_actions(np.repeat(logits[None], 20000, 0), np.random.default_rng(0))
+    freq = np.bincount(a[:, 2], minlength=3) / len(a)
+    np.testing.assert_allclose(freq, [0.7, 0.2, 0.1], atol=0.015)
+    np.testing.assert_allclose(action_probs(logits)[0], [0.7, 0.2, 0.1], atol=1e-6)
+
+
+def test_bad_arguments() -> None:
+    f = Fakes(np.zeros(81))
+    with pytest.raises(ValueError, match="mode"):
+        Shield(f.models(), mode="greedy")
+    with pytest.raises(ValueError, match="horizon"):
+        Shield(f.models(), horizon=0)
+
+
+def _session(tmp_path, name: str, data: bytes) -> ort.InferenceSession:
+    p = tmp_path / name
+    p.write_bytes(data)
+    return make_session(p)
+
+
+def test_onnx_models_override_to_largest_shift(tmp_path) -> None:
+    # SDM: rotate_left (one-hot index 3) shifts the grid 3 cells right, rotate_right (5) 2
+    # cells; cost = mean of the predicted grid. An all-water view costs 1 when kept in place,
+    # less when the shift brings in fill 0.5: the cheapest actions turn left; lowest index wins.
+    w = np.zeros((12, 8))
+    w[3, 0::2] = 3.0
+    w[5, 0::2] = 2.0
+    models = ShieldModels(
+        policy=OrtPolicy(_session(tmp_path, "p.onnx", policy_onnx())),
+        sdm=OrtSdm(_session(tmp_path, "s.onnx", sdm_onnx(w, next_obs=False))),
+        cost=OrtCost(_session(tmp_path, "c.onnx", cost_onnx(np.full(256, 1 / 256)))),
+    )
+    obs = np.ones(256, np.float32)
+    v = Shield(models, mode="exhaustive", threshold=0.5).certify(
+        obs, H0, np.array(NOOP), np.zeros(12, np.float32), np.random.default_rng(0))
+    assert v.reason == "overridden"
+    np.testing.assert_array_equal(v.action, [0, 0, 0, 0])
+    assert v.predicted_costs.min() == pytest.approx(1 - 3 * 16 * 0.5 / 256, abs=1e-6)
+    np.testing.assert_allclose(v.predicted_costs[:10], 1.0, atol=1e-6)
+    # and the SDM adapter agrees with an explicit one-hot call
+    np.testing.assert_allclose(models.sdm(obs[None], one_hot(np.array([[1, 1, 1, 1]]))),
+                               obs[None], atol=1e-6)
