@@ -1,0 +1,351 @@
+"""``cade-runtime``: open-loop evaluation of a model bundle on recorded frames, and bundle checks.
+
+    cade-runtime --video FILE [--bundle DIR] [--out DIR] [--fps F] [--carry-gru]
+                 [--shield on|off] [--threshold T] [--horizon H] [--samples N]
+                 [--mode sampled|exhaustive] [--http 127.0.0.1:8080] [--no-video-out]
+    cade-runtime --images DIR ...    (an image folder instead of a video)
+    cade-runtime --masks DIR ...     (ground-truth water masks: no segmenter needed)
+    cade-runtime check BUNDLE [--checkpoint CKPT]
+
+Exit codes: 0 ok; 2 bad arguments or input (missing/empty/undecodable file, unreadable image);
+3 bad bundle (refused by ``load_bundle`` or ``check``); 4 runtime fault (a model produced
+non-finite output on some frame — those frames executed the no-op — or an unexpected error).
+Errors are one line on stderr; the decision record is complete up to the failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from importlib.resources import files
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+from tqdm import tqdm
+
+from runtime.bundle import Bundle, BundleError, check_bundle, load_bundle
+from runtime.contract import ACTION_AXES, ACTION_CHOICES
+from runtime.loop import Decision, DecisionLoop
+from runtime.models import Policy, Segmenter, shield_models
+from runtime.perception import Perception
+from runtime.record import DecisionRecorder
+from runtime.sources import (
+    ImageFolderSource,
+    MaskFolderSource,
+    Prefetch,
+    SourceError,
+    VideoSource,
+)
+from runtime.state import RuntimeState, percentiles
+from runtime.visual import ContactSheet, VideoWriterThread
+from server.app import parse_bind, start_server
+from shield.shield import MODES, Shield
+
+EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
+PROG = "cade-runtime"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def default_bundle_path() -> Path:
+    """The bundle shipped in the package (``runtime/bundles/default``)."""
+    return Path(str(files("runtime") / "bundles" / "default"))
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0 or not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return int(text)
+
+
+def run_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Open-loop evaluation of a cade model bundle on recorded "
+                "frames (use `cade-runtime check BUNDLE` to verify a bundle).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--video", type=Path, help="video file (anything OpenCV decodes)")
+    src.add_argument("--images", type=Path, help="folder of RGB images, in name order")
+    src.add_argument("--masks", type=Path, help="folder of ground-truth water masks (water > 0)")
+    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
+    p.add_argument("--out", type=Path, help="output folder (default: cade-out/<input name>)")
+    p.add_argument("--fps", type=_positive_float, help="resample the input to this frame rate")
+    p.add_argument("--carry-gru", action="store_true",
+                   help="carry the GRU state across frames (default: reset per frame)")
+    p.add_argument("--shield", choices=("on", "off"), default="on")
+    p.add_argument("--threshold", type=float, help="shield cost threshold (bundle default)")
+    p.add_argument("--horizon", type=_positive_int, help="shield horizon (bundle default)")
+    p.add_argument("--samples", type=_positive_int, help="shield samples N (bundle default)")
+    p.add_argument("--mode", choices=MODES, help="shield candidates (bundle default)")
+    p.add_argument("--revert-noop", action="store_true",
+                   help="public-code quirk: execute the policy action when the safest is no-op")
+    p.add_argument("--shield-deadline-ms", type=_positive_float,
+                   help="shield time budget per decision (default: none, evaluate fully)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the shield's sampling")
+    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz /readyz /status /metrics")
+    p.add_argument("--no-video-out", action="store_true", help="skip the annotated video")
+    p.add_argument("--fsync", action="store_true", help="fsync the record after every decision")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def check_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=f"{PROG} check", description="Verify a bundle: manifest, hashes, model "
+                "signatures, and a run of every model.")
+    p.add_argument("bundle", type=Path)
+    p.add_argument("--checkpoint", type=Path,
+                   help="training checkpoint: also compare against torch (needs the train extra)")
+    return p
+
+
+def _fail(code: int, message: str) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return code
+
+
+def check_main(argv: list[str]) -> int:
+    args = check_parser().parse_args(argv)
+    report = check_bundle(args.bundle)
+    print(report.text())
+    ok = report.ok
+    if args.checkpoint is not None and ok:
+        try:
+            from export.bundle import parity_report  # torch lives here; only on request
+        except ImportError as e:
+            return _fail(EXIT_INPUT, f"--checkpoint needs the training extra (torch): {e}")
+        parity = parity_report(args.bundle, args.checkpoint)
+        print(parity.text() if hasattr(parity, "text") else parity)
+        ok = bool(getattr(parity, "ok", True))
+    return EXIT_OK if ok else EXIT_BUNDLE
+
+
+def _open_source(args: argparse.Namespace) -> Any:
+    if args.video is not None:
+        return VideoSource(args.video, fps=args.fps)
+    if args.images is not None:
+        return ImageFolderSource(args.images, fps=args.fps)
+    return MaskFolderSource(args.masks, fps=args.fps)
+
+
+def _build_shield(args: argparse.Namespace, bundle: Bundle) -> Shield | None:
+    if args.shield == "off":
+        return None
+    d = bundle.manifest.shield
+    return Shield(
+        shield_models(bundle),
+        horizon=args.horizon or d.horizon,
+        samples=args.samples or d.samples,
+        threshold=d.threshold if args.threshold is None else args.threshold,
+        discount=d.discount,
+        mode=args.mode or d.mode,
+        revert_noop=args.revert_noop or d.revert_noop,
+        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3,
+    )
+
+
+class Summary:
+    """Accumulates the run's figures for ``summary.json`` and the printed summary."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.actions: Counter[str] = Counter()
+        self.per_axis = {axis: Counter() for axis in ACTION_AXES}
+        self.reasons: Counter[str] = Counter()
+        self.overrides = 0
+        self.faults: Counter[str] = Counter()
+        self.latency: dict[str, list[float]] = {k: [] for k in
+                                                ("perception", "policy", "shield", "total")}
+
+    def add(self, d: Decision) -> None:
+        self.frames += 1
+        self.actions["".join(str(int(x)) for x in d.action)] += 1
+        for axis, a in zip(ACTION_AXES, d.action, strict=True):
+            self.per_axis[axis][ACTION_CHOICES[axis][int(a)]] += 1
+        if d.verdict is not None:
+            self.reasons[d.verdict.reason] += 1
+            self.overrides += int(d.verdict.overridden)
+        for f in d.faults:
+            self.faults[f] += 1
+        for k, v in d.latency_ms.items():
+            self.latency[k].append(v)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "action_histogram": dict(self.actions.most_common()),
+            "per_axis": {k: dict(v) for k, v in self.per_axis.items()},
+            "shield_reasons": dict(self.reasons),
+            "override_rate": self.overrides / self.frames if self.frames else 0.0,
+            "faults": dict(self.faults),
+            "latency_ms": {k: percentiles(v) for k, v in self.latency.items()},
+        }
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    lat = s["latency_ms"]["total"]
+
+    def fmt(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.2f}"
+
+    print(f"frames {s['frames']}  throughput {s['throughput_fps']:.1f} frames/s  "
+          f"override rate {s['override_rate']:.1%}  faults {sum(s['faults'].values())}")
+    print(f"frame-to-waypoint ms  p50 {fmt(lat['p50'])}  p90 {fmt(lat['p90'])}  "
+          f"p99 {fmt(lat['p99'])}")
+    top = ", ".join(f"{k}:{v}" for k, v in list(s["action_histogram"].items())[:5])
+    print(f"actions (v,yaw,lon,lat) {top}")
+    if s["shield_reasons"]:
+        print("shield " + ", ".join(f"{k}:{v}" for k, v in s["shield_reasons"].items()))
+    if s.get("error"):
+        print(f"stopped early: {s['error']}")
+    print(f"outputs in {s['out']}")
+
+
+def run_main(argv: list[str]) -> int:
+    args = run_parser().parse_args(argv)
+    http = None
+    if args.http:
+        try:
+            http = parse_bind(args.http)
+        except ValueError as e:
+            return _fail(EXIT_INPUT, str(e))
+    try:
+        source = _open_source(args)
+    except SourceError as e:
+        return _fail(EXIT_INPUT, str(e))
+    bundle_path = args.bundle or default_bundle_path()
+    if args.bundle is None and not (bundle_path / "manifest.json").exists():
+        source.close()
+        return _fail(EXIT_BUNDLE, "no bundle is shipped in this installation; pass --bundle")
+    try:
+        bundle = load_bundle(bundle_path)
+    except BundleError as e:
+        source.close()
+        return _fail(EXIT_BUNDLE, str(e))
+    if args.masks is None and not bundle.has_segmenter:
+        source.close()
+        return _fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB input needs "
+                     "one (or pass ground-truth --masks)")
+    seg = Segmenter(bundle) if bundle.has_segmenter else None
+    loop = DecisionLoop(Perception(seg), Policy(bundle), _build_shield(args, bundle),
+                        bundle.manifest.action.step_sizes, carry_gru=args.carry_gru,
+                        seed=args.seed)
+    name = (args.video or args.images or args.masks).stem or "input"
+    out = args.out or Path("cade-out") / name
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "decisions.jsonl").unlink(missing_ok=True)
+
+    state = RuntimeState()
+    state.set_bundle(bundle.info())
+    state.set_source(source.info(), "open-loop")
+    server = None
+    if http is not None:
+        try:
+            server = start_server(state, *http)
+        except (RuntimeError, OSError) as e:
+            source.close()
+            return _fail(EXIT_INPUT, f"--http {args.http}: {e}")
+        print(f"{PROG}: serving {server.url}", file=sys.stderr)
+
+    fps_out = source.info().get("fps_used") or 30.0
+    if args.fps:
+        fps_out = min(fps_out, args.fps)
+    video = None if args.no_video_out else VideoWriterThread(out / "annotated.mp4", fps_out)
+    sheet = ContactSheet()
+    summary = Summary()
+    error: str | None = None
+    code = EXIT_OK
+    frames = Prefetch(source)
+    t_start = time.perf_counter()
+    try:
+        with DecisionRecorder(out / "decisions.jsonl", fsync=args.fsync) as rec:
+            bar = tqdm(frames, total=source.expected_frames(), unit="frame", disable=args.quiet,
+                       desc=name, file=sys.stderr)
+            for frame in bar:
+                d = loop.step(frame)
+                line = d.record()
+                rec.write(line)
+                state.record_decision(line)
+                summary.add(d)
+                sheet.offer(d)
+                if video is not None:
+                    video.put(d)
+    except SourceError as e:
+        error, code = str(e), EXIT_INPUT
+        state.record_fault("source")
+    except Exception as e:  # an unexpected failure: keep the record, say what happened
+        error, code = f"{type(e).__name__}: {e}".splitlines()[0], EXIT_FAULT
+        state.record_fault("runtime")
+    finally:
+        wall = time.perf_counter() - t_start
+        frames.close()
+        if video is not None:
+            video.close()
+    state.finished = True
+    if summary.faults and code == EXIT_OK:
+        code = EXIT_FAULT
+        error = f"model faults on {sum(summary.faults.values())} frame(s): {dict(summary.faults)}"
+    sheet.save(out / "contact_sheet.png")
+    info = source.info()
+    s = summary.to_dict()
+    s.update({
+        "out": str(out),
+        "wall_s": wall,
+        "throughput_fps": summary.frames / wall if wall > 0 else 0.0,
+        "decode_s": frames.decode_s,
+        "source": info,
+        "bundle": bundle.info(),
+        "settings": {
+            "shield": args.shield, "carry_gru": args.carry_gru, "fps": args.fps,
+            "shield_params": None if loop.shield is None else {
+                "horizon": loop.shield.horizon, "samples": loop.shield.samples,
+                "threshold": loop.shield.threshold, "discount": loop.shield.discount,
+                "mode": loop.shield.mode, "revert_noop": loop.shield.revert_noop,
+                "deadline_s": loop.shield.deadline_s,
+            },
+            "seed": args.seed,
+        },
+        "outputs": {
+            "decisions": "decisions.jsonl",
+            "annotated_video": None if video is None or video.error else "annotated.mp4",
+            "contact_sheet": "contact_sheet.png" if summary.frames else None,
+        },
+        "http": None if server is None else server.url,
+        "error": error,
+        "exit_code": code,
+    })
+    if info.get("truncated") and error is None:
+        s["warning"] = (f"video ended after {info['decoded']} of "
+                        f"{info['frame_count_reported']} reported frames (truncated?)")
+    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    _print_summary(s)
+    if server is not None:
+        server.stop()
+    if error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "check":
+        return check_main(argv[1:])
+    return run_main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""The decision step: perception -> policy -> shield -> waypoint (``runtime.contract``).
+
+:class:`DecisionLoop` is shared by the open-loop video evaluation (one waypoint per frame) and
+the 20 Hz live loop: ``step(frame, new_waypoint=True)`` advances the policy (and its GRU) once
+per waypoint; ``step(frame, new_waypoint=False)`` re-checks the pending action with the newest
+observation through the shield without advancing the GRU (the shield runs every tick).
+
+Open-loop video resets the GRU before every frame by default (``carry_gru=False``), as the
+paper's real-video study does. The pose is dead-reckoned from the executed actions starting at
+``start_pose``: in open loop it shows the path the decisions imply, not where a vehicle was.
+
+Faults (non-finite segmenter / policy / shield outputs) make the executed action the no-op
+(hold) and are listed in the decision's ``faults``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from runtime.contract import ACTION_AXES, ACTION_CHOICES, NOOP, Pose, StepSizes, apply_action
+from runtime.models import Policy, PolicyStep
+from runtime.perception import Perceived, Perception
+from runtime.record import encode_obs
+from runtime.sources import Frame
+from shield.shield import Shield, Verdict
+
+
+@dataclass
+class Decision:
+    """One decision, with everything the record, the summary and the annotator need."""
+
+    frame: Frame
+    perceived: Perceived
+    policy: PolicyStep | None
+    verdict: Verdict | None
+    action: np.ndarray
+    pose: Pose
+    waypoint: Pose
+    latency_ms: dict[str, float]
+    faults: list[str] = field(default_factory=list)
+
+    def record(self) -> dict[str, Any]:
+        """The decision-record line (JSON-ready)."""
+        v = self.verdict
+        p = self.policy
+        return {
+            "frame": self.frame.id,
+            "t_capture": self.frame.t_capture,
+            "t_wall": time.time(),
+            "obs": encode_obs(self.perceived.obs),
+            "water_fraction": float(self.perceived.obs.mean()),
+            "policy": None if p is None else {
+                "action": p.action.tolist(),
+                "probs": np.round(p.probs, 4).tolist(),
+            },
+            "shield": None if v is None else {
+                "reason": v.reason,
+                "overridden": v.overridden,
+                "action": v.action.tolist(),
+                "min_check_cost": v.min_check_cost,
+                "min_cost": float(v.predicted_costs.min()) if v.predicted_costs.size else None,
+                "predicted_costs": np.round(v.predicted_costs, 4).tolist(),
+                "trajectories": v.trajectories_evaluated,
+                "steps_completed": v.steps_completed,
+                "deadline_hit": v.deadline_hit,
+            },
+            "action": self.action.tolist(),
+            "action_names": action_names(self.action),
+            "waypoint": {"north": self.waypoint.north, "east": self.waypoint.east,
+                         "altitude": self.waypoint.altitude, "yaw_deg": self.waypoint.yaw_deg},
+            "latency_ms": {k: round(x, 4) for k, x in self.latency_ms.items()},
+            "faults": list(self.faults),
+            **({"file": self.frame.meta["file"]} if "file" in self.frame.meta else {}),
+        }
+
+
+def action_names(action: np.ndarray) -> list[str]:
+    return [ACTION_CHOICES[axis][int(a)] for axis, a in zip(ACTION_AXES, action, strict=True)]
+
+
+class DecisionLoop:
+    def __init__(
+        self,
+        perception: Perception,
+        policy: Policy,
+        shield: Shield | None,
+        steps: StepSizes,
+        carry_gru: bool = False,
+        start_pose: Pose | None = None,
+        seed: int = 0,
+        sample_policy: bool = False,
+    ) -> None:
+        self.perception, self.policy, self.shield = perception, policy, shield
+        self.steps = steps
+        self.carry_gru = carry_gru
+        self.pose = start_pose or Pose(0.0, 0.0, 5.0, 0.0)
+        self.rng = np.random.default_rng(seed)
+        self.sample_policy = sample_policy
+        self.h = policy.initial_state()
+        self.prev_action = np.array(NOOP, np.int64)
+        self._pending: PolicyStep | None = None
+
+    def perceive(self, frame: Frame) -> Perceived:
+        if frame.mask is not None:
+            return self.perception.from_mask(frame.mask)
+        if frame.rgb is None:
+            raise ValueError(f"frame {frame.id} has neither an image nor a mask")
+        return self.perception.from_rgb(frame.rgb)
+
+    def step(self, frame: Frame, new_waypoint: bool = True) -> Decision:
+        t0 = time.perf_counter()
+        faults: list[str] = []
+        perceived = self.perceive(frame)
+        t1 = time.perf_counter()
+        if perceived.fault:
+            faults.append(perceived.fault)
+        step: PolicyStep | None = None
+        verdict: Verdict | None = None
+        t2 = t3 = t1
+        if not faults:
+            if new_waypoint or self._pending is None:
+                if not self.carry_gru:
+                    self.h = self.policy.initial_state()
+                    self.prev_action = np.array(NOOP, np.int64)
+                step = self.policy.step(
+                    perceived.obs, self.prev_action, self.h,
+                    self.rng if self.sample_policy else None,
+                )
+                self._pending = step
+            else:
+                step = self._pending
+            t2 = time.perf_counter()
+            if step.fault:
+                faults.append(step.fault)
+            elif self.shield is not None:
+                verdict = self.shield.certify(perceived.obs, step.h_next, step.action,
+                                              step.logits, self.rng)
+                if verdict.predicted_costs.size and not np.all(
+                        np.isfinite(verdict.predicted_costs)):
+                    faults.append("shield costs not finite")
+            t3 = time.perf_counter()
+        if faults:
+            action = np.array(NOOP, np.int64)
+        elif verdict is not None:
+            action = verdict.action
+        else:
+            assert step is not None
+            action = step.action
+        if step is not None and not step.fault and new_waypoint:
+            self.h = step.h_next
+            self.prev_action = action
+        pose = self.pose
+        waypoint = apply_action(pose, action, self.steps)
+        if new_waypoint:
+            self.pose = waypoint
+        t4 = time.perf_counter()
+        latency = {
+            "perception": (t1 - t0) * 1e3,
+            "policy": (t2 - t1) * 1e3,
+            "shield": (t3 - t2) * 1e3,
+            "total": (t4 - t0) * 1e3,
+        }
+        return Decision(frame, perceived, step, verdict, action, pose, waypoint, latency, faults)

@@ -1,0 +1,99 @@
+"""onnxruntime models of a loaded bundle: policy stepping, segmenter, and the shield's models.
+
+Sessions come from :func:`runtime.bundle.load_bundle` (one intra-op thread, sequential
+execution). Non-finite model outputs are faults: the policy then proposes the no-op (hold) and
+keeps its previous GRU state; the caller counts and records the fault.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.bundle import Bundle
+from runtime.contract import NOOP, one_hot
+from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
+from shield.shield import action_probs, sample_actions
+
+
+@dataclass(frozen=True)
+class PolicyStep:
+    """One policy step."""
+
+    action: np.ndarray
+    """Proposed action ``(4,)`` int64 (the no-op on a fault)."""
+    logits: np.ndarray
+    """``(12,)`` float32 (zeros on a fault)."""
+    probs: np.ndarray
+    """Per-axis probabilities ``(4, 3)``."""
+    h_next: np.ndarray
+    """GRU state after consuming the observation ``(64,)`` (the input state on a fault)."""
+    fault: str | None
+    """Why the output was rejected, or None."""
+
+
+class Policy:
+    """The GRU actor: ``step(obs, prev_action, h)``."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        self.model = OrtPolicy(bundle.sessions["policy"])
+        self.hidden = bundle.manifest.gru_hidden
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(self.hidden, np.float32)
+
+    def step(
+        self,
+        obs: np.ndarray,
+        prev_action: np.ndarray | tuple[int, ...],
+        h: np.ndarray,
+        rng: np.random.Generator | None = None,
+    ) -> PolicyStep:
+        """Advance the GRU by one observation; argmax per axis, or sample when ``rng`` is given."""
+        o = np.asarray(obs, np.float32).reshape(1, -1)
+        hh = np.asarray(h, np.float32).reshape(1, -1)
+        prev = one_hot(np.asarray(prev_action, np.int64).reshape(1, 4))
+        logits, h_next = self.model(o, prev, hh)
+        if not (np.all(np.isfinite(logits)) and np.all(np.isfinite(h_next))):
+            return PolicyStep(
+                action=np.array(NOOP, np.int64), logits=np.zeros(12, np.float32),
+                probs=np.full((4, 3), 1 / 3), h_next=hh[0].copy(),
+                fault="policy output not finite",
+            )
+        lg = logits[0]
+        if rng is None:
+            action = lg.reshape(4, 3).argmax(-1).astype(np.int64)
+        else:
+            action = sample_actions(lg[None], rng)[0]
+        return PolicyStep(action=action, logits=lg, probs=action_probs(lg), h_next=h_next[0],
+                          fault=None)
+
+
+class Segmenter:
+    """``segmenter.onnx``: RGB frames -> water probability at 128x128."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        spec = bundle.manifest.segmenter
+        if spec is None or "segmenter" not in bundle.sessions:
+            raise ValueError(f"bundle {bundle.source} has no segmenter")
+        self.session = bundle.sessions["segmenter"]
+        self.spec = spec
+        self.mean = np.asarray(spec.mean, np.float32).reshape(3, 1, 1)
+        self.inv_std = (1.0 / np.asarray(spec.std, np.float32)).reshape(3, 1, 1)
+
+    def __call__(self, rgb128: np.ndarray) -> np.ndarray:
+        """``rgb128`` uint8 ``(128, 128, 3)`` -> probability ``(128, 128)`` float32."""
+        x = rgb128.transpose(2, 0, 1).astype(np.float32) * (1.0 / 255.0)
+        x = (x - self.mean) * self.inv_std
+        return self.session.run(["water_prob"], {"rgb": x[None]})[0][0, 0]
+
+
+def shield_models(bundle: Bundle) -> ShieldModels:
+    """The shield's models on the bundle's sessions (SDM warp with the bundle's padding)."""
+    sdm = bundle.manifest.sdm
+    return ShieldModels(
+        policy=OrtPolicy(bundle.sessions["policy"]),
+        sdm=OrtSdm(bundle.sessions["sdm"], sdm.grid, sdm.padding, sdm.fill_value),
+        cost=OrtCost(bundle.sessions["cost"]),
+    )

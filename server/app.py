@@ -1,0 +1,98 @@
+"""FastAPI app over the shared :class:`runtime.state.RuntimeState`.
+
+``/healthz`` (the process is alive), ``/readyz`` (503 until models are loaded and a fresh frame
+has been processed), ``/status`` (JSON), ``/metrics`` (Prometheus text). Read-only: endpoints
+that change the flight will sit behind a bearer token (not here yet). :func:`start_server`
+runs uvicorn in a background thread, bound to 127.0.0.1 by default; port 0 picks a free port.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+
+import uvicorn
+from fastapi import FastAPI, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from runtime.state import RuntimeState
+
+log = logging.getLogger("cade.server")
+DEFAULT_HOST = "127.0.0.1"
+
+
+def create_app(state: RuntimeState) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.runtime = state
+        log.info("cade server up")
+        yield
+        log.info("cade server down")
+
+    app = FastAPI(title="cade runtime", lifespan=lifespan)
+
+    @app.get("/healthz")
+    def healthz() -> dict[str, object]:
+        return {"alive": True, "uptime_s": time.time() - state.started}
+
+    @app.get("/readyz")
+    def readyz() -> JSONResponse:
+        ok, checks = state.ready()
+        return JSONResponse({"ready": ok, "checks": checks}, status_code=200 if ok else 503)
+
+    @app.get("/status")
+    def status() -> dict[str, object]:
+        return state.status()
+
+    @app.get("/metrics")
+    def metrics() -> Response:
+        return Response(generate_latest(state.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app
+
+
+def parse_bind(text: str) -> tuple[str, int]:
+    """``"127.0.0.1:8080"`` -> ``("127.0.0.1", 8080)``; ``":0"`` binds the default host."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--http needs HOST:PORT (e.g. 127.0.0.1:8080), got {text!r}")
+    return host or DEFAULT_HOST, int(port)
+
+
+@dataclass
+class ServerHandle:
+    server: uvicorn.Server
+    thread: threading.Thread
+    host: str
+    port: int
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=5.0)
+
+
+def start_server(state: RuntimeState, host: str = DEFAULT_HOST, port: int = 0,
+                 timeout_s: float = 10.0) -> ServerHandle:
+    """Serve ``create_app(state)`` from a daemon thread; returns once the socket is bound."""
+    config = uvicorn.Config(create_app(state), host=host, port=port, log_level="warning",
+                            access_log=False, lifespan="on")
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, name="http", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout_s
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            server.should_exit = True
+            raise RuntimeError(f"HTTP server could not bind {host}:{port}")
+        time.sleep(0.01)
+    bound = server.servers[0].sockets[0].getsockname()[1]
+    return ServerHandle(server, thread, host, int(bound))
