@@ -1,0 +1,1 @@
+"""Training helpers split by concern: episode buffers, CSV logs, checkpoints, config loading."""
