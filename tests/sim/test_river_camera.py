@@ -42,7 +42,8 @@ def test_mask_is_empty_facing_away_over_a_bank(world):
     n, e = world.centreline[k]
     tn, te = world.tangents[k]
     off = world.half_widths[k] + 15.0  # over the right bank, facing further right
-    pose = Pose(float(n - off * te), float(e + off * tn), 12.0, float(world.tangent_yaw_deg[k]) + 90)
+    yaw = float(world.tangent_yaw_deg[k]) + 90.0
+    pose = Pose(float(n - off * te), float(e + off * tn), 12.0, yaw)
     assert not world.is_water(pose.north, pose.east)
     assert Camera().render_mask(world, pose).sum() == 0
     # turning round to face the river brings it into view
