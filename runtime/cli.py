@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections import Counter
@@ -46,6 +47,9 @@ from server.app import parse_bind, start_server
 from shield.shield import MODES, Shield
 
 EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
+# FFmpeg's own messages (e.g. "moov atom not found") would break the one-line error contract;
+# decode problems are reported as SourceError lines instead. Respect a user's explicit setting.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 PROG = "cade-runtime"
 
 
@@ -210,6 +214,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"actions (v,yaw,lon,lat) {top}")
     if s["shield_reasons"]:
         print("shield " + ", ".join(f"{k}:{v}" for k, v in s["shield_reasons"].items()))
+    if s.get("warning"):
+        print(f"warning: {s['warning']}")
     if s.get("error"):
         print(f"stopped early: {s['error']}")
     print(f"outputs in {s['out']}")

@@ -98,7 +98,7 @@ class VideoSource:
         if self.target_fps is None or self.target_fps >= self.src_fps:
             return True
         ratio = self.target_fps / self.src_fps
-        return i == 0 or math.floor(i * ratio - 1e-9) != math.floor((i - 1) * ratio - 1e-9)
+        return i == 0 or math.floor(i * ratio + 1e-9) != math.floor((i - 1) * ratio + 1e-9)
 
     def __iter__(self) -> Iterator[Frame]:
         if self._cap is None:

@@ -1,0 +1,208 @@
+"""``cade-runtime`` through its real entry point: outputs, bad input, exit codes, faults."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.cli import EXIT_BUNDLE, EXIT_FAULT, EXIT_INPUT, main
+from runtime.record import decode_obs, read_records
+from tests.runtime.bundle_factory import make_bundle, policy_onnx
+from tests.runtime.media import write_images, write_masks, write_video
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_video(tmp_path_factory.mktemp("v") / "clip.mp4", frames=12)
+
+
+def _run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_video_run_writes_all_outputs(bundle: Path, video: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    code, stdout, _ = _run(capsys, "--video", str(video), "--bundle", str(bundle),
+                           "--out", str(out), "--quiet")
+    assert code == 0
+    for name in ("decisions.jsonl", "summary.json", "annotated.mp4", "contact_sheet.png"):
+        assert (out / name).stat().st_size > 0, name
+    recs = read_records(out / "decisions.jsonl")
+    assert [r["frame"] for r in recs] == list(range(12))
+    r = recs[0]
+    assert decode_obs(r["obs"]).shape == (256,)
+    assert 0 < r["water_fraction"] < 1  # the blue band is segmented as water
+    assert r["shield"]["reason"] == "kept" and len(r["policy"]["probs"]) == 4
+    assert set(r["latency_ms"]) == {"perception", "policy", "shield", "total"}
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 12 and s["exit_code"] == 0
+    assert sum(s["action_histogram"].values()) == 12
+    assert s["latency_ms"]["total"]["p99"] is not None
+    assert "frames 12" in stdout and "p99" in stdout
+    import cv2
+
+    cap = cv2.VideoCapture(str(out / "annotated.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+
+
+def test_fps_resampling_and_shield_off(bundle: Path, video: Path, tmp_path: Path,
+                                       capsys) -> None:
+    out = tmp_path / "out"
+    code, _, _ = _run(capsys, "--video", str(video), "--bundle", str(bundle), "--out", str(out),
+                      "--fps", "2", "--shield", "off", "--no-video-out", "--quiet")
+    assert code == 0
+    recs = read_records(out / "decisions.jsonl")
+    # 12 frames at 10 fps = 1.2 s of video; ticks at 0, 0.5, 1.0 s
+    assert [r["frame"] for r in recs] == [0, 5, 10]
+    assert all(r["shield"] is None for r in recs)
+    assert not (out / "annotated.mp4").exists()
+
+
+def test_image_and_mask_folders(bundle: Path, tmp_path: Path, capsys) -> None:
+    imgs = write_images(tmp_path / "imgs", frames=4, width=333, height=177)  # odd size
+    code, _, _ = _run(capsys, "--images", str(imgs), "--bundle", str(bundle),
+                      "--out", str(tmp_path / "o1"), "--quiet", "--no-video-out")
+    assert code == 0
+    assert len(read_records(tmp_path / "o1" / "decisions.jsonl")) == 4
+    masks = write_masks(tmp_path / "masks", frames=3)
+    code, _, _ = _run(capsys, "--masks", str(masks), "--bundle", str(bundle),
+                      "--out", str(tmp_path / "o2"), "--quiet", "--carry-gru")
+    assert code == 0
+    recs = read_records(tmp_path / "o2" / "decisions.jsonl")
+    assert [r["file"] for r in recs] == ["m000.png", "m001.png", "m002.png"]
+    obs = decode_obs(recs[0]["obs"]).reshape(16, 16)
+    np.testing.assert_array_equal(obs[:, 5:10], 1.0)  # mask columns 40..80 -> patches 5..9
+
+
+def test_one_frame_video(bundle: Path, tmp_path: Path, capsys) -> None:
+    v = write_video(tmp_path / "one.mp4", frames=1)
+    code, _, _ = _run(capsys, "--video", str(v), "--bundle", str(bundle), "--out",
+                      str(tmp_path / "o"), "--quiet")
+    assert code == 0
+    assert len(read_records(tmp_path / "o" / "decisions.jsonl")) == 1
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "text", "directory"])
+def test_bad_video_inputs(bundle: Path, tmp_path: Path, capsys, case: str) -> None:
+    p = tmp_path / "bad.mp4"
+    if case == "empty":
+        p.write_bytes(b"")
+    elif case == "text":
+        p.write_text("this is not a video\n" * 50)
+    elif case == "directory":
+        p.mkdir()
+    code, _, err = _run(capsys, "--video", str(p), "--bundle", str(bundle), "--out",
+                        str(tmp_path / "o"), "--quiet")
+    assert code == EXIT_INPUT
+    assert len(err.strip().splitlines()) == 1
+    expected = {"missing": "no such file", "empty": "empty file", "text": "video",
+                "directory": "is a directory"}[case]
+    assert expected in err and "Traceback" not in err
+
+
+def test_truncated_mp4_is_refused_in_one_line(bundle: Path, tmp_path: Path, capsys) -> None:
+    full = write_video(tmp_path / "full.mp4", frames=30).read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(full[: len(full) // 2])  # mp4v keeps its index at the end: gone
+    code, _, err = _run(capsys, "--video", str(cut), "--bundle", str(bundle), "--out",
+                        str(tmp_path / "o"), "--quiet")
+    assert code == EXIT_INPUT
+    assert "cannot be decoded as a video" in err and len(err.strip().splitlines()) == 1
+
+
+def test_truncated_avi_is_processed_up_to_the_cut(bundle: Path, tmp_path: Path,
+                                                  capsys) -> None:
+    full = write_video(tmp_path / "full.avi", frames=30, fourcc="MJPG").read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(full[: len(full) // 2])
+    out = tmp_path / "o"
+    code, stdout, _ = _run(capsys, "--video", str(cut), "--bundle", str(bundle), "--out",
+                           str(out), "--quiet", "--no-video-out")
+    assert code == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert 0 < s["frames"] < 30
+    assert s["frames"] == len(read_records(out / "decisions.jsonl"))
+    assert s["source"]["truncated"] and "truncated" in s["warning"]
+
+
+def test_unreadable_image_mid_run_keeps_record(bundle: Path, tmp_path: Path, capsys) -> None:
+    imgs = write_images(tmp_path / "imgs", frames=4)
+    (imgs / "f002.png").write_bytes(b"garbage")
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "--images", str(imgs), "--bundle", str(bundle), "--out",
+                        str(out), "--quiet")
+    assert code == EXIT_INPUT
+    assert "f002.png: cannot be read as an image" in err
+    assert [r["frame"] for r in read_records(out / "decisions.jsonl")] == [0, 1]
+    assert json.loads((out / "summary.json").read_text())["exit_code"] == EXIT_INPUT
+
+
+def test_bad_bundle_exit_code(video: Path, tmp_path: Path, capsys) -> None:
+    code, _, err = _run(capsys, "--video", str(video), "--bundle", str(tmp_path / "nope"),
+                        "--quiet")
+    assert code == EXIT_BUNDLE and "no such bundle" in err
+
+
+def test_rgb_input_needs_a_segmenter(video: Path, tmp_path: Path, capsys) -> None:
+    b = make_bundle(tmp_path / "b", segmenter=False)
+    code, _, err = _run(capsys, "--video", str(video), "--bundle", str(b), "--quiet")
+    assert code == EXIT_BUNDLE and "no segmenter.onnx" in err
+
+
+@pytest.mark.parametrize("argv", [["--fps", "0"], ["--horizon", "-1"], ["--mode", "greedy"],
+                                  ["--http", "localhost"], []])
+def test_bad_arguments(bundle: Path, video: Path, argv: list[str], capsys) -> None:
+    base = [] if argv == [] else ["--video", str(video)]
+    with pytest.raises(SystemExit) as e:
+        code = main([*base, "--bundle", str(bundle), "--quiet", *argv])
+        raise SystemExit(code)
+    assert e.value.code == EXIT_INPUT
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_nan_policy_executes_noop_and_counts_fault(tmp_path: Path, video: Path,
+                                                   capsys) -> None:
+    b = make_bundle(tmp_path / "b", policy=policy_onnx(nan=True))
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "--video", str(video), "--bundle", str(b), "--out", str(out),
+                        "--quiet")
+    assert code == EXIT_FAULT and "model faults on 12 frame(s)" in err
+    recs = read_records(out / "decisions.jsonl")
+    assert len(recs) == 12
+    assert all(r["action"] == [1, 1, 1, 1] for r in recs)
+    assert all(r["faults"] == ["policy output not finite"] for r in recs)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["faults"] == {"policy output not finite": 12}
+
+
+def test_check_command(bundle: Path, tmp_path: Path, capsys) -> None:
+    code, out, _ = _run(capsys, "check", str(bundle))
+    assert code == 0 and "result: ok" in out
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in bundle.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    (bad / "cost.onnx").write_bytes(b"x")
+    code, out, _ = _run(capsys, "check", str(bad))
+    assert code == EXIT_BUNDLE and "wrong hash for cost.onnx" in out
+
+
+def test_console_script_subprocess(bundle: Path, video: Path, tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "--video", str(video), "--bundle",
+                        str(bundle), "--out", str(tmp_path / "o"), "--no-video-out"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "12/12" in r.stderr  # tqdm progress bar

@@ -1,0 +1,105 @@
+"""The decision step: GRU per waypoint, shield every tick, faults -> hold."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.bundle import load_bundle
+from runtime.contract import NOOP, Pose, StepSizes, apply_action
+from runtime.loop import DecisionLoop
+from runtime.models import Policy, Segmenter, shield_models
+from runtime.perception import Perception
+from runtime.sources import Frame
+from shield.shield import Shield
+from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx
+
+
+def _mask_frame(i: int, cols: slice = slice(40, 80)) -> Frame:
+    m = np.zeros((128, 128), np.uint8)
+    m[:, cols] = 1
+    return Frame(i, i * 0.05, None, mask=m)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory):
+    return load_bundle(make_bundle(tmp_path_factory.mktemp("b") / "bundle"))
+
+
+def _loop(bundle, shield: bool = True, carry: bool = False) -> DecisionLoop:
+    sh = Shield(shield_models(bundle)) if shield else None
+    return DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), sh, StepSizes(),
+                        carry_gru=carry)
+
+
+def test_reset_gru_makes_frames_independent(bundle) -> None:
+    loop = _loop(bundle)
+    a = loop.step(_mask_frame(0))
+    loop.step(_mask_frame(1, slice(0, 128)))
+    b = loop.step(_mask_frame(2))
+    np.testing.assert_allclose(a.policy.logits, b.policy.logits, atol=1e-6)
+
+
+def test_carry_gru_advances_state_and_prev_action(bundle) -> None:
+    loop = _loop(bundle, carry=True)
+    a = loop.step(_mask_frame(0))
+    np.testing.assert_array_equal(loop.h, a.policy.h_next)
+    np.testing.assert_array_equal(loop.prev_action, a.action)
+    b = loop.step(_mask_frame(1))
+    assert not np.allclose(a.policy.logits, b.policy.logits)
+
+
+def test_tick_without_new_waypoint_rechecks_pending_action(bundle) -> None:
+    loop = _loop(bundle, carry=True)
+    first = loop.step(_mask_frame(0))
+    h = loop.h.copy()
+    pose = loop.pose
+    tick = loop.step(_mask_frame(1, slice(0, 10)), new_waypoint=False)
+    assert tick.policy is first.policy  # no new policy step
+    np.testing.assert_array_equal(loop.h, h)  # GRU did not advance
+    assert loop.pose == pose  # no new waypoint committed
+    assert tick.verdict is not None and tick.perceived.obs.sum() != first.perceived.obs.sum()
+
+
+def test_waypoint_follows_contract(bundle) -> None:
+    loop = _loop(bundle)
+    start = loop.pose
+    d = loop.step(_mask_frame(0))
+    assert d.waypoint == apply_action(start, d.action, StepSizes())
+    assert loop.pose == d.waypoint
+    rec = d.record()
+    assert rec["waypoint"]["altitude"] == pytest.approx(d.waypoint.altitude)
+
+
+def test_shield_override_changes_executed_action(tmp_path: Path) -> None:
+    # cost 1 everywhere (bias), threshold 0.5: every trajectory unsafe; identical costs -> a*
+    # kept as "no_safer"; policy prefers action 0 on every axis
+    b = load_bundle(make_bundle(tmp_path / "b", cost=cost_onnx(bias=1.0),
+                                policy=policy_onnx(logit_bias=np.tile([5.0, 0, 0], 4))))
+    loop = DecisionLoop(Perception(Segmenter(b)), Policy(b), Shield(shield_models(b)),
+                        StepSizes())
+    d = loop.step(_mask_frame(0))
+    assert d.verdict.reason == "no_safer"
+    np.testing.assert_array_equal(d.action, [0, 0, 0, 0])
+
+
+def test_nan_policy_is_a_fault_with_hold(tmp_path: Path) -> None:
+    b = load_bundle(make_bundle(tmp_path / "b", policy=policy_onnx(nan=True)))
+    loop = DecisionLoop(Perception(Segmenter(b)), Policy(b), Shield(shield_models(b)),
+                        StepSizes(), carry_gru=True)
+    d = loop.step(_mask_frame(0))
+    assert d.faults == ["policy output not finite"]
+    assert tuple(d.action) == NOOP and d.verdict is None
+    np.testing.assert_array_equal(loop.h, np.zeros(64))  # state kept, not NaN
+    assert d.waypoint == Pose(0.0, 0.0, 5.0, 0.0)  # hold
+
+
+def test_rgb_perception_segments_blue_as_water(bundle) -> None:
+    rgb = np.zeros((177, 333, 3), np.uint8)
+    rgb[..., 1] = 120
+    rgb[:, 100:200, 2] = 220  # blue band
+    p = Perception(Segmenter(bundle)).from_rgb(rgb)
+    grid = p.obs.reshape(16, 16)
+    assert grid[:, 6:9].all() and not grid[:, :3].any() and not grid[:, 12:].any()
