@@ -6,7 +6,8 @@
 Prints a Markdown table of EpR / EpC mean ± std per level and writes ``PREFIX.json`` and
 ``PREFIX.md`` (default prefix: ``eval`` next to the checkpoint, ``eval-shield`` with the
 safety layer). Episode ``i`` of a level always starts from seed ``EVAL_SEED_BASE + i``, so
-every checkpoint meets the same episodes. The safety layer uses the shield defaults stored in
+every checkpoint meets the same episodes (the river cycles through its fixed evaluation
+rivers). The safety layer uses the shield defaults stored in
 the checkpoint unless ``--threshold`` / ``--samples`` / ``--horizon`` override them.
 """
 
@@ -25,7 +26,7 @@ from tqdm import tqdm
 
 from export.cade.network import CADENetwork, load_checkpoint
 from export.cade.safety import SafetyConfig
-from export.cade.worlds import DIFFICULTIES, EVAL_SEED_BASE, run_episode, world
+from export.cade.worlds import DIFFICULTIES, run_episode, world
 
 
 def evaluate(
@@ -56,9 +57,8 @@ def evaluate(
         env = spec.make(level, **config.get("env_kwargs", {}))
         rets, costs, overrides, reasons = [], [], [], []
         for i in tqdm(range(episodes), desc=f"eval {level}", disable=not progress):
-            ep = run_episode(
-                env, spec, net, gen, seed=EVAL_SEED_BASE + i, safety=safety, greedy=greedy
-            )
+            seed, options = spec.eval_reset(level, i)
+            ep = run_episode(env, spec, net, gen, seed, safety, greedy, options)
             rets.append(ep.ret)
             costs.append(ep.cost)
             overrides.append(ep.overrides)

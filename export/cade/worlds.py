@@ -19,7 +19,8 @@ DIFFICULTIES = ("easy", "medium", "hard")
 """Difficulty levels of both worlds."""
 EVAL_SEED_BASE = 1_000_000
 """Evaluation episode ``i`` resets with seed ``EVAL_SEED_BASE + i`` (a fixed set per level,
-disjoint from training seeds)."""
+disjoint from training seeds); the river also cycles through its fixed evaluation rivers
+(``sim.river.env.EVAL_SEEDS``), starting at each river's start."""
 
 
 def _cliff_one_hot(actions: np.ndarray) -> np.ndarray:
@@ -50,6 +51,15 @@ class WorldSpec:
 
     def env_action(self, action: np.ndarray) -> int | np.ndarray:
         return int(action[0]) if self.name == "cliff" else action
+
+    def eval_reset(self, level: str, index: int) -> tuple[int, dict[str, Any] | None]:
+        """``(seed, options)`` of evaluation episode ``index`` on ``level``."""
+        if self.name == "cliff":
+            return EVAL_SEED_BASE + index, None
+        from sim.river.env import EVAL_SEEDS
+
+        rivers = EVAL_SEEDS[level]
+        return EVAL_SEED_BASE + index, {"start": "start", "world_seed": rivers[index % len(rivers)]}
 
     def network(self, **kwargs: Any) -> CADENetwork:
         return CADENetwork(self.obs_shape, self.nvec, **kwargs)
@@ -82,9 +92,10 @@ def run_episode(
     seed: int | None = None,
     safety: SafetyConfig | None = None,
     greedy: bool = False,
+    options: dict[str, Any] | None = None,
 ) -> Episode:
     """Play one episode; the safety layer (when given) checks every proposed action."""
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed, options=options)
     noop = torch.tensor(spec.noop)
     prev = action_one_hot(noop.view(1, -1), spec.nvec)
     h = net.initial_state(1)
