@@ -153,3 +153,72 @@ def make_bundle(
     )
     write_bundle(directory, files, manifest)
     return directory
+
+
+def _mlp(x: str, sizes: list[int], act: str, prefix: str, rng: np.random.Generator,
+         inits: dict[str, np.ndarray], out: str) -> list:
+    """Gemm layers ``sizes[0] -> ... -> sizes[-1]`` with ``act`` between them."""
+    nodes, cur = [], x
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        w, bias = f"{prefix}W{i}", f"{prefix}b{i}"
+        inits[w] = rng.normal(0, 1 / np.sqrt(a), (a, b))
+        inits[bias] = np.zeros(b)
+        last = i == len(sizes) - 2
+        y = out if last else f"{prefix}z{i}"
+        nodes.append(helper.make_node("Gemm", [cur, w, bias], [y]))
+        if not last:
+            nodes.append(helper.make_node(act, [y], [f"{prefix}a{i}"]))
+            cur = f"{prefix}a{i}"
+    return nodes
+
+
+def realistic_bundle(directory: Path, segmenter: bool = True, seed: int = 0) -> Path:
+    """A bundle with the paper's network sizes (GRU 64, MLPs [64, 64]) and random weights, for
+    benchmarks when no trained bundle is shipped: same op counts, untrained behaviour."""
+    rng = np.random.default_rng(seed)
+    hid = GRU_HIDDEN
+    inits: dict[str, np.ndarray] = {
+        "gW": rng.normal(0, 0.1, (1, 3 * hid, OBS_DIM + ONE_HOT_DIM)),
+        "gR": rng.normal(0, 0.1, (1, 3 * hid, hid)),
+        "gB": np.zeros((1, 6 * hid)),
+    }
+    nodes = [
+        helper.make_node("Concat", ["obs", "prev_action"], ["x"], axis=1),
+        helper.make_node("Unsqueeze", ["x", "ax0i"], ["x3"]),
+        helper.make_node("Unsqueeze", ["h", "ax0i"], ["h3"]),
+        helper.make_node("GRU", ["x3", "gW", "gR", "gB", "", "h3"], ["", "hn3"],
+                         hidden_size=hid, linear_before_reset=1),
+        helper.make_node("Squeeze", ["hn3", "ax0i"], ["h_next"]),
+    ]
+    nodes += _mlp("h_next", [hid, 64, 64, ONE_HOT_DIM], "Relu", "p", rng, inits, "logits")
+    policy = _model_int_axes(nodes, [("obs", ["B", OBS_DIM]), ("prev_action", ["B", ONE_HOT_DIM]),
+                                     ("h", ["B", hid])],
+                             [("logits", ["B", ONE_HOT_DIM]), ("h_next", ["B", hid])], inits)
+    inits = {}
+    nodes = [helper.make_node("Concat", ["obs", "action"], ["x"], axis=1)]
+    nodes += _mlp("x", [OBS_DIM + ONE_HOT_DIM, 64, 64, 8], "Tanh", "s", rng, inits, "off0")
+    inits["scale"] = np.array([0.5])
+    nodes.append(helper.make_node("Mul", ["off0", "scale"], ["offsets"]))
+    sdm = _model(nodes, [("obs", ["B", OBS_DIM]), ("action", ["B", ONE_HOT_DIM])],
+                 [("offsets", ["B", 8])], inits)
+    inits = {}
+    nodes = _mlp("obs", [OBS_DIM, 64, 64, 1], "Relu", "c", rng, inits, "cost")
+    cost = _model(nodes, [("obs", ["B", OBS_DIM])], [("cost", ["B", 1])], inits)
+    return make_bundle(directory, segmenter=segmenter, policy=policy, sdm=sdm, cost=cost)
+
+
+def _model_int_axes(nodes: list, inputs: list, outputs: list,
+                    inits: dict[str, np.ndarray]) -> bytes:
+    """Like :func:`_model`, plus the int64 axes constant the Unsqueeze/Squeeze nodes need."""
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in inputs],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, s) for n, s in outputs],
+        initializer=[numpy_helper.from_array(v.astype(np.float32), k) for k, v in inits.items()]
+        + [numpy_helper.from_array(np.array([0], np.int64), "ax0i")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    model.ir_version = IR_VERSION
+    onnx.checker.check_model(model)
+    return model.SerializeToString()

@@ -1,0 +1,94 @@
+"""Frame-to-waypoint latency (with and without the segmenter) and open-loop video throughput.
+
+    python benchmarks/bench_runtime.py [--bundle DIR] [--frames 600]
+
+Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (decode
+excluded), per frame. Throughput runs the real ``cade-runtime --video`` on a generated 720x480
+mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
+Budgets (DESIGN §7): p99 <= 10 ms with the segmenter; >= 100 frames/s at 720x480.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # for tests.* helpers (generated bundle and video)
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_shield import open_bundle  # noqa: E402
+
+from runtime.cli import main as cli_main  # noqa: E402
+from runtime.loop import DecisionLoop  # noqa: E402
+from runtime.models import Policy, Segmenter, shield_models  # noqa: E402
+from runtime.perception import Perception  # noqa: E402
+from runtime.sources import Frame, VideoSource  # noqa: E402
+from shield.shield import Shield  # noqa: E402
+
+SAMPLE = ROOT / "sim" / "assets" / "sample_river.mp4"
+
+
+def pct(ms: list[float]) -> str:
+    a = np.asarray(ms[len(ms) // 20:])
+    return f"p50 {np.percentile(a, 50):6.3f}  p90 {np.percentile(a, 90):6.3f}  " \
+           f"p99 {np.percentile(a, 99):6.3f} ms"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bundle", type=Path)
+    ap.add_argument("--frames", type=int, default=600)
+    args = ap.parse_args()
+    bundle, label = open_bundle(args.bundle)
+    print(f"bundle: {label}")
+    tmp = Path(tempfile.mkdtemp(prefix="cade-bench-"))
+    if SAMPLE.exists():
+        video = SAMPLE
+    else:
+        from tests.runtime.media import write_video
+
+        video = write_video(tmp / "clip.mp4", frames=args.frames, width=720, height=480,
+                            fps=30.0)
+    print(f"video: {video.name if video == SAMPLE else 'generated'}")
+    frames = [f for _, f in zip(range(args.frames), VideoSource(video), strict=False)]
+    print(f"frames: {len(frames)} of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}")
+    d = bundle.manifest.shield
+    shield = Shield(shield_models(bundle), d.horizon, d.samples, d.threshold, d.discount, d.mode)
+    steps = bundle.manifest.action.step_sizes
+    if bundle.has_segmenter:
+        loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, steps)
+        lat = [loop.step(f).latency_ms for f in frames]
+        print(f"with segmenter    total {pct([x['total'] for x in lat])}")
+        print(f"  perception {pct([x['perception'] for x in lat])}")
+        print(f"  policy     {pct([x['policy'] for x in lat])}")
+        print(f"  shield     {pct([x['shield'] for x in lat])}")
+    masks = [Frame(f.id, f.t_capture, None, mask=(f.rgb[..., 2] > 150)) for f in frames]
+    loop = DecisionLoop(Perception(None), Policy(bundle), shield, steps)
+    lat = [loop.step(f).latency_ms for f in masks]
+    print(f"ground-truth mask total {pct([x['total'] for x in lat])}")
+    if bundle.has_segmenter:
+        for extra in (["--no-video-out"], []):
+            out = tmp / ("novid" if extra else "vid")
+            t0 = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()):
+                code = cli_main(["--video", str(video), "--bundle", str(bundle.source), "--out",
+                                 str(out), "--quiet", *extra])
+            wall = time.perf_counter() - t0
+            s = json.loads((out / "summary.json").read_text())
+            print(f"cade-runtime --video {' '.join(extra) or '(annotated video on)':<22} "
+                  f"exit {code}  {s['frames']} frames  loop {s['throughput_fps']:.1f} frames/s  "
+                  f"(process incl. load {s['frames'] / wall:.1f} frames/s)")
+    print("budgets: frame-to-waypoint p99 <= 10 ms with segmenter; >= 100 frames/s at 720x480")
+
+
+if __name__ == "__main__":
+    main()

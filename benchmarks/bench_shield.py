@@ -1,0 +1,70 @@
+"""Shield decision latency (p50/p99) on the shipped bundle, or a generated one of the paper's
+network sizes when none is shipped.
+
+    python benchmarks/bench_shield.py [--bundle DIR] [--decisions 2000]
+
+Budget (DESIGN §7): p99 <= 2 ms for N = 10, H = 10 on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
+
+from runtime.bundle import load_bundle  # noqa: E402
+from runtime.cli import default_bundle_path  # noqa: E402
+from runtime.models import Policy, shield_models  # noqa: E402
+from shield.shield import Shield  # noqa: E402
+
+CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhaustive", 10, 1),
+         ("exhaustive", 10, 3)]
+
+
+def open_bundle(path: Path | None):
+    path = path or default_bundle_path()
+    if (path / "manifest.json").exists() or path.is_file():
+        return load_bundle(path), str(path)
+    from tests.runtime.bundle_factory import realistic_bundle
+
+    tmp = Path(tempfile.mkdtemp(prefix="cade-bench-"))
+    return load_bundle(realistic_bundle(tmp / "bundle")), "generated (paper sizes, random)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bundle", type=Path)
+    ap.add_argument("--decisions", type=int, default=2000)
+    args = ap.parse_args()
+    bundle, label = open_bundle(args.bundle)
+    print(f"bundle: {label}")
+    policy = Policy(bundle)
+    rng = np.random.default_rng(0)
+    observations = (rng.random((64, 256)) > 0.5).astype(np.float32)
+    steps = [policy.step(o, (1, 1, 1, 1), policy.initial_state()) for o in observations]
+    models = shield_models(bundle)
+    print(f"{'mode':<11}{'N':>4}{'H':>4}{'rows':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+    for mode, n, h in CASES:
+        shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=-1.0)  # never keeps
+        times = []
+        for i in tqdm(range(args.decisions), leave=False, desc=f"{mode} H={h}"):
+            o, s = observations[i % 64], steps[i % 64]
+            t0 = time.perf_counter()
+            v = shield.certify(o, s.h_next, s.action, s.logits, rng)
+            times.append(time.perf_counter() - t0)
+        t = np.array(times[len(times) // 20:]) * 1e3  # drop warm-up
+        print(f"{mode:<11}{n:>4}{h:>4}{v.trajectories_evaluated:>6}{np.percentile(t, 50):>9.3f}"
+              f"{np.percentile(t, 99):>9.3f}{t.max():>9.3f}")
+    print("budget: p99 <= 2 ms for sampled N=10 H=10")
+
+
+if __name__ == "__main__":
+    main()
