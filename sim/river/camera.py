@@ -46,7 +46,13 @@ TREE_RGB = (38, 70, 34)
 BANK_RGB = (150, 128, 96)
 """Sand/mud colour of the bank strip."""
 WATER_RGB = (48, 86, 96)
-"""Water body colour (before sky reflection)."""
+"""Water body colour (before sky reflection) of a clear river ..."""
+MUDDY_WATER_RGB = (104, 92, 66)
+"""... and of a muddy one: each world's water is a random blend of the two."""
+PALETTE_JITTER = 0.12
+"""Each world scales its grass, tree and bank colours by 1 +- this (uniform)."""
+GLINT_SCALE = 8.0
+"""Glints use the sparkle texture at this many times the raster resolution (small flecks)."""
 DECK_TOP_RGB = (88, 88, 92)
 """Asphalt colour of a deck's top."""
 DECK_SIDE_RGB = (176, 170, 160)
@@ -54,11 +60,15 @@ DECK_SIDE_RGB = (176, 170, 160)
 DECK_BOTTOM_RGB = (110, 106, 100)
 """Concrete colour of a deck's underside."""
 TEXTURE_TILE_CELLS = 512
-"""Side of the periodic ground/water texture tiles, in raster cells."""
+"""Side of the periodic ground/water texture tiles, in raster cells (a power of two)."""
 SENSOR_NOISE_STD = 4.0
 """Standard deviation of the per-pixel noise added when an rng is passed to the RGB render."""
-GLINT_PROBABILITY = 0.004
+GLINT_PROBABILITY = 0.002
 """Chance per water pixel of a random sun glint when an rng is passed to the RGB render."""
+GLINT_TEXTURE_THRESHOLD = 0.8
+"""Water cells whose sparkle texture exceeds this glint (fixed glints, seen from any pose)."""
+GLINT_STRENGTH = 0.7
+"""How far a glint brightens the water towards white."""
 
 _MIN_DEPTH_M = 0.05
 """Deck corners closer than this to the camera plane switch to the per-ray box test."""
@@ -69,6 +79,10 @@ _SHIFT = 4
 _SUBPX = 1 << _SHIFT
 
 _SKY, _GROUND, _BANK, _WATER, _DECK_TOP, _DECK_SIDE, _DECK_BOTTOM = range(7)
+# per label: albedo, and brightness = base + gain * texture detail
+_DETAIL_BASE = np.array([1.0, 0.75, 0.75, 0.85, 0.9, 0.9, 0.9], dtype=np.float32)
+_DETAIL_GAIN = np.array([0.0, 0.5, 0.5, 0.3, 0.2, 0.2, 0.2], dtype=np.float32)
+_HAZE = np.array(SKY_HORIZON_RGB, dtype=np.float32)
 
 
 @dataclass
@@ -103,6 +117,9 @@ class Camera:
     vfov_deg: float = DEFAULT_VFOV_DEG
     """Vertical field of view (degrees)."""
     _cache: dict[tuple[int, int], _Rays] = field(default_factory=dict, init=False, repr=False)
+    _tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False
+    )
 
     def __post_init__(self) -> None:
         for name in ("hfov_deg", "vfov_deg"):
@@ -372,70 +389,66 @@ class Camera:
     ) -> tuple[np.ndarray, np.ndarray]:
         """RGB image (height, width, 3) uint8 and its water mask (height, width) bool."""
         label, t, gn, ge = self.render_labels(world, pose, width, height)
-        r = self.rays(width, height)
+        sky_rgb, fresnel, norm = self._view_tables(width, height)
         tex = _textures(world)
-        rgb = np.empty((width * height, 3), dtype=np.float32)
-
-        norm = np.sqrt(r.fwd**2 + r.right**2 + r.up**2)
-        elev = r.up / norm  # sine of the ray's elevation
+        flat = _tile_index(gn, ge)
+        water = label == _WATER
         sky = label == _SKY
-        a = np.clip(elev[sky], 0.0, 1.0)[:, None] ** 0.6
-        rgb[sky] = (1 - a) * np.array(SKY_HORIZON_RGB) + a * np.array(SKY_ZENITH_RGB)
-
-        ti, tj = _tile_index(gn, ge)
-        for code, base in ((_GROUND, None), (_BANK, BANK_RGB)):
-            sel = label == code
-            if not sel.any():
-                continue
-            fine = tex.fine[ti[sel], tj[sel]][:, None]
-            if base is None:
-                canopy = tex.canopy[ti[sel], tj[sel]][:, None]
-                col = (1 - canopy) * np.array(GRASS_RGB) + canopy * np.array(TREE_RGB)
-            else:
-                col = np.broadcast_to(np.array(base, dtype=np.float32), (int(sel.sum()), 3))
-            rgb[sel] = col * (0.75 + 0.5 * fine)
-
-        sel = label == _WATER
-        if sel.any():
-            ripple = tex.ripple[ti[sel], tj[sel]][:, None]
-            cos_i = np.clip(-elev[sel], 0.0, 1.0)[:, None]
-            fresnel = 0.02 + 0.98 * (1 - cos_i) ** 5
-            col = np.array(WATER_RGB) * (0.85 + 0.3 * ripple)
-            col = (1 - fresnel) * col + fresnel * np.array(SKY_HORIZON_RGB)
-            glint = (ripple > 0.93).astype(np.float32) * 0.6
-            if rng is not None:
-                glint = np.maximum(glint, (rng.random(glint.shape) < GLINT_PROBABILITY) * 1.0)
-            rgb[sel] = col + glint * (255.0 - col)
-
-        for code, base in (
-            (_DECK_TOP, DECK_TOP_RGB),
-            (_DECK_SIDE, DECK_SIDE_RGB),
-            (_DECK_BOTTOM, DECK_BOTTOM_RGB),
-        ):
-            sel = label == code
-            if sel.any():
-                fine = tex.fine[ti[sel], tj[sel]][:, None]
-                rgb[sel] = np.array(base) * (0.9 + 0.2 * fine)
-
-        finite = np.isfinite(t)
-        dist = np.zeros_like(t)
-        dist[finite] = t[finite] * norm[finite]
-        haze = (1 - np.exp(-dist / HAZE_DISTANCE_M))[:, None]
-        haze[~finite] = 0.0
-        rgb = (1 - haze) * rgb + haze * np.array(SKY_HORIZON_RGB)
+        # whole-image float32 maths with selects: cheaper than masked gathers and scatters
+        detail = np.where(water, tex.ripple.take(flat), tex.fine.take(flat))
+        gain = _DETAIL_BASE.take(label) + _DETAIL_GAIN.take(label) * detail
+        rgb = tex.albedo.take(label, axis=0)
+        canopy = tex.canopy.take(flat) * (label == _GROUND)
+        rgb += canopy[:, None] * tex.tree_minus_grass
+        rgb *= gain[:, None]
+        # water: sky reflection (Fresnel, by view angle) and glints
+        glint = tex.sparkle.take(_tile_index(gn * GLINT_SCALE, ge * GLINT_SCALE))
+        glint = glint > GLINT_TEXTURE_THRESHOLD
         if rng is not None:
-            rgb += rng.normal(0.0, SENSOR_NOISE_STD, rgb.shape)
-        img = np.clip(rgb, 0, 255).astype(np.uint8).reshape(height, width, 3)
-        return img, (label == _WATER).reshape(height, width)
+            glint |= rng.random(glint.shape, dtype=np.float32) < GLINT_PROBABILITY
+        shine = np.where(water, fresnel, 0.0).astype(np.float32)[:, None]
+        rgb += shine * (_HAZE - rgb)
+        shine = (water & glint).astype(np.float32)[:, None] * GLINT_STRENGTH
+        rgb += shine * (255.0 - rgb)
+        # aerial perspective: blend towards the haze colour with distance; then the sky
+        dist = np.where(sky, 0.0, t).astype(np.float32) * norm
+        haze = 1.0 - np.exp(dist * np.float32(-1.0 / HAZE_DISTANCE_M))
+        rgb += haze[:, None] * (_HAZE - rgb)
+        rgb = np.where(sky[:, None], sky_rgb, rgb)
+        if rng is not None:
+            rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(SENSOR_NOISE_STD)
+        np.clip(rgb, 0, 255, out=rgb)
+        return rgb.astype(np.uint8).reshape(height, width, 3), water.reshape(height, width)
+
+    def _view_tables(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-pixel sky colour, water Fresnel factor and ray length (cached per size)."""
+        key = (width, height)
+        if key not in self._tables:
+            r = self.rays(width, height)
+            norm = np.sqrt(r.fwd**2 + r.right**2 + r.up**2)
+            elev = r.up / norm  # sine of the ray's elevation
+            a = (np.clip(elev, 0.0, 1.0) ** 0.6)[:, None]
+            sky = ((1 - a) * np.array(SKY_HORIZON_RGB) + a * np.array(SKY_ZENITH_RGB)).astype(
+                np.float32
+            )
+            fresnel = 0.02 + 0.98 * (1 - np.clip(-elev, 0.0, 1.0)) ** 5
+            self._tables[key] = (sky, fresnel.astype(np.float32), norm.astype(np.float32))
+        return self._tables[key]
 
 
 @dataclass
 class _Textures:
-    """Periodic noise tiles in [0, 1] (TEXTURE_TILE_CELLS square, raster cell size)."""
+    """A world's look: flat periodic noise tiles in [0, 1] (TEXTURE_TILE_CELLS square,
+    raster cell size) and its palette."""
 
     fine: np.ndarray
     canopy: np.ndarray
     ripple: np.ndarray
+    sparkle: np.ndarray
+    albedo: np.ndarray
+    """(7, 3) float32 colour per label code."""
+    tree_minus_grass: np.ndarray
+    """(3,) float32, added in proportion to the canopy texture on ground."""
 
 
 def _periodic_noise(rng: np.random.Generator, size: int, scale_cells: float) -> np.ndarray:
@@ -463,14 +476,28 @@ def _textures(world: RiverWorld) -> _Textures:
         canopy = np.clip((canopy - 0.45) * 5.0, 0.0, 1.0)  # patchy tree cover
         ripple = 0.7 * _periodic_noise(rng, size, 3.0) + 0.3 * _periodic_noise(rng, size, 12.0)
         ripple = cv2.normalize(ripple, None, 0.0, 1.0, cv2.NORM_MINMAX)
-        tex = _Textures(fine, canopy, ripple)
+        sparkle = _periodic_noise(rng, size, 0.7)
+        tiles = (x.astype(np.float32).ravel() for x in (fine, canopy, ripple, sparkle))
+        mud = rng.uniform(0.0, 1.0)
+        water = (1 - mud) * np.array(WATER_RGB) + mud * np.array(MUDDY_WATER_RGB)
+        grass, tree, bank = (
+            np.array(c) * rng.uniform(1 - PALETTE_JITTER, 1 + PALETTE_JITTER, 3)
+            for c in (GRASS_RGB, TREE_RGB, BANK_RGB)
+        )
+        albedo = np.array(
+            [(0, 0, 0), grass, bank, water, DECK_TOP_RGB, DECK_SIDE_RGB, DECK_BOTTOM_RGB],
+            dtype=np.float32,
+        )
+        tex = _Textures(*tiles, albedo, (tree - grass).astype(np.float32))
         _TEXTURES[world] = tex
     return tex
 
 
-def _tile_index(north: np.ndarray, east: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Texture tile cell of ground points (the tiles repeat every TEXTURE_TILE_CELLS cells)."""
-    size = TEXTURE_TILE_CELLS
-    ti = np.floor(north / RASTER_RES_M).astype(np.int64) % size
-    tj = np.floor(east / RASTER_RES_M).astype(np.int64) % size
-    return ti, tj
+def _tile_index(north: np.ndarray, east: np.ndarray) -> np.ndarray:
+    """Flat texture-tile cell of ground points (tiles repeat every TEXTURE_TILE_CELLS cells)."""
+    mask = TEXTURE_TILE_CELLS - 1  # a power of two: the bit mask is the modulo
+    ti = (north * (1.0 / RASTER_RES_M)).astype(np.int64) & mask
+    tj = (east * (1.0 / RASTER_RES_M)).astype(np.int64) & mask
+    ti *= TEXTURE_TILE_CELLS
+    ti += tj
+    return ti

@@ -77,10 +77,11 @@ def test_rgb_render_has_the_geometry_of_the_mask(world, arc, altitude, dyaw):
     rgb, mask = cam.render_pair(world, pose, 128, 128, rng=np.random.default_rng(0))
     assert rgb.shape == (128, 128, 3) and rgb.dtype == np.uint8
     np.testing.assert_array_equal(mask, cam.render_mask(world, pose))
-    # water is bluer than the banks, and the sky (top rows) is bright
-    water = rgb[mask].astype(float)
-    land = rgb[~mask & (np.arange(128)[:, None] > 40)].astype(float)
-    assert (water[:, 2] - water[:, 0]).mean() > (land[:, 2] - land[:, 0]).mean() + 20
+    # water and land look different, vegetation is green, the sky (top rows) is bright
+    water = rgb[mask].astype(float).mean(axis=0)
+    land = rgb[~mask & (np.arange(128)[:, None] > 40)].astype(float).mean(axis=0)
+    assert land[1] - land[2] > water[1] - water[2] + 10  # vegetation is greener than water
+    assert land[1] > land[0] and land[1] > land[2]
     assert rgb[:4].mean() > 150
     # a 720x480 frame resized to 128x128 shows the same view (fixed fields of view)
     big = cam.render_pair(world, pose, 720, 480)[1]

@@ -1,0 +1,185 @@
+"""``cade-sim``: the simulated world's command line (one argparse sub-command per tool).
+
+Sub-commands:
+
+* ``video``: the scripted follower flies a RiverFollow river; writes the camera's RGB
+  video (mp4, codec ``mp4v``), optionally the matching water-mask video and a map.
+
+Add a sub-command by writing ``add_<name>_parser(subparsers)`` that registers its
+arguments and ``set_defaults(func=...)``, and listing it in :data:`SUBCOMMANDS`. A
+``func`` returns the exit status; it raises :class:`CliError` (or ``ValueError`` /
+``OSError``) for a one-line error message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+PROG = "cade-sim"
+VIDEO_FOURCC = "mp4v"
+"""Codec of the written videos (H.264 writing is not available in opencv-python)."""
+MIN_VIDEO_SIDE = 16
+"""Smallest accepted video width or height in pixels."""
+
+
+class CliError(Exception):
+    """An error reported as one line on stderr, exit status 1."""
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"720x480"`` -> ``(720, 480)``; ``argparse.ArgumentTypeError`` when malformed."""
+    parts = text.lower().split("x")
+    try:
+        width, height = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 720x480, got {text!r}") from None
+    if width < MIN_VIDEO_SIDE or height < MIN_VIDEO_SIDE:
+        raise argparse.ArgumentTypeError(
+            f"size must be at least {MIN_VIDEO_SIDE}x{MIN_VIDEO_SIDE}, got {text!r}"
+        )
+    return width, height
+
+
+def _positive(kind: type) -> Callable[[str], float | int]:
+    def parse(text: str) -> float | int:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        return value
+
+    return parse
+
+
+def _open_writer(path: Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+    if path.suffix.lower() != ".mp4":
+        raise CliError(f"video output must end in .mp4, got {str(path)!r}")
+    if not path.parent.is_dir():
+        raise CliError(f"cannot write {str(path)!r}: folder {str(path.parent)!r} does not exist")
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), fps, size)
+    if not writer.isOpened():
+        raise CliError(f"cannot write video {str(path)!r}")
+    return writer
+
+
+# --- video -----------------------------------------------------------------------------------
+
+
+def add_video_parser(sub: argparse._SubParsersAction) -> None:
+    from sim.river.env import MAX_EPISODE_STEPS
+    from sim.river.world import DIFFICULTIES
+
+    p = sub.add_parser(
+        "video",
+        help="fly the scripted follower along a river and write the camera video",
+        description="The scripted follower flies a RiverFollow river from its start; the "
+        "camera's RGB frames go to an mp4 (one frame per step).",
+    )
+    p.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
+    p.add_argument("--seed", type=int, default=2001, help="river seed (default: 2001)")
+    p.add_argument("--size", type=parse_size, default=(720, 480), help="WxH (default 720x480)")
+    p.add_argument("--fps", type=_positive(float), default=15.0, help="frame rate (default 15)")
+    p.add_argument(
+        "--steps",
+        type=_positive(int),
+        default=MAX_EPISODE_STEPS,
+        help=f"most steps to fly, one frame each (default {MAX_EPISODE_STEPS}; the flight "
+        "also ends at the river's end)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="RGB video (.mp4)")
+    p.add_argument("--mask-out", type=Path, help="also write the water-mask video (.mp4)")
+    p.add_argument("--map-out", type=Path, help="also write a top-down map with the track (.png)")
+    p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default 20)")
+    p.add_argument("--clean", action="store_true", help="no sensor noise or random glints")
+    p.set_defaults(func=run_video)
+
+
+def run_video(args: argparse.Namespace) -> int:
+    from sim.river.camera import Camera
+    from sim.river.env import RiverFollowEnv
+    from sim.river.follower import RiverFollower
+    from sim.river.render_map import render_map
+
+    if args.seed < 0:
+        raise CliError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.map_out is not None and args.map_out.suffix.lower() != ".png":
+        raise CliError(f"--map-out must end in .png, got {str(args.map_out)!r}")
+    camera = Camera() if args.pitch is None else Camera(pitch_deg=args.pitch)
+    env = RiverFollowEnv(
+        difficulty=args.difficulty, world_seed=args.seed, start="start", camera=camera
+    )
+    env.reset(seed=args.seed)
+    world = env.world
+    assert world is not None and env.pose is not None
+    follower = RiverFollower(world, env.step_sizes)
+    rng = None if args.clean else np.random.default_rng(args.seed)
+    width, height = args.size
+    writers = [_open_writer(args.out, args.fps, args.size)]
+    if args.mask_out is not None:
+        writers.append(_open_writer(args.mask_out, args.fps, args.size))
+    track = [env.pose]
+    reason = None
+    frames = 0
+    try:
+        for _ in tqdm(range(args.steps), desc="video", unit="frame", file=sys.stderr):
+            rgb, mask = camera.render_pair(world, env.pose, width, height, rng)
+            writers[0].write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if len(writers) > 1:
+                writers[1].write(np.repeat(mask[:, :, None].astype(np.uint8) * 255, 3, axis=2))
+            frames += 1
+            _, _, terminated, truncated, info = env.step(follower.act(env.pose))
+            track.append(env.pose)
+            if terminated or truncated:
+                reason = info["reason"]
+                break
+    finally:
+        for w in writers:
+            w.release()
+    if args.map_out is not None:
+        img = render_map(world, track, camera, env.pose)
+        if not cv2.imwrite(str(args.map_out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+            raise CliError(f"cannot write map {str(args.map_out)!r}")
+    print(
+        f"wrote {frames} frames ({frames / args.fps:.1f} s) to {args.out}"
+        f"; flight ended: {reason or 'step budget'}"
+    )
+    return 0
+
+
+# --- entry point -------------------------------------------------------------------------------
+
+SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (add_video_parser,)
+"""Each registers one sub-command on the ``cade-sim`` parser."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="cade simulated worlds and tools")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (CliError, ValueError, OSError) as exc:
+        print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
