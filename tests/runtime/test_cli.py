@@ -206,3 +206,44 @@ def test_console_script_subprocess(bundle: Path, video: Path, tmp_path: Path) ->
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "12/12" in r.stderr  # tqdm progress bar
+
+
+def test_http_server_is_live_during_the_run(bundle: Path, tmp_path: Path, monkeypatch,
+                                            capsys) -> None:
+    import contextlib
+    import threading
+    import time
+
+    import httpx
+
+    import runtime.cli as cli
+
+    handles = []
+    real_start = cli.start_server
+
+    def spy(state, host, port):
+        h = real_start(state, host, port)
+        handles.append(h)
+        return h
+
+    monkeypatch.setattr(cli, "start_server", spy)
+    v = write_video(tmp_path / "long.mp4", frames=200)
+    codes = []
+    t = threading.Thread(target=lambda: codes.append(main([
+        "--video", str(v), "--bundle", str(bundle), "--out", str(tmp_path / "o"), "--quiet",
+        "--http", "127.0.0.1:0"])))
+    t.start()
+    seen = []
+    while t.is_alive():
+        time.sleep(0.02)
+        if handles:
+            with contextlib.suppress(httpx.HTTPError):
+                seen.append(httpx.get(f"{handles[0].url}/status", timeout=2).json())
+    t.join()
+    assert codes == [0]
+    assert seen and seen[0]["mode"] == "open-loop"
+    assert any(s["frames_processed"] > 0 for s in seen)
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["http"] == handles[0].url
+    assert not handles[0].thread.is_alive()  # stopped at the end of the run
+    assert "serving http://127.0.0.1:" in capsys.readouterr().err
