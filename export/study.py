@@ -149,7 +149,6 @@ def summary(values: list[float]) -> str:
 def report(
     name: str,
     exp: Experiment,
-    root: Path,
     steps: int,
     seeds: list[int],
     mode: str,
@@ -187,7 +186,6 @@ def figures(
     name: str,
     exp: Experiment,
     base: Path,
-    steps: int,
     seeds: list[int],
     evals: dict[str, dict[str, dict[str, list[float]]]],
 ) -> None:
@@ -309,8 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         evals[method] = per_level
     n_random = ns.episodes * len(seeds)
     evals["uniform random"] = random_baseline(exp.world, list(DIFFICULTIES), n_random)
-    figures(ns.experiment, exp, base, steps, seeds, evals)
-    text = report(ns.experiment, exp, base, steps, seeds, ns.update_mode, evals)
+    figures(ns.experiment, exp, base, seeds, evals)
+    text = report(ns.experiment, exp, steps, seeds, ns.update_mode, evals)
     (base / f"report-{ns.experiment}.md").write_text(text)
     (base / f"evals-{ns.experiment}.json").write_text(json.dumps(evals))
     print(text, end="")
