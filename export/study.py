@@ -41,6 +41,8 @@ from export.common.config import read_config_file  # noqa: E402
 from export.common.csvlog import read_csv  # noqa: E402
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+SHIELD_SUFFIX = " +SL@eval"
+"""Row suffix of evaluations with the safety layer on."""
 
 
 @dataclass(frozen=True)
@@ -49,8 +51,8 @@ class Experiment:
 
     world: str
     methods: tuple[str, ...]
-    shielded: tuple[str, ...]
-    """Methods evaluated with the safety layer on (the safety-layer variant)."""
+    shield_eval: bool
+    """Also evaluate every method with the safety layer at inference (the paper's scatter)."""
     title: str
 
 
@@ -58,19 +60,19 @@ EXPERIMENTS = {
     "advantages": Experiment(
         "cliff",
         ("mgae", "td", "gae", "gae-rtg", "reinforce", "vtrace"),
-        (),
+        False,
         "Reward advantage estimators on CliffCircular (paper Fig. advantage comparison)",
     ),
     "cade-cliff": Experiment(
         "cliff",
         ("mgae", "mgae+lagrangian", "mgae+safety-layer"),
-        ("mgae+safety-layer",),
+        True,
         "CADE variants on CliffCircular (paper Table 4)",
     ),
     "cade-river": Experiment(
         "river",
         ("mgae", "mgae+lagrangian", "mgae+safety-layer"),
-        ("mgae+safety-layer",),
+        True,
         "CADE variants on RiverFollow (stand-in for the paper's Safe Riverine Environment)",
     ),
 }
@@ -176,8 +178,14 @@ def report(
             f"{summary(per_level[lv]['returns'])} | {summary(per_level[lv]['costs'])}"
             for lv in DIFFICULTIES
         ]
-        shield = " (safety layer on)" if method in exp.shielded else ""
-        lines.append(f"| {method}{shield} | " + " | ".join(cells) + " |")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    if exp.shield_eval:
+        lines += [
+            "",
+            f"`{SHIELD_SUFFIX}`: evaluated with the safety layer (checkpoint's shield defaults). "
+            "The paper's Table 4 columns are `mgae`, `mgae+lagrangian` and "
+            f"`mgae+safety-layer{SHIELD_SUFFIX}`.",
+        ]
     lines += ["", f"Figures: `{name}-curves.png`, `{name}-violin.png`, `{name}-scatter.png`."]
     return "\n".join(lines) + "\n"
 
@@ -271,20 +279,22 @@ def main(argv: list[str] | None = None) -> int:
             out = run_dir(ns.out, exp.world, steps, method, seed)
             out.mkdir(parents=True, exist_ok=True)
             train = train_argv(exp.world, method, seed, steps, ns.update_mode, out)
+            jobs.append((out, train))
+
+    def do(job: tuple[Path, list[str]]) -> None:
+        out, train = job
+        run_quiet(train, out / "train.log")
+        for shield in ("off", "on") if exp.shield_eval else ("off",):
+            name = "eval" if shield == "off" else "eval-shield"
+            result = out / f"{name}.json"
+            if result.is_file() and json.loads(result.read_text())["episodes"] == ns.episodes:
+                continue
             ev = [
                 sys.executable, "-m", "export.evaluate", str(out / "checkpoint.pt"),
-                "--episodes", str(ns.episodes), "--no-progress", "--out", str(out / "eval"),
+                "--episodes", str(ns.episodes), "--no-progress", "--out", str(out / name),
+                "--safety-layer", shield,
             ]
-            if method in exp.shielded:
-                ev += ["--safety-layer", "on"]
-            jobs.append((out, train, ev))
-
-    def do(job: tuple[Path, list[str], list[str]]) -> None:
-        out, train, ev = job
-        run_quiet(train, out / "train.log")
-        result = out / "eval.json"
-        if not result.is_file() or json.loads(result.read_text())["episodes"] != ns.episodes:
-            run_quiet(ev, out / "eval.log")
+            run_quiet(ev, out / f"{name}.log")
         print(f"done: {out}", flush=True)
 
     try:
@@ -295,16 +305,19 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     evals: dict[str, dict[str, dict[str, list[float]]]] = {}
     for method in exp.methods:
-        per_level: dict[str, dict[str, list[float]]] = {
-            lv: {"returns": [], "costs": []} for lv in DIFFICULTIES
-        }
-        for seed in seeds:
-            folder = run_dir(ns.out, exp.world, steps, method, seed)
-            r = json.loads((folder / "eval.json").read_text())
-            for lv in DIFFICULTIES:
-                per_level[lv]["returns"] += r["levels"][lv]["returns"]
-                per_level[lv]["costs"] += r["levels"][lv]["costs"]
-        evals[method] = per_level
+        for name, suffix in (("eval", ""), ("eval-shield", SHIELD_SUFFIX)):
+            if suffix and not exp.shield_eval:
+                continue
+            per_level: dict[str, dict[str, list[float]]] = {
+                lv: {"returns": [], "costs": []} for lv in DIFFICULTIES
+            }
+            for seed in seeds:
+                folder = run_dir(ns.out, exp.world, steps, method, seed)
+                r = json.loads((folder / f"{name}.json").read_text())
+                for lv in DIFFICULTIES:
+                    per_level[lv]["returns"] += r["levels"][lv]["returns"]
+                    per_level[lv]["costs"] += r["levels"][lv]["costs"]
+            evals[method + suffix] = per_level
     n_random = ns.episodes * len(seeds)
     evals["uniform random"] = random_baseline(exp.world, list(DIFFICULTIES), n_random)
     figures(ns.experiment, exp, base, seeds, evals)

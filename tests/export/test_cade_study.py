@@ -33,7 +33,7 @@ def test_report_labels_reduced_budget_and_figures(tmp_path: Path) -> None:
     text = study.report("cade-cliff", exp, 50_000, [1, 2], "batch", evals)
     assert "reduced budget: 50000 steps per run (paper: 200000)" in text
     assert "update mode 'batch'" in text
-    assert "| mgae+safety-layer (safety layer on) |" in text
+    assert "| mgae+safety-layer |" in text and "Table 4 columns" in text
     assert study.report("cade-cliff", exp, 200_000, [1], "episode", evals).count("reduced") == 0
     study.figures("cade-cliff", exp, tmp_path, [1, 2], evals)
     for kind in ("curves", "violin", "scatter"):
