@@ -2,11 +2,12 @@
 
     cade-study advantages   [--steps N] [--seeds 1,2,3] [--episodes 30] [--jobs 2]
     cade-study cade-cliff   ...
-    cade-study cade-river   ...
+    cade-study cade-river   ... [--methods mgae+lagrangian] [--update-mode batch]
 
 Each experiment trains every method on the medium level for each seed (``cade-train``, in
 parallel subprocesses, resumable), evaluates every checkpoint on easy / medium / hard
-(``--episodes`` per level and seed, the fixed evaluation episodes of ``cade-eval``), adds a
+(``--episodes`` per level and seed, the fixed evaluation episodes of ``cade-eval``; the CADE
+experiments also with the safety layer at inference, rows marked ``+SL@eval``), adds a
 uniform-random policy as a reference row, and writes into ``--out/<world>-<N>k/``:
 
 * ``report-<experiment>.md``: EpR / EpC mean ± std per method and level (over seeds x episodes),
@@ -20,6 +21,7 @@ uniform-random policy as a reference row, and writes into ``--out/<world>-<N>k/`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -256,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=30, help="evaluation episodes per level/seed")
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2) // 2))
     p.add_argument("--update-mode", choices=("episode", "batch"), default="episode")
+    p.add_argument("--methods", help="comma list: only these of the experiment's methods")
     p.add_argument("--out", type=Path, default=Path("runs/study"))
     ns = p.parse_args(argv)
     try:
@@ -264,6 +267,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"unknown experiment {ns.experiment!r}; valid: {sorted(EXPERIMENTS)}"
             )
         exp = EXPERIMENTS[ns.experiment]
+        if ns.methods:
+            chosen = tuple(m.strip() for m in ns.methods.split(",") if m.strip())
+            bad = sorted(set(chosen) - set(exp.methods))
+            if bad or not chosen:
+                raise ValueError(f"--methods {bad} not in {ns.experiment}: {exp.methods}")
+            exp = dataclasses.replace(exp, methods=chosen)
         seeds = [int(s) for s in ns.seeds.split(",") if s.strip()]
         if not seeds or ns.episodes < 1 or ns.jobs < 1:
             raise ValueError("--seeds, --episodes and --jobs must be non-empty / positive")
