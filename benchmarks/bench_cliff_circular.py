@@ -3,8 +3,9 @@
 Runs the raw environment (``CliffCircularEnv``) and the same environment through
 ``gymnasium.make`` (its default wrappers: passive env checker and order enforcing) on a
 pre-generated stream of uniform random actions, resetting whenever an episode terminates or is
-truncated, and prints steps per second (best of ``--repeats`` runs). The budget in DESIGN.md §7
-is >= 50,000 steps/s for the raw environment on one core.
+truncated, and prints steps per second of wall time and of process CPU time (best of
+``--repeats`` runs; on a shared machine the CPU figure is what one core does). The budget in
+DESIGN.md §7 is >= 50,000 steps/s for the raw environment on one core.
 
     .venv/bin/python benchmarks/bench_cliff_circular.py [--steps N] [--difficulty medium]
 """
@@ -24,10 +25,10 @@ import sim  # noqa: F401  (registers CliffCircular-v1)
 from sim.cliff_circular import EXTRA_CLIFFS, CliffCircularEnv
 
 
-def run(env: gym.Env, actions: list[int], seed: int) -> tuple[float, int]:
-    """Step ``env`` through ``actions``; return (seconds, episodes started)."""
+def run(env: gym.Env, actions: list[int], seed: int) -> tuple[float, float, int]:
+    """Step ``env`` through ``actions``; return (wall seconds, CPU seconds, episodes started)."""
     reset, step = env.reset, env.step
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     reset(seed=seed)
     episodes = 1
     for action in actions:
@@ -35,15 +36,15 @@ def run(env: gym.Env, actions: list[int], seed: int) -> tuple[float, int]:
         if terminated or truncated:
             reset()
             episodes += 1
-    return time.perf_counter() - start, episodes
+    return time.perf_counter() - start, time.process_time() - start_cpu, episodes
 
 
 def best_of(label: str, make: Callable[[], gym.Env], actions: list[int], repeats: int) -> float:
     results = [run(make(), actions, seed=i) for i in range(repeats)]
-    seconds, episodes = min(results)
+    seconds, cpu_seconds, episodes = min(results)
     rate = len(actions) / seconds
     print(
-        f"{label:<34} {rate:>10,.0f} steps/s  "
+        f"{label:<30} {rate:>9,.0f} steps/s wall, {len(actions) / cpu_seconds:>9,.0f} per CPU-s "
         f"({len(actions):,} steps, {episodes:,} episodes, "
         f"mean length {len(actions) / episodes:.1f}, best of {repeats})"
     )
