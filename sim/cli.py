@@ -25,6 +25,11 @@ from tqdm import tqdm
 PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
 """Codec of the written videos (H.264 writing is not available in opencv-python)."""
+SAMPLE_SEED = 2021
+"""Default river of ``video``: the medium river of the committed sample (two bridges, one
+flown over and one under, and several turns in its first 200 m)."""
+DEFAULT_BITRATE_KBPS = 1500
+"""Target bit rate of the written videos (a 15 s 720x480 flight is then about 3 MB)."""
 MIN_VIDEO_SIDE = 16
 """Smallest accepted video width or height in pixels."""
 
@@ -60,12 +65,16 @@ def _positive(kind: type) -> Callable[[str], float | int]:
     return parse
 
 
-def _open_writer(path: Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+def _open_writer(
+    path: Path, fps: float, size: tuple[int, int], bitrate_kbps: int
+) -> cv2.VideoWriter:
     if path.suffix.lower() != ".mp4":
         raise CliError(f"video output must end in .mp4, got {str(path)!r}")
     if not path.parent.is_dir():
         raise CliError(f"cannot write {str(path)!r}: folder {str(path.parent)!r} does not exist")
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), fps, size)
+    fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC)
+    params = [cv2.VIDEOWRITER_PROP_BITRATE, bitrate_kbps * 1000]
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, fps, size, params)
     if not writer.isOpened():
         raise CliError(f"cannot write video {str(path)!r}")
     return writer
@@ -85,7 +94,9 @@ def add_video_parser(sub: argparse._SubParsersAction) -> None:
         "camera's RGB frames go to an mp4 (one frame per step).",
     )
     p.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
-    p.add_argument("--seed", type=int, default=2001, help="river seed (default: 2001)")
+    p.add_argument(
+        "--seed", type=int, default=SAMPLE_SEED, help=f"river seed (default {SAMPLE_SEED})"
+    )
     p.add_argument("--size", type=parse_size, default=(720, 480), help="WxH (default 720x480)")
     p.add_argument("--fps", type=_positive(float), default=15.0, help="frame rate (default 15)")
     p.add_argument(
@@ -100,6 +111,12 @@ def add_video_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map-out", type=Path, help="also write a top-down map with the track (.png)")
     p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default 20)")
     p.add_argument("--clean", action="store_true", help="no sensor noise or random glints")
+    p.add_argument(
+        "--bitrate",
+        type=_positive(int),
+        default=DEFAULT_BITRATE_KBPS,
+        help=f"target bit rate in kbit/s (default {DEFAULT_BITRATE_KBPS})",
+    )
     p.set_defaults(func=run_video)
 
 
@@ -123,9 +140,9 @@ def run_video(args: argparse.Namespace) -> int:
     follower = RiverFollower(world, env.step_sizes)
     rng = None if args.clean else np.random.default_rng(args.seed)
     width, height = args.size
-    writers = [_open_writer(args.out, args.fps, args.size)]
+    writers = [_open_writer(args.out, args.fps, args.size, args.bitrate)]
     if args.mask_out is not None:
-        writers.append(_open_writer(args.mask_out, args.fps, args.size))
+        writers.append(_open_writer(args.mask_out, args.fps, args.size, args.bitrate))
     track = [env.pose]
     reason = None
     frames = 0

@@ -91,3 +91,17 @@ def test_bad_camera_pitch_is_one_line_error(tmp_path, capsys):
     assert main(args) == 1
     err = capsys.readouterr().err.strip()
     assert "pitch" in err and len(err.splitlines()) == 1
+
+
+def test_sample_video_is_shipped_at_720x480():
+    from sim.assets import SAMPLE_VIDEO
+
+    cap = cv2.VideoCapture(str(SAMPLE_VIDEO))
+    assert cap.isOpened()
+    size = (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    frames, fps = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (480, 720, 3) and size == (720, 480)
+    assert 10 <= frames / fps <= 20
+    assert SAMPLE_VIDEO.stat().st_size < 5_000_000
