@@ -4,11 +4,15 @@ network sizes when none is shipped.
     python benchmarks/bench_shield.py [--bundle DIR] [--decisions 2000]
 
 Budget (DESIGN §7): p99 <= 2 ms for N = 10, H = 10 on one core.
+
+Prints wall-clock and CPU-time (this thread) percentiles: on a shared, loaded machine the wall
+figures include time spent descheduled; the CPU figures are what the decision costs a core.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -51,18 +55,23 @@ def main() -> None:
     observations = (rng.random((64, 256)) > 0.5).astype(np.float32)
     steps = [policy.step(o, (1, 1, 1, 1), policy.initial_state()) for o in observations]
     models = shield_models(bundle)
-    print(f"{'mode':<11}{'N':>4}{'H':>4}{'rows':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'mode':<11}{'N':>4}{'H':>4}{'rows':>6}{'wall p50':>10}{'p99':>8}"
+          f"{'cpu p50':>10}{'p99':>8}  (ms)")
     for mode, n, h in CASES:
         shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=-1.0)  # never keeps
-        times = []
+        wall, cpu = [], []
         for i in tqdm(range(args.decisions), leave=False, desc=f"{mode} H={h}"):
             o, s = observations[i % 64], steps[i % 64]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             v = shield.certify(o, s.h_next, s.action, s.logits, rng)
-            times.append(time.perf_counter() - t0)
-        t = np.array(times[len(times) // 20:]) * 1e3  # drop warm-up
-        print(f"{mode:<11}{n:>4}{h:>4}{v.trajectories_evaluated:>6}{np.percentile(t, 50):>9.3f}"
-              f"{np.percentile(t, 99):>9.3f}{t.max():>9.3f}")
+            cpu.append(time.thread_time() - c0)
+            wall.append(time.perf_counter() - t0)
+        w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up
+        c = np.array(cpu[len(cpu) // 20:]) * 1e3
+        print(f"{mode:<11}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
+              f"{np.percentile(w, 50):>10.3f}{np.percentile(w, 99):>8.3f}"
+              f"{np.percentile(c, 50):>10.3f}{np.percentile(c, 99):>8.3f}")
     print("budget: p99 <= 2 ms for sampled N=10 H=10")
 
 
