@@ -59,7 +59,7 @@ def _info_panel(d: Decision) -> np.ndarray:
     img = np.zeros((PANEL, INFO_W, 3), np.uint8)
     v, yaw, lon, lat = (int(x) for x in d.action)
     # top-down arrow: forward/backward + lateral; yaw as a curved hint; vertical as a bar
-    cx, cy = 70, 95
+    cx, cy = 60, 95
     dx, dy = (lat - 1) * 28, (lon - 1) * 40
     cv2.circle(img, (cx, cy), 5, WHITE, -1)
     if dx or dy:
@@ -67,7 +67,7 @@ def _info_panel(d: Decision) -> np.ndarray:
     if yaw != 1:
         start, end = (200, 250) if yaw == 0 else (290, 340)
         cv2.ellipse(img, (cx, cy), (45, 45), 0, start, end, YELLOW, 2, cv2.LINE_AA)
-        _text(img, "L" if yaw == 0 else "R", (cx - 60 if yaw == 0 else cx + 50, cy - 35), YELLOW)
+        _text(img, "L" if yaw == 0 else "R", (cx - 55 if yaw == 0 else cx + 45, cy - 40), YELLOW)
     bar = {0: "up", 1: "-", 2: "down"}[v]
     _text(img, f"alt {bar}", (cx - 30, 175), YELLOW)
     _text(img, f"frame {d.frame.id}", (130, 20))
@@ -85,7 +85,8 @@ def _info_panel(d: Decision) -> np.ndarray:
     if d.policy is not None and d.verdict is not None and d.verdict.overridden:
         _text(img, "policy " + "".join(str(x) for x in d.policy.action), (130, 95), GREY)
     _text(img, "act " + "".join(str(x) for x in d.action), (130, 120))
-    _text(img, f"{d.latency_ms['total']:.1f} ms", (130, 145), GREY)
+    _text(img, "(v yaw lon lat)", (130, 132), GREY, 0.33)
+    _text(img, f"{d.latency_ms['total']:.1f} ms", (130, 155), GREY)
     return img
 
 

@@ -247,3 +247,18 @@ def test_http_server_is_live_during_the_run(bundle: Path, tmp_path: Path, monkey
     assert s["http"] == handles[0].url
     assert not handles[0].thread.is_alive()  # stopped at the end of the run
     assert "serving http://127.0.0.1:" in capsys.readouterr().err
+
+
+def test_default_bundle_is_used_without_bundle_flag(bundle: Path, video: Path, tmp_path: Path,
+                                                    monkeypatch, capsys) -> None:
+    import runtime.cli as cli
+
+    monkeypatch.setattr(cli, "default_bundle_path", lambda: bundle)
+    code, _, _ = _run(capsys, "--video", str(video), "--out", str(tmp_path / "o"), "--quiet",
+                      "--no-video-out")
+    assert code == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["bundle"]["source"] == str(bundle)
+    monkeypatch.setattr(cli, "default_bundle_path", lambda: tmp_path / "not-shipped")
+    code, _, err = _run(capsys, "--video", str(video), "--quiet")
+    assert code == EXIT_BUNDLE and "no bundle is shipped" in err
