@@ -100,7 +100,10 @@ def run_parser() -> argparse.ArgumentParser:
                    help="public-code quirk: execute the policy action when the safest is no-op")
     p.add_argument("--shield-deadline-ms", type=_positive_float,
                    help="shield time budget per decision (default: none, evaluate fully)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the shield's sampling")
+    p.add_argument("--sample-actions", action="store_true",
+                   help="sample the policy's action per axis instead of the argmax")
+    p.add_argument("--seed", type=int, default=0, help="seed of the shield's (and policy's) "
+                   "sampling")
     p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz /readyz /status /metrics")
     p.add_argument("--no-video-out", action="store_true", help="skip the annotated video")
     p.add_argument("--fsync", action="store_true", help="fsync the record after every decision")
@@ -249,7 +252,7 @@ def run_main(argv: list[str]) -> int:
     seg = Segmenter(bundle) if bundle.has_segmenter else None
     loop = DecisionLoop(Perception(seg), Policy(bundle), _build_shield(args, bundle),
                         bundle.manifest.action.step_sizes, carry_gru=args.carry_gru,
-                        seed=args.seed)
+                        seed=args.seed, sample_policy=args.sample_actions)
     name = (args.video or args.images or args.masks).stem or "input"
     out = args.out or Path("cade-out") / name
     out.mkdir(parents=True, exist_ok=True)
@@ -317,6 +320,7 @@ def run_main(argv: list[str]) -> int:
         "bundle": bundle.info(),
         "settings": {
             "shield": args.shield, "carry_gru": args.carry_gru, "fps": args.fps,
+            "sample_actions": args.sample_actions,
             "shield_params": None if loop.shield is None else {
                 "horizon": loop.shield.horizon, "samples": loop.shield.samples,
                 "threshold": loop.shield.threshold, "discount": loop.shield.discount,

@@ -262,3 +262,16 @@ def test_default_bundle_is_used_without_bundle_flag(bundle: Path, video: Path, t
     monkeypatch.setattr(cli, "default_bundle_path", lambda: tmp_path / "not-shipped")
     code, _, err = _run(capsys, "--video", str(video), "--quiet")
     assert code == EXIT_BUNDLE and "no bundle is shipped" in err
+
+
+def test_sample_actions_is_seeded(bundle: Path, video: Path, tmp_path: Path, capsys) -> None:
+    runs = []
+    for i, seed in enumerate(("1", "1", "2")):
+        out = tmp_path / f"o{i}"
+        code, _, _ = _run(capsys, "--video", str(video), "--bundle", str(bundle), "--out",
+                          str(out), "--quiet", "--no-video-out", "--sample-actions",
+                          "--seed", seed, "--shield", "off")
+        assert code == 0
+        runs.append([r["action"] for r in read_records(out / "decisions.jsonl")])
+    assert runs[0] == runs[1] != runs[2]
+    assert len({tuple(a) for a in runs[0]}) > 1  # near-uniform policy: sampling varies
