@@ -1,0 +1,171 @@
+"""``cade-export``: checkpoint -> ONNX bundle, water segmenter training, the default bundle.
+
+Sub-commands::
+
+    cade-export bundle CHECKPOINT --out DIR [--segmenter SEG.onnx | --segmenter-checkpoint
+                       SEG.pt] [--archive] [--interim-note TEXT] [shield options]
+    cade-export segmenter [--out runs/segmenter] [--data DIR] [training options]
+    cade-export default-bundle [--out runtime/bundles/default] [--checkpoint CKPT] ...
+    cade-export parity BUNDLE CHECKPOINT
+
+Errors in the input (missing files, wrong checkpoint, bad option values) end with a one-line
+message on stderr and exit status 2; a bundle that fails its parity check exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import inspect
+import sys
+import textwrap
+import types
+import typing
+from dataclasses import MISSING, fields
+from pathlib import Path
+from typing import Any
+
+from runtime.bundle import BundleError, Interim, ShieldDefaults
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each dataclass field (CleanRL-style argument docs)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for prev, node in zip(body, body[1:], strict=False):
+        if (isinstance(prev, ast.AnnAssign) and isinstance(prev.target, ast.Name)
+                and isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)):
+            docs[prev.target.id] = " ".join(str(node.value.value).split())
+    return docs
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()
+                       ) -> None:
+    """One ``--flag`` per field of ``cls`` with its type, default and docstring."""
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not MISSING else None
+        typ = hints[f.name]
+        if isinstance(typ, types.UnionType):  # "str | None"
+            typ = next(t for t in typing.get_args(typ) if t is not type(None))
+        if typ is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
+                                help=docs.get(f.name, ""))
+        else:
+            parser.add_argument(flag, type=typ, default=default, metavar=f.name.upper(),
+                                help=docs.get(f.name, "") + " (default: %(default)s)")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from export.default_bundle import DefaultBundleArgs
+    from export.segmenter import SegmenterArgs
+
+    p = argparse.ArgumentParser(prog="cade-export", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("bundle", help="export a CADE checkpoint to an ONNX model bundle")
+    b.add_argument("checkpoint", type=Path, help="cade-checkpoint/1 file (cade-train output)")
+    b.add_argument("--out", type=Path, required=True, help="bundle directory to write")
+    seg = b.add_mutually_exclusive_group()
+    seg.add_argument("--segmenter", type=Path, help="segmenter.onnx to include (its "
+                     "metrics.json sibling, if any, gives the held-out IoU)")
+    seg.add_argument("--segmenter-checkpoint", type=Path,
+                     help="segmenter.pt (cade-export segmenter) to export and include, with "
+                     "parity recorded")
+    b.add_argument("--archive", action="store_true", help="also write DIR.tar.gz")
+    b.add_argument("--interim-note", default=None,
+                   help="mark the bundle interim (not from the full training budget), with why")
+    sd = ShieldDefaults()
+    b.add_argument("--shield-horizon", type=int, default=None,
+                   help="shield horizon (default: the checkpoint's safety_horizon, else "
+                   f"{sd.horizon})")
+    b.add_argument("--shield-samples", type=int, default=None,
+                   help=f"shield samples (default: checkpoint's, else {sd.samples})")
+    b.add_argument("--shield-threshold", type=float, default=None,
+                   help=f"shield cost threshold (default: checkpoint's, else {sd.threshold})")
+    b.add_argument("--block-backward", action=argparse.BooleanOptionalAction, default=None,
+                   help="block the backward action (default: the checkpoint config's)")
+
+    s = sub.add_parser("segmenter", help="train the water segmenter and export segmenter.onnx")
+    add_dataclass_args(s, SegmenterArgs)
+
+    d = sub.add_parser("default-bundle", help="(re)build the bundle shipped in runtime/bundles/"
+                       "default (interim behaviour cloning unless --checkpoint is given)")
+    add_dataclass_args(d, DefaultBundleArgs)
+
+    c = sub.add_parser("parity", help="compare a bundle with the checkpoint it came from")
+    c.add_argument("bundle", type=Path)
+    c.add_argument("checkpoint", type=Path)
+    return p
+
+
+def _cmd_bundle(ns: argparse.Namespace) -> int:
+    from export.bundle import SegmenterSource, export_bundle, shield_defaults
+    from export.cade.network import load_checkpoint
+    from runtime.contract import StepSizes
+
+    seg = None
+    if ns.segmenter or ns.segmenter_checkpoint:
+        seg = SegmenterSource(checkpoint=ns.segmenter_checkpoint, onnx=ns.segmenter)
+    steps = None if ns.block_backward is None else StepSizes(block_backward=ns.block_backward)
+    interim = None if ns.interim_note is None else Interim(True, ns.interim_note)
+    _, ckpt = load_checkpoint(ns.checkpoint)
+    shield = shield_defaults(ckpt, horizon=ns.shield_horizon, samples=ns.shield_samples,
+                             threshold=ns.shield_threshold)
+    path = export_bundle(ns.checkpoint, ns.out, segmenter=seg, steps=steps, shield=shield,
+                         interim=interim, archive=ns.archive)
+    print(f"wrote bundle {path} (parity with the checkpoint: ok)")
+    return 0
+
+
+def _cmd_segmenter(ns: argparse.Namespace) -> int:
+    from export.segmenter import SegmenterArgs, run
+
+    args = SegmenterArgs(**{f.name: getattr(ns, f.name) for f in fields(SegmenterArgs)})
+    metrics = run(args)
+    h = metrics["heldout"]
+    print(f"held-out water IoU {h['iou']:.3f} (pixel acc {h['pixel_accuracy']:.3f}, obs cells "
+          f"{h['obs_cell_accuracy']:.3f}, {h['images']} images); wrote {args.out}/segmenter.onnx")
+    return 0
+
+
+def _cmd_default_bundle(ns: argparse.Namespace) -> int:
+    from export.default_bundle import DefaultBundleArgs, build
+
+    args = DefaultBundleArgs(**{f.name: getattr(ns, f.name) for f in fields(DefaultBundleArgs)})
+    path = build(args)
+    print(f"wrote default bundle {path}")
+    return 0
+
+
+def _cmd_parity(ns: argparse.Namespace) -> int:
+    from export.bundle import parity_report
+
+    report = parity_report(ns.bundle, ns.checkpoint)
+    print(report.text())
+    return 0 if report.ok else 1
+
+
+COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
+                            "default-bundle": _cmd_default_bundle, "parity": _cmd_parity}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = _build_parser().parse_args(argv)
+    try:
+        return COMMANDS[ns.command](ns)
+    except (ValueError, BundleError, FileNotFoundError) as e:
+        print(f"cade-export {ns.command}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        print(f"cade-export {ns.command}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

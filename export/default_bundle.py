@@ -1,0 +1,259 @@
+"""``cade-export default-bundle``: (re)build the bundle shipped in ``runtime/bundles/default``.
+
+With ``--checkpoint`` (the trained river policy, e.g. ``runs/river-default/checkpoint.pt``)
+it exports that checkpoint with the segmenter. Without it, it builds an honest INTERIM
+bundle, reproducible from the seeds below, so that ``cade-runtime --video ...`` works on a
+fresh install before the full training run exists:
+
+1. **Demonstrations**: the scripted follower ``sim.river.follower.RiverFollower`` (it reads
+   the river geometry, so it is an expert) flies RiverFollow-v0 episodes (backward blocked,
+   as in the paper's river runs). With probability ``explore`` a step executes a random
+   action instead (labels stay the expert's), so the data has recoveries and some violations.
+2. **Behaviour cloning** of the expert's action on the CADE network: the GRU + actor with
+   per-axis cross-entropy on windows of ``window`` steps that start from a zero GRU state and
+   a no-op previous action (the runtime's open-loop video mode resets the GRU every frame);
+   the SDM with the soft-IoU loss on (obs, executed action, next obs); the cost estimator with
+   MSE on (next obs, cost), as in CADE. The reward head is not trained (the runtime does not
+   use it).
+3. **Evaluation** of the cloned policy (greedy, no safety layer) with ``export.evaluate`` on
+   the fixed evaluation rivers, recorded in the manifest.
+4. **Export** with :func:`export.bundle.export_bundle` and the water segmenter
+   (``--segmenter-checkpoint``; trained with ``cade-export segmenter`` defaults if missing),
+   ``interim: true`` and a note saying how it was made.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from export.bundle import SegmenterSource, export_bundle
+from export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
+from export.evaluate import evaluate
+from runtime.bundle import Interim, ShieldDefaults
+from runtime.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
+from sim.river.env import RiverFollowEnv
+from sim.river.follower import RiverFollower
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runtime" / "bundles" / "default"
+
+
+@dataclass
+class DefaultBundleArgs:
+    """Options of ``cade-export default-bundle``."""
+
+    out: str = str(DEFAULT_OUT)
+    """Bundle directory to (over)write."""
+    checkpoint: str | None = None
+    """A trained river checkpoint to export instead of the interim behaviour cloning."""
+    segmenter_checkpoint: str = "runs/segmenter/segmenter.pt"
+    """Segmenter checkpoint (``cade-export segmenter``); trained with defaults when missing."""
+    work: str = "runs/default-bundle"
+    """Folder for the interim checkpoint and its evaluation."""
+    difficulty: str = "medium"
+    """RiverFollow difficulty of the demonstrations and the evaluation."""
+    episodes: int = 80
+    """Demonstration episodes (each on a new river)."""
+    max_steps: int = 250
+    """Step limit of a demonstration episode."""
+    explore: float = 0.15
+    """Probability that a demonstration step executes a random action."""
+    window: int = 8
+    """Steps per behaviour-cloning window (GRU starts from zero at each window)."""
+    epochs: int = 15
+    """Passes over the demonstrations."""
+    batch_size: int = 64
+    """Windows (policy) or transitions (SDM, cost) per optimiser step."""
+    lr: float = 1e-3
+    """Adam learning rate (policy and cost estimator; the SDM uses the same)."""
+    eval_episodes: int = 6
+    """Evaluation episodes of the cloned policy (fixed evaluation rivers)."""
+    shield_threshold: float = 0.5
+    """Shield cost threshold recorded in the bundle (the paper's river value)."""
+    seed: int = 0
+    """Seed of the demonstrations, initialisation and training."""
+    threads: int = 2
+    """torch CPU threads."""
+
+
+@dataclass
+class Demos:
+    """Demonstration transitions, episode by episode concatenated; ``start[i]`` marks the
+    first step of an episode."""
+
+    obs: np.ndarray
+    prev: np.ndarray
+    expert: np.ndarray
+    executed: np.ndarray
+    next_obs: np.ndarray
+    cost: np.ndarray
+    start: np.ndarray
+    returns: list[float]
+    costs: list[float]
+
+
+def collect(args: DefaultBundleArgs) -> Demos:
+    """Fly the follower with random exploration steps; see the module docstring."""
+    rng = np.random.default_rng(args.seed)
+    env = RiverFollowEnv(difficulty=args.difficulty, max_steps=args.max_steps,
+                         block_backward=True, seed=args.seed)
+    cols: dict[str, list] = {k: [] for k in ("obs", "prev", "expert", "executed", "next_obs",
+                                             "cost", "start")}
+    returns, costs = [], []
+    for _ in tqdm(range(args.episodes), desc="demonstrations", unit="episode"):
+        obs, _ = env.reset()
+        follower = RiverFollower(env.world, env.step_sizes)
+        prev, ret, first = np.array(NOOP), 0.0, True
+        while True:
+            expert = follower.act(env.pose)
+            executed = expert
+            if rng.random() < args.explore:
+                executed = rng.integers(0, 3, size=4)
+            nxt, reward, terminated, truncated, info = env.step(executed)
+            for k, v in (("obs", obs), ("prev", prev), ("expert", expert), ("executed", executed),
+                         ("next_obs", nxt), ("cost", info["cost"]), ("start", first)):
+                cols[k].append(v)
+            ret += float(reward)
+            obs, prev, first = nxt, executed, False
+            if terminated or truncated:
+                returns.append(ret)
+                costs.append(float(info["cost"]))
+                break
+    arr = {k: np.asarray(v) for k, v in cols.items()}
+    return Demos(obs=arr["obs"].astype(np.float32), prev=arr["prev"].astype(np.int64),
+                 expert=arr["expert"].astype(np.int64), executed=arr["executed"].astype(np.int64),
+                 next_obs=arr["next_obs"].astype(np.float32),
+                 cost=arr["cost"].astype(np.float32), start=arr["start"].astype(bool),
+                 returns=returns, costs=costs)
+
+
+def _windows(d: Demos, window: int) -> np.ndarray:
+    """Start index of every window of ``window`` steps that stays inside one episode."""
+    ep_id = np.cumsum(d.start) - 1
+    idx = np.arange(len(ep_id) - window + 1)
+    return idx[ep_id[idx] == ep_id[idx + window - 1]]
+
+
+def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, float]]:
+    """Behaviour cloning + SDM + cost estimator training; returns the network and its fit."""
+    torch.manual_seed(args.seed)
+    g = torch.Generator().manual_seed(args.seed)
+    net = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC)
+    policy_params = [*net.gru.parameters(), *net.actor.parameters()]
+    opt = torch.optim.Adam([
+        {"params": policy_params}, {"params": net.sdm.parameters()},
+        {"params": net.cost_estimator.parameters()}], lr=args.lr)
+    obs, nxt = torch.from_numpy(d.obs), torch.from_numpy(d.next_obs)
+    prev_oh = torch.from_numpy(one_hot(d.prev))
+    exe_oh = torch.from_numpy(one_hot(d.executed))
+    expert = torch.from_numpy(d.expert)
+    cost = torch.from_numpy(d.cost)[:, None]
+    starts = torch.from_numpy(_windows(d, args.window))
+    noop_oh = torch.from_numpy(one_hot(np.array(NOOP)))
+    offs = torch.arange(args.window)
+    steps = args.epochs * math.ceil(len(starts) / args.batch_size)
+    bar = tqdm(total=steps, desc="behaviour cloning", unit="step")
+    hist: dict[str, list[float]] = {"policy": [], "sdm": [], "cost": []}
+    for _ in range(args.epochs):
+        perm_w = starts[torch.randperm(len(starts), generator=g)]
+        for i in range(0, len(perm_w), args.batch_size):
+            idx = perm_w[i:i + args.batch_size, None] + offs  # [B, T]
+            p = prev_oh[idx].clone()
+            p[:, 0] = noop_oh
+            logits, _ = net.sequence(obs[idx], p)
+            pol = sum(F.cross_entropy(x.reshape(-1, 3), expert[idx][..., k].reshape(-1))
+                      for k, x in enumerate(torch.split(logits, list(ACTION_NVEC), dim=-1)))
+            t = idx.reshape(-1)
+            sdm = jaccard_loss(net.sdm_predict(obs[t], exe_oh[t]), nxt[t]).mean()
+            cst = F.mse_loss(net.cost(nxt[t]), cost[t])
+            loss = pol + sdm + cst
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 40.0)
+            opt.step()
+            for k, v in (("policy", pol), ("sdm", sdm), ("cost", cst)):
+                hist[k].append(float(v))
+            bar.update()
+            bar.set_postfix(policy=f"{np.mean(hist['policy'][-20:]):.3f}",
+                            sdm=f"{np.mean(hist['sdm'][-20:]):.3f}")
+    bar.close()
+    net.eval()
+    with torch.no_grad():
+        logits, _ = net.sequence(obs[None], torch.where(
+            torch.from_numpy(d.start)[:, None], noop_oh, prev_oh)[None])
+        pred = torch.stack([x.argmax(-1) for x in torch.split(logits[0], list(ACTION_NVEC), -1)],
+                           -1)
+    fit = {
+        "bc_policy_loss": float(np.mean(hist["policy"][-20:])),
+        "bc_sdm_soft_iou_loss": float(np.mean(hist["sdm"][-20:])),
+        "bc_cost_mse": float(np.mean(hist["cost"][-20:])),
+        "bc_expert_agreement": float((pred == expert).all(-1).float().mean()),
+    }
+    return net, fit
+
+
+def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
+    """Demonstrations -> cloned network -> evaluation -> ``WORK/checkpoint.pt``."""
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    demos = collect(args)
+    net, fit = clone(demos, args)
+    config = {
+        "world": "river", "difficulty": args.difficulty,
+        "method": "behaviour-cloning of sim.river.follower (interim)",
+        "seed": args.seed, "total_steps": int(len(demos.obs)),
+        "env_kwargs": {"block_backward": True},
+        "safety_threshold": args.shield_threshold,
+        "default_bundle_args": asdict(args),
+    }
+    ev = evaluate(net, config, [args.difficulty], args.eval_episodes, greedy=True)
+    lvl = ev["levels"][args.difficulty]
+    metrics = {
+        **fit,
+        "eval_EpR_mean": lvl["EpR_mean"], "eval_EpC_mean": lvl["EpC_mean"],
+        "eval_success_rate": float(np.mean([r == "success" for r in lvl["reasons"]])),
+        "expert_demo_EpR_mean": float(np.mean(demos.returns)),
+        "expert_demo_EpC_mean": float(np.mean(demos.costs)),
+        "demo_transitions": float(len(demos.obs)),
+        "build_seconds": round(time.perf_counter() - t0, 1),
+    }
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    path = work / "checkpoint.pt"
+    save_checkpoint(path, net, config, metrics, train_state={"steps": int(len(demos.obs))})
+    (work / "metrics.json").write_text(json.dumps({"metrics": metrics, "eval": ev}, indent=2,
+                                                  default=str) + "\n")
+    return path, metrics
+
+
+def build(args: DefaultBundleArgs) -> Path:
+    """The whole recipe of the module docstring; returns the bundle directory."""
+    seg_ckpt = Path(args.segmenter_checkpoint)
+    if not seg_ckpt.is_file():
+        from export.segmenter import SegmenterArgs, run
+
+        run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
+    if args.checkpoint:
+        return export_bundle(args.checkpoint, args.out,
+                             segmenter=SegmenterSource(checkpoint=seg_ckpt))
+    ckpt, m = build_interim_checkpoint(args)
+    note = (
+        f"Interim: behaviour cloning of the scripted river follower (sim.river.follower, which "
+        f"reads the river geometry) on {int(m['demo_transitions'])} RiverFollow-v0 "
+        f"{args.difficulty} steps ({args.episodes} episodes, {args.explore:.0%} random "
+        f"exploration steps, seed {args.seed}); SDM and cost estimator fitted on the same data. "
+        f"Greedy policy on the evaluation rivers: EpR {m['eval_EpR_mean']:.1f}, "
+        f"EpC {m['eval_EpC_mean']:.2f}. Not a CADE-trained policy; replace with "
+        f"'cade-export default-bundle --checkpoint runs/river-default/checkpoint.pt'."
+    )
+    shield = ShieldDefaults(threshold=args.shield_threshold)
+    return export_bundle(ckpt, args.out, segmenter=SegmenterSource(checkpoint=seg_ckpt),
+                         shield=shield, interim=Interim(True, note))

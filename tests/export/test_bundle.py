@@ -1,0 +1,193 @@
+"""Checkpoint -> bundle export and its parity with the torch network (DESIGN §3 acceptance:
+the bundle equals torch within 1e-4 on recorded inputs; the runtime's numpy SDM prediction
+equals the training prediction)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
+from export.cade.network import CADENetwork, save_checkpoint
+from runtime.bundle import CHECK_NAME, check_bundle, load_bundle
+from runtime.contract import NOOP, one_hot
+from shield.warp import warp_grids
+
+RIVER_CONFIG = {
+    "world": "river", "difficulty": "hard", "method": "mgae+lagrangian", "seed": 7,
+    "total_steps": 500, "env_kwargs": {"block_backward": True},
+    "safety_horizon": 3, "safety_samples": 12, "safety_threshold": 0.4,
+}
+
+
+def _random_net(seed: int, padding: str = "fill") -> CADENetwork:
+    """A CADE network whose SDM really moves the grid (the fresh SDM's last layer is zero)."""
+    torch.manual_seed(seed)
+    net = CADENetwork((16, 16), (3, 3, 3, 3), sdm_padding=padding)
+    for p in net.sdm[-1].parameters():
+        nn.init.normal_(p, std=0.15)
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("ckpt") / "checkpoint.pt"
+    save_checkpoint(path, _random_net(0), RIVER_CONFIG, {"EpR": 12.5, "note": "text"},
+                    train_state={"steps": 432})
+    return path
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_bundle(ckpt, tmp_path_factory.mktemp("b") / "bundle")
+
+
+def test_bundle_loads_with_contract_signatures_and_manifest(bundle_dir: Path) -> None:
+    b = load_bundle(bundle_dir)
+    assert set(b.sessions) == {"policy", "sdm", "cost"}
+    m = b.manifest
+    assert m.training.env == "RiverFollow-v0"
+    assert (m.training.difficulty, m.training.method, m.training.seed) == (
+        "hard", "mgae+lagrangian", 7)
+    assert m.training.steps == 432
+    assert m.training.metrics == {"EpR": 12.5}  # numbers only
+    assert m.action.step_sizes.block_backward is True
+    assert (m.shield.horizon, m.shield.samples, m.shield.threshold) == (3, 12, 0.4)
+    assert m.producer.name == "cade-export"
+    assert not m.interim.is_interim
+    assert CHECK_NAME in m.files
+
+
+def test_parity_report_passes_for_every_model_and_the_numpy_warp(bundle_dir: Path,
+                                                                 ckpt: Path) -> None:
+    report = parity_report(bundle_dir, ckpt)
+    assert report.ok, report.text()
+    names = [i.name for i in report.items]
+    assert names == ["policy onnx vs torch", "sdm onnx vs torch", "cost onnx vs torch",
+                     "shield numpy warp vs torch sdm_predict"]
+    assert "recorded inputs (check.npz)" in report.items[0].detail
+
+
+def test_runtime_check_replays_recorded_outputs(bundle_dir: Path) -> None:
+    report = check_bundle(bundle_dir)
+    assert report.ok, report.text()
+    assert all("recorded inputs" in i.detail for i in report.items if i.name.startswith("run "))
+
+
+def test_parity_fails_against_another_checkpoint(bundle_dir: Path, tmp_path: Path) -> None:
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, _random_net(1), RIVER_CONFIG)
+    report = parity_report(bundle_dir, other)
+    assert not report.ok
+    failed = {i.name for i in report.items if not i.ok}
+    assert {"policy onnx vs torch", "sdm onnx vs torch", "cost onnx vs torch"} <= failed
+
+
+def test_dynamic_batch_and_gru_state_carried_over_a_sequence(bundle_dir: Path,
+                                                             ckpt: Path) -> None:
+    """Stepping policy.onnx with its own h_next equals the torch GRU over the sequence, for
+    batch sizes other than the export example's."""
+    from export.cade.network import load_checkpoint
+
+    net, _ = load_checkpoint(ckpt)
+    sess = load_bundle(bundle_dir).sessions["policy"]
+    rng = np.random.default_rng(3)
+    batch, steps = 5, 6
+    obs = (rng.random((batch, steps, 256)) > 0.5).astype(np.float32)
+    acts = rng.integers(0, 3, (batch, steps, 4))
+    acts[:, 0] = NOOP
+    prev = one_hot(acts)
+    h = np.zeros((batch, 64), np.float32)
+    onnx_logits = []
+    for t in range(steps):
+        logits, h = sess.run(None, {"obs": obs[:, t], "prev_action": prev[:, t], "h": h})
+        onnx_logits.append(logits)
+    with torch.no_grad():
+        ref, _ = net.sequence(torch.from_numpy(obs), torch.from_numpy(prev))
+    assert np.max(np.abs(np.stack(onnx_logits, 1) - ref.numpy())) < TOLERANCE
+
+
+def test_sdm_onnx_next_obs_equals_numpy_warp_of_its_offsets(bundle_dir: Path) -> None:
+    sess = load_bundle(bundle_dir).sessions["sdm"]
+    rng = np.random.default_rng(4)
+    obs = rng.random((9, 256)).astype(np.float32)
+    act = one_hot(rng.integers(0, 3, (9, 4)))
+    next_obs, offsets = sess.run(None, {"obs": obs, "action": act})
+    assert np.abs(offsets).max() > 0.5  # the grid really moves
+    assert np.max(np.abs(warp_grids(obs, offsets) - next_obs)) < TOLERANCE
+    assert next_obs.min() >= 0.0 and next_obs.max() <= 1.0
+
+
+def test_border_padding_is_exported_and_checked(tmp_path: Path) -> None:
+    path = tmp_path / "border.pt"
+    save_checkpoint(path, _random_net(2, padding="border"), RIVER_CONFIG)
+    out = export_bundle(path, tmp_path / "b", archive=True)
+    assert out.name == "b.tar.gz"
+    b = load_bundle(out)
+    assert b.manifest.sdm.padding == "border"
+    assert parity_report(out, path).ok
+
+
+def test_tampered_bundle_is_reported(bundle_dir: Path, ckpt: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(bundle_dir, copy)
+    data = bytearray((copy / "cost.onnx").read_bytes())
+    data[-1] ^= 0xFF
+    (copy / "cost.onnx").write_bytes(bytes(data))
+    report = parity_report(copy, ckpt)
+    assert not report.ok
+    assert "wrong hash for cost.onnx" in report.items[0].detail
+
+
+def test_recorded_inputs_cover_shield_rollouts() -> None:
+    rec = record_inputs(_random_net(0))
+    obs = rec["sdm/obs"]
+    assert obs.shape == (48, 256)
+    soft = (obs > 0) & (obs < 1)
+    assert soft.any(axis=1).sum() >= 10  # SDM rollouts: soft values / 0.5 fill
+    assert np.array_equal(rec["policy/prev_action"][0], one_hot(np.array(NOOP)))
+    assert np.all(rec["policy/h"][0] == 0) and np.abs(rec["policy/h"][1:]).max() > 0
+
+
+def test_cliff_network_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "cliff.pt"
+    save_checkpoint(path, CADENetwork((5, 5), (5,)), {"world": "cliff"})
+    with pytest.raises(ValueError, match="16x16 observation"):
+        export_bundle(path, tmp_path / "b")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "export.cli", *args], capture_output=True,
+                          text=True, timeout=240)
+
+
+def test_cli_bundle_and_parity(ckpt: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli-bundle"
+    r = _cli("bundle", str(ckpt), "--out", str(out), "--shield-threshold", "0.8",
+             "--interim-note", "test run")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["shield"]["threshold"] == 0.8 and m["shield"]["horizon"] == 3
+    assert m["interim"] == {"is_interim": True, "note": "test run"}
+    r = _cli("parity", str(out), str(ckpt))
+    assert r.returncode == 0 and "result: ok" in r.stdout
+
+
+def test_cli_errors_are_one_line(tmp_path: Path) -> None:
+    r = _cli("bundle", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "b"))
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "does not exist" in r.stderr
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    r = _cli("bundle", str(junk), "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
