@@ -342,8 +342,8 @@ def train(
     sdm_params = list(net.sdm.parameters())
     sdm_ids = {id(p) for p in sdm_params}
     main_params = [p for p in net.parameters() if id(p) not in sdm_ids]
-    opt = torch.optim.Adam(main_params, lr=args.lr)
-    sdm_opt = torch.optim.Adam(sdm_params, lr=args.sdm_lr)
+    opt = torch.optim.Adam(main_params, lr=args.lr, fused=True)
+    sdm_opt = torch.optim.Adam(sdm_params, lr=args.sdm_lr, fused=True)
     st = TrainState(beta=args.lagrange_init)
     st.returns, st.costs = deque(maxlen=args.window), deque(maxlen=args.window)
     config = run_config(args, spec, env)
