@@ -22,6 +22,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from sim.sitl import camera as sitl_camera
+from sim.sitl import publish as sitl_publish
+
 PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
 """Codec of the written videos (H.264 writing is not available in opencv-python)."""
@@ -174,7 +177,8 @@ def run_video(args: argparse.Namespace) -> int:
 
 # --- entry point -------------------------------------------------------------------------------
 
-SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (add_video_parser,)
+SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
+    add_video_parser, sitl_publish.add_parser, sitl_camera.add_parser)
 """Each registers one sub-command on the ``cade-sim`` parser."""
 
 
