@@ -24,11 +24,13 @@ from tqdm import tqdm
 
 from sim.sitl import camera as sitl_camera
 from sim.sitl import publish as sitl_publish
+from sim.sitl import score as sitl_score
+from sim.sitl import vehicle as sitl_vehicle
 
 PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
 """Codec of the written videos (H.264 writing is not available in opencv-python)."""
-SAMPLE_SEED = 2021
+SAMPLE_SEED = 2007
 """Default river of ``video``: the medium river of the committed sample (two bridges, one
 flown over and one under, and several turns in its first 200 m)."""
 DEFAULT_BITRATE_KBPS = 1500
@@ -178,7 +180,8 @@ def run_video(args: argparse.Namespace) -> int:
 # --- entry point -------------------------------------------------------------------------------
 
 SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
-    add_video_parser, sitl_publish.add_parser, sitl_camera.add_parser)
+    add_video_parser, sitl_publish.add_parser, sitl_camera.add_parser, sitl_vehicle.add_parser,
+    sitl_score.add_parser)
 """Each registers one sub-command on the ``cade-sim`` parser."""
 
 

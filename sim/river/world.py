@@ -295,14 +295,15 @@ class RiverWorld:
         half = np.maximum(p.half_width_m + p.half_width_amp_m * wave / 2, p.min_half_width_m)
 
         n_bridges = int(rng.integers(p.bridges[0], p.bridges[1] + 1))
-        bridge_arcs: list[float] = []
-        while len(bridge_arcs) < n_bridges:
-            a = float(rng.uniform(*BRIDGE_ARC_RANGE_M))
-            if all(abs(a - b) >= BRIDGE_MIN_SPACING_M for b in bridge_arcs):
-                bridge_arcs.append(a)
+        # uniform over the valid placements, no rejection: sorted offsets in the slack left
+        # after the minimum spacings, then the spacings added back
+        lo, hi = BRIDGE_ARC_RANGE_M
+        slack = hi - lo - (n_bridges - 1) * BRIDGE_MIN_SPACING_M
+        offsets = np.sort(rng.uniform(0.0, slack, n_bridges))
+        bridge_arcs = lo + offsets + np.arange(n_bridges) * BRIDGE_MIN_SPACING_M
         bridges = []
         tan = np.gradient(centre, axis=0)
-        for a in sorted(bridge_arcs):
+        for a in bridge_arcs:
             k = int(round(a / SAMPLE_SPACING_M))
             bottom = float(rng.uniform(*BRIDGE_BOTTOM_RANGE_M))
             bridges.append(

@@ -19,7 +19,7 @@ from sim.river.env import (
     RiverFollowEnv,
 )
 from sim.river.follower import RiverFollower
-from sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
+from sim.river.world import CRUISE_ALTITUDE_M, MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 FORWARD = np.array([1, 1, 0, 1])
 
@@ -65,18 +65,26 @@ def test_follower_flies_medium_without_violation_and_collects_reward(start):
 
 
 def test_follower_handles_every_bridge_of_hard_rivers():
-    for seed in EVAL_SEEDS["hard"][:3]:
+    conflicts = 0
+    for seed in EVAL_SEEDS["hard"][:4]:
         env = RiverFollowEnv(difficulty="hard", world_seed=seed, start="start")
         env.reset(seed=0)
         follower = RiverFollower(env.world)
-        low = []
+        altitudes = []
         while True:
             _, _, terminated, truncated, info = env.step(follower.act(env.pose))
-            low.append(env.pose.altitude)
+            altitudes.append(env.pose.altitude)
             if terminated or truncated:
                 break
         assert info["reason"] == SUCCESS, (seed, info)
-        assert len(set(np.round(low))) > 1  # it changed altitude for a deck
+        # decks whose height band blocks the cruise altitude force a climb or a descent
+        blocking = [
+            b for b in env.world.bridges if b.bottom_m - 1 < CRUISE_ALTITUDE_M < b.top_m + 1
+        ]
+        conflicts += len(blocking)
+        if blocking:
+            assert len(set(np.round(altitudes))) > 1
+    assert conflicts >= 2
 
 
 def test_reward_is_one_per_new_segment():

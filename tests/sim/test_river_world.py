@@ -3,11 +3,14 @@ import pytest
 
 from runtime.contract import Pose
 from sim.river.world import (
+    BRIDGE_ARC_RANGE_M,
+    BRIDGE_MIN_SPACING_M,
     DIFFICULTIES,
     MAX_ALTITUDE_M,
     MIN_ALTITUDE_M,
     RIVER_LENGTH_M,
     SAFE_START_YAW_DEG,
+    SAMPLE_SPACING_M,
     SEGMENT_LENGTH_M,
     UAV_RADIUS_M,
     RiverWorld,
@@ -42,6 +45,15 @@ def test_bridge_counts_and_turns_grow_with_difficulty():
         return float(np.abs(np.diff(np.unwrap(np.deg2rad(w.tangent_yaw_deg)))).sum())
 
     assert total_turning("easy") < total_turning("medium") < total_turning("hard")
+
+
+def test_bridges_keep_their_spacing_for_many_seeds():
+    # placement never loops: the hardest setting always leaves room for every bridge
+    for seed in range(60):
+        arcs = [b.arc_m for b in RiverWorld.generate(seed, "hard").bridges]
+        assert np.all(np.diff(arcs) >= BRIDGE_MIN_SPACING_M - SAMPLE_SPACING_M)
+        assert BRIDGE_ARC_RANGE_M[0] - 1 <= min(arcs) and max(arcs) <= BRIDGE_ARC_RANGE_M[1] + 1
+    assert len(RiverWorld.generate(100002, "hard").bridges) == 4  # once looped forever
 
 
 def test_bad_difficulty_and_seed_raise_value_error():
