@@ -14,10 +14,13 @@ The rule (DESIGN §4, paper "safety layer"):
 4. ``revert_noop`` (off by default, the public code's quirk): a selected no-op executes ``a*``
    (``"reverted_noop"``).
 
-Check and candidate rows run in one batch per model call. At the first step every row starts
-from the same ``(s_t, h_t)``, so rows sharing a first action are identical there: that step runs
-on the unique first actions only and is broadcast back (exact, and for ``H = 1`` it is the whole
-rollout). Deadline: the clock is read before each horizon step; a step that would end past the
+Check and candidate rows run in one batch per model call. Rows that share a trajectory prefix
+(the same actions so far, from the same ``(s_t, h_t)``) have identical imagined states, so each
+step runs the models on the unique prefixes only and broadcasts back: exact, and cheap when
+the policy is confident (its samples repeat) — at the first step the N check rows are one.
+Sampling stays per row, so the trajectory distribution is unchanged.
+
+Deadline: the clock is read before each horizon step; a step that would end past the
 deadline (judged by the slowest step so far) is not started, and the rule is applied to the
 costs accumulated so far (``deadline_hit``); with no finished step the proposed action is
 returned with reason ``"deadline"``.
@@ -38,6 +41,8 @@ MODES = ("sampled", "exhaustive")
 REASONS = ("kept", "overridden", "no_safer", "reverted_noop", "deadline")
 ALL_ACTIONS = np.array(list(itertools.product(*[range(n) for n in ACTION_NVEC])), dtype=np.int64)
 """Every action, ``(81, 4)``, lexicographic (the training code's order)."""
+ACTION_CODE = np.array([27, 9, 3, 1], dtype=np.int64)
+"""``action @ ACTION_CODE`` is the action's row in :data:`ALL_ACTIONS`."""
 
 
 @dataclass(frozen=True)
@@ -142,29 +147,29 @@ class Shield:
         rows = first.shape[0]
         total = np.zeros(rows, dtype=np.float64)
         steps_done, slowest, hit = 0, 0.0, False
-        s = hv = a = None
+        # Rows that share a trajectory prefix (the actions so far) have identical imagined
+        # states, so every step runs the models on the unique prefixes only. ``prefix[r]`` is
+        # the index of row r's prefix among the previous step's unique prefixes.
+        prefix = np.zeros(rows, dtype=np.int64)
+        states, hidden = obs, h
+        a = first
         for step in range(self.horizon):
             t_step = time.perf_counter()
             if budget is not None and (t_step - t0) + slowest > budget:
                 hit = True
                 break
-            if step == 0:
-                uniq, inverse = np.unique(first, axis=0, return_inverse=True)
-                inverse = inverse.reshape(-1)
-                onehot = one_hot(uniq)
-                s_u = self.models.sdm(obs.repeat(len(uniq), 0), onehot)
-                total += np.asarray(self.models.cost(s_u), dtype=np.float64)[inverse]
-                if self.horizon > 1:
-                    logits_u, h_u = self.models.policy(s_u, onehot, h.repeat(len(uniq), 0))
-                    s, hv = s_u[inverse], h_u[inverse]
-                    a = sample_actions(logits_u[inverse], rng)
-            else:
-                onehot = one_hot(a)
-                s = self.models.sdm(s, onehot)
-                total += self.discount**step * np.asarray(self.models.cost(s), np.float64)
-                if step + 1 < self.horizon:
-                    logits_s, hv = self.models.policy(s, onehot, hv)
-                    a = sample_actions(logits_s, rng)
+            key = prefix * len(ALL_ACTIONS) + a @ ACTION_CODE
+            _, rep, inverse = np.unique(key, return_index=True, return_inverse=True)
+            inverse = inverse.reshape(-1)
+            onehot = one_hot(a[rep])
+            parent = prefix[rep]
+            s_next = self.models.sdm(states[parent], onehot)
+            cost = np.asarray(self.models.cost(s_next), dtype=np.float64).reshape(-1)
+            total += self.discount**step * cost[inverse]
+            if step + 1 < self.horizon:
+                logits_u, h_next = self.models.policy(s_next, onehot, hidden[parent])
+                a = sample_actions(logits_u[inverse], rng)
+                states, hidden, prefix = s_next, h_next, inverse
             steps_done += 1
             slowest = max(slowest, time.perf_counter() - t_step)
 

@@ -12,6 +12,7 @@ from runtime.bundle import make_session
 from runtime.contract import NOOP, one_hot
 from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
 from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions
+from shield.warp import GridWarper
 from tests.runtime.bundle_factory import cost_onnx, policy_onnx, sdm_onnx
 
 
@@ -143,8 +144,48 @@ def test_horizon_discounts_and_batches_once_per_model_per_step() -> None:
     np.testing.assert_allclose(v.predicted_costs[4:], 0.2 + 0.5 * 0.2 + 0.25 * 0.2)
     names = [c[0] for c in f.calls]
     assert names.count("sdm") == 3 and names.count("cost") == 3 and names.count("policy") == 2
-    assert [n for name, n in f.calls if name == "sdm"][1:] == [8, 8]  # later steps: all rows
-    assert [n for name, n in f.calls if name == "sdm"][0] <= 2  # first step: unique actions
+    # deterministic continuation: only two distinct trajectory prefixes (a* and NOOP) per step
+    assert [n for name, n in f.calls if name == "sdm"] == [2, 2, 2]
+
+
+def _reference_costs(models: ShieldModels, obs, h, first, horizon, discount, rng) -> np.ndarray:
+    """The rule's rollout written plainly: every row through every model, no deduplication."""
+    rows = len(first)
+    s, hv, a = np.repeat(obs[None], rows, 0), np.repeat(h[None], rows, 0), first
+    total = np.zeros(rows)
+    for step in range(horizon):
+        oh = one_hot(a)
+        s = models.sdm(s, oh)
+        total += discount**step * models.cost(s)
+        if step + 1 < horizon:
+            logits, hv = models.policy(s, oh, hv)
+            a = sample_actions(logits, rng)
+    return total
+
+
+def test_prefix_deduplication_is_exact() -> None:
+    rng0 = np.random.default_rng(0)
+    w_s = rng0.normal(0, 0.3, (12, 8))
+    w_p = rng0.normal(0, 2.0, (256, 12)).astype(np.float32)
+    w_c = rng0.random(256)
+
+    def sdm(obs, act):  # state-and-action dependent: a shift of the grid by the action
+        return GridWarper()(obs, act @ w_s)
+
+    def policy(obs, prev, h):
+        return (obs @ w_p + prev @ np.ones((12, 12), np.float32)).astype(np.float32), h + 1
+
+    models = ShieldModels(policy=policy, sdm=sdm, cost=lambda o: o @ w_c / 256)
+    obs = (rng0.random(256) > 0.5).astype(np.float32)
+    logits = obs @ w_p
+    for mode, horizon in (("sampled", 4), ("exhaustive", 3)):
+        v = Shield(models, horizon=horizon, mode=mode, threshold=-1.0, discount=0.9).certify(
+            obs, H0, A_STAR, logits, np.random.default_rng(7))
+        rng = np.random.default_rng(7)
+        if mode == "sampled":
+            sample_actions(np.repeat(logits[None], 10, 0), rng)  # the candidates' draw
+        ref = _reference_costs(models, obs, H0, v.first_actions, horizon, 0.9, rng)
+        np.testing.assert_allclose(v.predicted_costs, ref, rtol=1e-6)
 
 
 def test_deadline_returns_best_so_far_in_time() -> None:
