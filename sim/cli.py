@@ -26,8 +26,6 @@ from sim.sitl import camera as sitl_camera
 from sim.sitl import publish as sitl_publish
 from sim.sitl import score as sitl_score
 from sim.sitl import vehicle as sitl_vehicle
-from sim.sitl import score as sitl_score
-from sim.sitl import vehicle as sitl_vehicle
 
 PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
