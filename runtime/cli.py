@@ -354,6 +354,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "check":
         return check_main(argv[1:])
+    if "--mavsdk" in argv or "--zenoh" in argv:  # live flight (runtime.live)
+        from runtime.live import main as live_main
+
+        return live_main(argv)
     return run_main(argv)
 
 
