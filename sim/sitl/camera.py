@@ -53,7 +53,8 @@ MAVLINK_COMPONENT_ID = 100
 HEARTBEAT_PERIOD_S = 1.0
 """Period of our MAVLink heartbeat."""
 INTERVAL_REQUEST_PERIOD_S = 2.0
-"""While no pose arrives, re-send the SET_MESSAGE_INTERVAL requests this often."""
+"""SET_MESSAGE_INTERVAL requests go out when the vehicle is first heard, then this often
+while no pose arrives."""
 _MSG_LOCAL_POSITION_NED = 32
 _MSG_ATTITUDE = 30
 
@@ -125,7 +126,8 @@ class MavlinkPoseReader:
                                          m.MAV_STATE_ACTIVE)
 
     def _request_intervals(self, now: float) -> None:
-        if self._target is None or self.pose_known:
+        # once when the vehicle is first heard, again every few seconds while no pose arrives
+        if self._target is None or (self._last_request > -math.inf and self.pose_known):
             return
         if now - self._last_request < INTERVAL_REQUEST_PERIOD_S:
             return
