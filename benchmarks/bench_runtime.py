@@ -50,7 +50,8 @@ def main() -> None:
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle)
     print(f"bundle: {label}")
-    tmp = Path(tempfile.mkdtemp(prefix="cade-bench-"))
+    tmp_dir = tempfile.TemporaryDirectory(prefix="cade-bench-")
+    tmp = Path(tmp_dir.name)
     if SAMPLE.exists():
         video = SAMPLE
     else:

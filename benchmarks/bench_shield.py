@@ -29,6 +29,7 @@ from runtime.cli import default_bundle_path  # noqa: E402
 from runtime.models import Policy, shield_models  # noqa: E402
 from shield.shield import Shield  # noqa: E402
 
+_KEEP: list[tempfile.TemporaryDirectory] = []
 CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhaustive", 10, 1),
          ("exhaustive", 10, 3)]
 
@@ -39,8 +40,10 @@ def open_bundle(path: Path | None):
         return load_bundle(path), str(path)
     from tests.runtime.bundle_factory import realistic_bundle
 
-    tmp = Path(tempfile.mkdtemp(prefix="cade-bench-"))
-    return load_bundle(realistic_bundle(tmp / "bundle")), "generated (paper sizes, random)"
+    tmp = tempfile.TemporaryDirectory(prefix="cade-bench-")
+    _KEEP.append(tmp)  # removed at interpreter exit
+    return load_bundle(realistic_bundle(Path(tmp.name) / "bundle")), \
+        "generated (paper sizes, random weights)"
 
 
 def main() -> None:
