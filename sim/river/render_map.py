@@ -56,7 +56,9 @@ def render_map(
         cv2.fillConvexPoly(img, corners, BRIDGE_RGB, cv2.LINE_AA)
         x, y = corners.max(axis=0)
         label = f"{b.bottom_m:.1f}-{b.top_m:.1f} m"
-        cv2.putText(img, label, (int(x) + 2, int(y)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+        org = (int(min(x + 2, img.shape[1] - tw - 1)), int(min(max(y, th + 1), height - 2)))
+        cv2.putText(img, label, org, cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     radius = max(int(round(2 * px_per_m)), 2)
     for k, colour in ((0, (0, 160, 0)), (-1, (200, 0, 0))):
         c = np.round(px(*world.centreline[k])).astype(int)
