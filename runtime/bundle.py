@@ -30,6 +30,7 @@ import json
 import shutil
 import tarfile
 import tempfile
+import time
 import zipfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -698,4 +699,25 @@ def check_bundle(path: str | Path) -> CheckReport:
                         problems.append(f"{name} differs from recorded output by {err:.2e}")
         source = f"recorded inputs (batch {batch})" if have else f"synthetic inputs (batch {batch})"
         report.add(f"run {model}", not problems, "; ".join(problems) or f"ok on {source}")
+        report.add(f"time {model}", True, _timing(sess, model, rng))
     return report
+
+
+TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "segmenter": 1}
+"""Batch per timed call: the shield's rows (2N, N = 10) for its models, one frame to segment."""
+
+
+def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,
+            calls: int = 30) -> str:
+    """Median wall time per call (informational: the shield runs each of its models once per
+    horizon step, so e.g. a slow SDM shows up here before it shows up in flight)."""
+    batch = TIMING_BATCH[model]
+    feeds = _synthetic_inputs(model, rng, batch)
+    names = [o.name for o in sess.get_outputs()]
+    sess.run(names, feeds)
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        sess.run(names, feeds)
+        times.append(time.perf_counter() - t0)
+    return f"median {np.median(times) * 1e3:.3f} ms per call at batch {batch}"
