@@ -241,6 +241,9 @@ def run(args: argparse.Namespace) -> int:
             sim = SimCamera(world, publisher, camera, args.size, rng)
             print(f"publishing {args.size[0]}x{args.size[1]} frames at {args.rate:g} Hz on "
                   f"{publisher.key} and {publisher.mask_key}", file=sys.stderr)
+            if reader is not None:
+                print(f"following the pose from MAVLink {args.mavlink} (LOCAL_POSITION_NED, "
+                      f"ATTITUDE); no frames until both arrive", file=sys.stderr)
             bar = tqdm(desc="camera", unit="frame", file=sys.stderr, total=args.frames)
             next_tick = time.monotonic()
             try:

@@ -416,3 +416,20 @@ def test_liveliness_token_visible_while_publisher_open(sessions) -> None:
     assert s is not None and s.kind == zenoh.SampleKind.DELETE
     assert z.live_runtimes(b) == []
     watcher.undeclare()
+
+
+def test_connector_started_before_listener_connects_later() -> None:
+    """Start order does not matter: a peer keeps retrying its connect endpoints."""
+    listen, connect = z.loopback_pair()
+    with z.open_session(connect) as b:
+        src = z.ZenohFrameSource(b, connect)
+        time.sleep(0.3)
+        assert not list(b.info.peers_zid())
+        with z.open_session(listen) as a:
+            assert z.wait_connected(b, 15.0)
+            pub = z.CameraPublisher(a, listen)
+            try:
+                assert _warm(pub, src).rgb is not None
+            finally:
+                pub.close()
+                src.close()

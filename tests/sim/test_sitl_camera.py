@@ -223,6 +223,47 @@ def test_cade_sim_camera_at_fixed_pose(world: RiverWorld, listener) -> None:
     np.testing.assert_array_equal(mask.mask, Camera().render_mask(world, pose, MASK_SIZE))
 
 
+def test_cade_sim_camera_follows_mavlink_telemetry(world: RiverWorld, listener) -> None:
+    a, listen, endpoint = listener
+    port = _free_udp_port()
+    target = world.random_safe_pose(np.random.default_rng(4))
+    mask_src = z.ZenohFrameSource(a, listen, stream="mask")
+    proc = _cade_sim("camera", "--mavlink", f"udpin:127.0.0.1:{port}", "--size", "32x32",
+                     "--frames", "30", "--clean", "--connect", endpoint,
+                     "--listen", "tcp/127.0.0.1:0")
+    vehicle = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+                                         source_component=1)
+    m = mavutil.mavlink
+    try:
+        mask = None
+        deadline = time.monotonic() + CLI_TIMEOUT_S
+        while mask is None and time.monotonic() < deadline and proc.poll() is None:
+            vehicle.mav.heartbeat_send(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0,
+                                       m.MAV_STATE_ACTIVE)
+            vehicle.mav.local_position_ned_send(0, target.north, target.east, -target.altitude,
+                                                0.0, 0.0, 0.0)
+            vehicle.mav.attitude_send(0, 0.0, 0.0, math.radians(target.yaw_deg), 0.0, 0.0, 0.0)
+            mask = mask_src.wait_frame(0.05)
+        while proc.poll() is None and time.monotonic() < deadline:  # keep feeding to the end
+            vehicle.mav.local_position_ned_send(0, target.north, target.east, -target.altitude,
+                                                0.0, 0.0, 0.0)
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=CLI_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        vehicle.close()
+        mask_src.close()
+    assert proc.returncode == 0, err
+    assert "published 30 frames" in out
+    assert mask is not None
+    # the camera saw the river at the vehicle's pose (home = river start, altitude = -down)
+    expected = Camera().render_mask(world, target, MASK_SIZE)
+    assert expected.mean() > 0.05
+    assert (mask.mask != expected).mean() < 0.002  # float32 telemetry rounds the pose a little
+
+
 @pytest.mark.parametrize(
     ("argv", "status", "message"),
     [
