@@ -60,6 +60,8 @@ class Verdict:
     deadline stop; empty with reason ``"deadline"``)."""
     first_actions: np.ndarray
     """First action of every row ``(rows, 4)``."""
+    check_rows: int
+    """The first ``check_rows`` rows are the check trajectories (all start with ``a*``)."""
     trajectories_evaluated: int
     steps_completed: int
     """Horizon steps that finished (``H`` unless the deadline stopped the rollout)."""
@@ -73,8 +75,8 @@ class Verdict:
     @property
     def min_check_cost(self) -> float:
         """Lowest cost among the check rows (``nan`` when nothing was evaluated)."""
-        n = int(np.sum(np.all(self.first_actions == self.proposed, axis=1)))
-        return float(self.predicted_costs[:n].min()) if self.predicted_costs.size and n else np.nan
+        n = self.check_rows
+        return float(self.predicted_costs[:n].min()) if self.predicted_costs.size else np.nan
 
 
 def action_probs(logits: np.ndarray) -> np.ndarray:
@@ -176,7 +178,8 @@ class Shield:
         def verdict(act: np.ndarray, reason: str, costs: np.ndarray) -> Verdict:
             return Verdict(
                 action=act.copy(), proposed=proposed, reason=reason, predicted_costs=costs,
-                first_actions=first, trajectories_evaluated=rows if steps_done else 0,
+                first_actions=first, check_rows=n,
+                trajectories_evaluated=rows if steps_done else 0,
                 steps_completed=steps_done, deadline_hit=hit,
                 elapsed_s=time.perf_counter() - t0,
             )

@@ -88,6 +88,11 @@ def test_exhaustive_overrides_to_lowest_cost_then_lowest_index() -> None:
     np.testing.assert_array_equal(v.action, ALL_ACTIONS[7])
     assert v.trajectories_evaluated == 10 + 81
     assert v.predicted_costs.shape == (91,)
+    # a* is also among the 81 candidates, but only the 10 check rows count as "check"
+    table[0] = 0.05
+    v = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits,
+                                                      np.random.default_rng(0))
+    assert v.check_rows == 10 and v.min_check_cost == pytest.approx(0.9)
 
 
 def test_tie_with_proposed_keeps_it() -> None:
