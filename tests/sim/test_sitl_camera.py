@@ -52,6 +52,22 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def test_sitl_imports_neither_torch_nor_onnxruntime() -> None:
+    code = (
+        "import sys, importlib\n"
+        "sys.modules['torch'] = None\n"
+        "sys.modules['onnxruntime'] = None\n"
+        "for m in ('sim.sitl', 'sim.sitl.camera', 'sim.sitl.publish', 'runtime.zenoh_io',"
+        " 'sim.cli'):\n"
+        "    importlib.import_module(m)\n"
+        "print('ok')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                       timeout=CLI_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
+
+
 def test_pose_from_ned_maps_local_frame_to_river_frame() -> None:
     p = pose_from_ned(3.0, -4.0, -5.5, math.radians(190.0))
     assert (p.north, p.east, p.altitude) == (3.0, -4.0, 5.5)
