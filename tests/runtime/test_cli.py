@@ -201,8 +201,10 @@ def test_check_command(bundle: Path, tmp_path: Path, capsys) -> None:
 
 
 def test_console_script_subprocess(bundle: Path, video: Path, tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", "--video", str(video), "--bundle",
-                        str(bundle), "--out", str(tmp_path / "o"), "--no-video-out"],
+    script = Path(sys.executable).parent / "cade-runtime"  # the installed console script
+    assert script.exists(), "pip install -e . registers cade-runtime"
+    r = subprocess.run([str(script), "--video", str(video), "--bundle", str(bundle), "--out",
+                        str(tmp_path / "o"), "--no-video-out"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "12/12" in r.stderr  # tqdm progress bar
