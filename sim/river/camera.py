@@ -305,8 +305,14 @@ class Camera:
 
     # --- renders -------------------------------------------------------------------------------
 
-    def _ground_water(self, world: RiverWorld, pose: Pose, rays: _Rays) -> np.ndarray:
-        """Whether each below-horizon ray hits water (the mask's hot path, float32 maths)."""
+    def _ground_cells(
+        self, world: RiverWorld, pose: Pose, rays: _Rays
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Raster cell coordinates (float32) where the below-horizon rays hit the ground.
+
+        The mask's hot path; the RGB render uses the same numbers, so both classify every
+        pixel identically.
+        """
         psi = math.radians(pose.yaw_deg)
         k = pose.altitude / RASTER_RES_M
         c, s = math.cos(psi) * k, math.sin(psi) * k
@@ -316,7 +322,7 @@ class Camera:
         fj = rays.g_fwd32 * s
         fj += rays.g_right32 * c
         fj += (pose.east - world.raster_origin[1]) / RASTER_RES_M
-        return world.water_cells(fi, fj)
+        return fi, fj
 
     def render_mask(self, world: RiverWorld, pose: Pose, size: int = MASK_SIZE) -> np.ndarray:
         """The water mask, bool (size, size): ray hits water before any bridge deck."""
@@ -324,7 +330,7 @@ class Camera:
         mask = np.zeros(size * size, dtype=bool)
         if pose.altitude <= 0.0:
             return mask.reshape(size, size)
-        mask[r.below] = self._ground_water(world, pose, r)
+        mask[r.below] = world.water_cells(*self._ground_cells(world, pose, r))
         for b in world.bridges:
             if pose.altitude <= b.bottom_m:
                 continue  # from below the deck, downward (ground) rays cannot hit it
@@ -350,7 +356,7 @@ class Camera:
         ge = np.zeros(n_px)
         if pose.altitude > 0.0:
             north, east = self.ground_points(pose, width, height)
-            cls = world.classify(north, east)
+            cls = world.classify_cells(*self._ground_cells(world, pose, r))
             label[r.below] = np.where(cls == WATER, _WATER, np.where(cls == BANK, _BANK, _GROUND))
             t[r.below] = r.g_t * pose.altitude
             gn[r.below], ge[r.below] = north, east

@@ -107,3 +107,21 @@ def test_camera_rejects_bad_parameters():
         Camera(pitch_deg=120.0)
     with pytest.raises(ValueError, match="size"):
         Camera().rays(0, 10)
+
+
+def test_mask_and_rgb_agree_around_bridges_from_any_pose():
+    # random poses near decks: below, level with and above them, beside and under them
+    cam, rng = Camera(), np.random.default_rng(0)
+    for seed in range(3):
+        world = RiverWorld.generate(seed, "hard")
+        for b in world.bridges:
+            for _ in range(12):
+                n, e, yaw = world.point_at(b.arc_m + rng.uniform(-30.0, 8.0))
+                pose = Pose(
+                    float(n) + rng.normal(0, 2),
+                    float(e) + rng.normal(0, 2),
+                    float(rng.uniform(0.5, 15.0)),
+                    float(yaw) + rng.normal(0, 30),
+                )
+                _, mask = cam.render_pair(world, pose, 128, 128)
+                np.testing.assert_array_equal(mask, cam.render_mask(world, pose))

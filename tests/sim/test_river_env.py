@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 import sim  # noqa: F401  (registers the ids)
 from runtime.contract import NOOP, Pose, StepSizes
@@ -33,6 +34,10 @@ def _env(**kw) -> RiverFollowEnv:
 def _put(env: RiverFollowEnv, arc: float, altitude: float, dyaw: float = 0.0) -> None:
     n, e, yaw = env.world.point_at(arc)
     env.pose = Pose(float(n), float(e), altitude, float(yaw) + dyaw)
+
+
+def test_passes_the_gymnasium_env_checker():
+    check_env(RiverFollowEnv(render_mode="rgb_array"), skip_render_check=True)
 
 
 def test_spaces_and_registration():
