@@ -106,9 +106,12 @@ class _Rays:
     """``g_right`` as float32."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class Camera:
-    """Forward camera pitched down by ``pitch_deg``, pinhole with the given fields of view."""
+    """Forward camera pitched down by ``pitch_deg``, pinhole with the given fields of view.
+
+    Frozen: the per-size ray and shading tables it caches stay valid.
+    """
 
     pitch_deg: float = DEFAULT_PITCH_DEG
     """Pitch below the horizontal (degrees)."""
@@ -116,9 +119,11 @@ class Camera:
     """Horizontal field of view (degrees)."""
     vfov_deg: float = DEFAULT_VFOV_DEG
     """Vertical field of view (degrees)."""
-    _cache: dict[tuple[int, int], _Rays] = field(default_factory=dict, init=False, repr=False)
+    _cache: dict[tuple[int, int], _Rays] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
     _tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = field(
-        default_factory=dict, init=False, repr=False
+        default_factory=dict, init=False, repr=False, compare=False
     )
 
     def __post_init__(self) -> None:
