@@ -58,6 +58,8 @@ SAFE_START_END_CLEARANCE_M = 30.0
 """Random safe poses start at least this far (arc) before the river's end."""
 SAFE_START_BRIDGE_CLEARANCE_M = (25.0, 10.0)
 """Random safe poses keep out of [bridge arc - first, bridge arc + second]."""
+SAFE_START_DECK_MARGIN_M = 3.0
+"""Random safe poses also keep this far from every deck box."""
 UAV_RADIUS_M = 0.3
 """The UAV collides with a bridge deck grown by this radius."""
 
@@ -74,6 +76,10 @@ BRIDGE_ARC_RANGE_M = (40.0, RIVER_LENGTH_M - 35.0)
 BRIDGE_MIN_SPACING_M = 45.0
 """... at least this far apart."""
 
+HALF_WIDTH_WAVELENGTH_M = (60.0, 160.0)
+"""The half-width varies as the mean of two sines with wavelengths drawn from this range."""
+CONTROL_EXTRA_POINTS = 3
+"""Control points beyond the river's length (the spline always reaches it)."""
 CONTROL_MAX_REL_HEADING_DEG = 70.0
 """The river's local direction stays within this angle of its initial direction (no loops)."""
 WATER, BANK, GROUND = 2, 1, 0
@@ -267,7 +273,7 @@ class RiverWorld:
         heading0 = rng.uniform(-180.0, 180.0)
         rel = 0.0
         pts = [np.zeros(2)]
-        n_ctrl = int(np.ceil(RIVER_LENGTH_M / p.control_spacing_m)) + 3
+        n_ctrl = int(np.ceil(RIVER_LENGTH_M / p.control_spacing_m)) + CONTROL_EXTRA_POINTS
         for _ in range(n_ctrl):
             if rng.random() < p.turn_probability:
                 delta = rng.choice([-1.0, 1.0]) * rng.uniform(*p.turn_deg)
@@ -283,14 +289,14 @@ class RiverWorld:
         dense = _catmull_rom(np.array(pts))
         seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
         dense_arc = np.concatenate([[0.0], np.cumsum(seg)])
-        if dense_arc[-1] < RIVER_LENGTH_M:  # cannot happen with the +3 control points
+        if dense_arc[-1] < RIVER_LENGTH_M:  # cannot happen with the extra control points
             raise RuntimeError("generated centreline is shorter than the river length")
         arc = np.arange(0.0, RIVER_LENGTH_M + 1e-9, SAMPLE_SPACING_M)
         centre = np.stack([np.interp(arc, dense_arc, dense[:, k]) for k in range(2)], axis=1)
 
         wave = np.zeros_like(arc)
         for _ in range(2):
-            wavelength = rng.uniform(60.0, 160.0)
+            wavelength = rng.uniform(*HALF_WIDTH_WAVELENGTH_M)
             wave += np.sin(2 * np.pi * arc / wavelength + rng.uniform(0, 2 * np.pi))
         half = np.maximum(p.half_width_m + p.half_width_amp_m * wave / 2, p.min_half_width_m)
 
@@ -483,12 +489,15 @@ class RiverWorld:
             tn, te = self.tangents[k]
             north = self.centreline[k, 0] - lateral * te
             east = self.centreline[k, 1] + lateral * tn
-            if not self.is_water(north, east):
-                continue
+            altitude = float(rng.uniform(*SAFE_ALTITUDE_RANGE_M))
+            if not self.is_water(north, east) or any(
+                b.contains(north, east, altitude, SAFE_START_DECK_MARGIN_M) for b in self.bridges
+            ):
+                continue  # (a deck can reach past its arc clearance in a tight bend)
             return Pose(
                 north=float(north),
                 east=float(east),
-                altitude=float(rng.uniform(*SAFE_ALTITUDE_RANGE_M)),
+                altitude=altitude,
                 yaw_deg=wrap_deg(
                     float(
                         self.tangent_yaw_deg[k]
