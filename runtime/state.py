@@ -20,6 +20,12 @@ LATENCY_WINDOW = 2000
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
 FRESH_FRAME_S = 2.0
 """A frame older than this (monotonic seconds since it was processed) is stale for ``/readyz``."""
+TRACK_WINDOW = 5000
+"""Waypoints (and vehicle positions) kept for the dashboard's map."""
+CONTROL_COMMANDS = ("hold", "land", "resume")
+"""Operator requests the live loop acts on (``POST /control/<command>``)."""
+CONTROL_HISTORY = 20
+"""Operator requests kept for ``/status``."""
 
 
 def percentiles(values: Any, qs: tuple[int, ...] = (50, 90, 99)) -> dict[str, float | None]:
@@ -48,6 +54,16 @@ class RuntimeState:
         self._last_frame_mono: float | None = None
         self._latency_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.finished = False
+        self.world: str | None = None
+        """``difficulty:seed`` of the simulated river the camera sees (the dashboard's map)."""
+        self._view: tuple[int, np.ndarray | None, np.ndarray | None] | None = None
+        self._view_seq = 0
+        self._track: deque[tuple[float, float]] = deque(maxlen=TRACK_WINDOW)
+        self._vehicle_track: deque[tuple[float, float]] = deque(maxlen=TRACK_WINDOW)
+        self._control_accepting = False
+        self._control_pending: deque[dict[str, Any]] = deque()
+        self._control_history: deque[dict[str, Any]] = deque(maxlen=CONTROL_HISTORY)
+        self._control_ids = 0
         self.registry = CollectorRegistry()
         self._m_frames = PromCounter("cade_frames", "Frames processed", registry=self.registry)
         self._m_overrides = PromCounter("cade_shield_overrides", "Shield overrides",
@@ -80,6 +96,12 @@ class RuntimeState:
             self._last_frame_mono = time.monotonic()
             self._latency_ms.append(lat["total"])
             self.actions[str(decision["action"])] += 1
+            wp = decision.get("waypoint")
+            if wp is not None:
+                self._track.append((wp["north"], wp["east"]))
+            vehicle = decision.get("vehicle") or {}
+            if vehicle.get("north") is not None and vehicle.get("east") is not None:
+                self._vehicle_track.append((vehicle["north"], vehicle["east"]))
             overridden = decision["shield"] is not None and decision["shield"]["overridden"]
             self.overrides += int(overridden)
             for f in decision["faults"]:
@@ -92,6 +114,65 @@ class RuntimeState:
             self._m_overrides.inc()
         for f in decision["faults"]:
             self._m_faults.labels(kind=f).inc()
+
+    def set_view(self, frame_id: int, rgb: np.ndarray | None, mask: np.ndarray | None) -> None:
+        """The latest camera image and water mask, for the dashboard. Keeps references only
+        (the caller must not modify the arrays afterwards); images are encoded on request."""
+        with self._lock:
+            self._view = (frame_id, rgb, mask)
+            self._view_seq += 1
+
+    def view(self) -> tuple[int, int, np.ndarray | None, np.ndarray | None] | None:
+        """``(sequence, frame_id, rgb, mask)`` of the latest :meth:`set_view`, or None."""
+        with self._lock:
+            return None if self._view is None else (self._view_seq, *self._view)
+
+    def track(self) -> dict[str, list[tuple[float, float]]]:
+        """North/east of the recent waypoints and of the measured vehicle positions."""
+        with self._lock:
+            return {"waypoints": list(self._track), "vehicle": list(self._vehicle_track)}
+
+    # --- operator control (the server enqueues, the live loop takes) --------------------------
+
+    def accept_control(self, accepting: bool) -> None:
+        """The live loop says whether it acts on operator requests (False: open loop, landed)."""
+        with self._lock:
+            self._control_accepting = accepting
+
+    def request_control(self, command: str, origin: str = "http") -> dict[str, Any]:
+        """Queue an operator request; raises ``ValueError`` for an unknown command and
+        ``RuntimeError`` when no live loop accepts requests."""
+        if command not in CONTROL_COMMANDS:
+            raise ValueError(f"unknown control command {command!r}; known: {CONTROL_COMMANDS}")
+        with self._lock:
+            if not self._control_accepting:
+                raise RuntimeError("no vehicle under control: the runtime is not flying "
+                                   f"(mode {self.mode})")
+            self._control_ids += 1
+            req = {"id": self._control_ids, "command": command, "origin": origin,
+                   "t_wall": time.time(), "status": "pending"}
+            self._control_pending.append(req)
+            self._control_history.append(req)
+            return dict(req)
+
+    def take_control_requests(self) -> list[dict[str, Any]]:
+        """The pending operator requests, oldest first (the live loop calls this every tick and
+        acts on them in order); they are marked ``taken``."""
+        with self._lock:
+            out = []
+            while self._control_pending:
+                req = self._control_pending.popleft()
+                req["status"] = "taken"
+                out.append(dict(req))
+            return out
+
+    def control_status(self) -> dict[str, Any]:
+        with self._lock:
+            return self._control_info()
+
+    def _control_info(self) -> dict[str, Any]:
+        return {"accepting": self._control_accepting, "pending": len(self._control_pending),
+                "requests": [dict(r) for r in self._control_history]}
 
     def record_fault(self, kind: str) -> None:
         """A fault outside a decision (e.g. the source failed)."""
@@ -130,4 +211,7 @@ class RuntimeState:
                 "faults": dict(self.faults),
                 "finished": self.finished,
                 "last_decision": self.last_decision,
+                "world": self.world,
+                "view_seq": self._view_seq,
+                "control": self._control_info(),
             }
