@@ -33,6 +33,7 @@ import json
 import math
 import os
 import select
+import signal
 import sys
 import threading
 import time
@@ -90,6 +91,8 @@ HOME = (40.4259, -86.9081, 180.0)
 EARTH_RADIUS_M = 6378137.0
 PHYSICS_HZ = 100.0
 """Integration rate of the dynamics (wall)."""
+MAX_STEP_S = 0.1
+"""Longest wall time integrated in one step (after a pause the vehicle does not jump)."""
 STREAM_HZ = {
     "HEARTBEAT": 1.0, "LOCAL_POSITION_NED": 30.0, "ATTITUDE": 30.0,
     "GLOBAL_POSITION_INT": 10.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 2.0,
@@ -238,7 +241,8 @@ class StandInVehicle:
         fds = [link.fd for link in self.links]
         while not self._stop.is_set():
             now = time.monotonic()
-            self._physics((now - last) * self.speedup, now)
+            # a paused process (SIGSTOP in the link-loss tests) must not jump on resume
+            self._physics(min(now - last, MAX_STEP_S) * self.speedup, now)
             last = now
             self._stream(now)
             timeout = max(0.0, 1.0 / PHYSICS_HZ - (time.monotonic() - now))
@@ -537,7 +541,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="MAVLink stand-in quadrotor that answers MAVSDK like PX4",
         description="A point-mass quadrotor speaking MAVLink 2 like PX4 (heartbeat, modes, "
         "arm, takeoff, land, offboard position setpoints, telemetry). Point the runtime's "
-        "--mavsdk udpin://0.0.0.0:14540 at it with --connect udpout:127.0.0.1:14540.",
+        "--mavsdk udpin://0.0.0.0:14540 at it with --connect udpout:127.0.0.1:14540. "
+        "SIGUSR1 drops the radio link (nothing sent or read), SIGUSR2 restores it.",
     )
     p.add_argument("--connect", action="append", metavar="URL",
                    help=f"pymavlink URL (repeatable; default {DEFAULT_CONNECT})")
@@ -573,6 +578,9 @@ def run(args: argparse.Namespace) -> int:
                              deny_offboard=args.deny_offboard, log_path=args.log)
     print(f"cade-sim vehicle: PX4 stand-in on {', '.join(urls)} (speedup {args.speedup:g})",
           file=sys.stderr)
+    # SIGUSR1 drops the radio link, SIGUSR2 restores it (link-loss drills; the vehicle flies on)
+    signal.signal(signal.SIGUSR1, lambda *_: vehicle.set_link(False))
+    signal.signal(signal.SIGUSR2, lambda *_: vehicle.set_link(True))
     vehicle.start()
     try:
         t_end = None if args.duration is None else time.monotonic() + args.duration

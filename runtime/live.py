@@ -1,0 +1,521 @@
+"""Live flight: the 20 Hz loop between a live frame source and the MAVSDK vehicle link.
+
+    cade-runtime --zenoh [CONFIG] --mavsdk udpin://0.0.0.0:14540 [--bundle DIR] [--out DIR]
+                 [--rate 20] [--altitude 5] [--duration S] [--time-scale K] [--gt-mask]
+                 [--http 127.0.0.1:8080] [--land-at-end] [zenoh flags]
+
+Every tick (``rate_hz``, simulation time) the loop takes the newest frame (never a queue),
+checks the watchdog inputs, and — while the watchdog is NOMINAL — runs one decision:
+
+* when the vehicle reached the commanded waypoint (``LinkConfig.reach_tolerance_*``) or
+  ``waypoint_timeout_s`` passed, the policy steps once (its GRU advances, as in training) and
+  the next waypoint is ``apply_action(commanded pose, action)`` (:class:`DecisionLoop`);
+* otherwise, on a new frame, the shield re-checks the pending action with the newest
+  observation (no GRU step); when it now picks another action, the current waypoint is
+  re-targeted to ``apply_action(base pose, new action)`` from the same base pose.
+
+A tick whose work overruns its period is a deadline miss (counted; consecutive misses are a
+watchdog fault). The watchdog (:mod:`runtime.watchdog`) holds the vehicle at its current
+position on any fault and lands it when the fault persists; after a link loss the offboard mode
+is restarted (setpoint stream + start with retries) before it recovers. SIGINT (or the end of
+``--duration``) commands a hold, switches PX4 to Hold mode and exits cleanly.
+
+``time_scale`` K runs the loop's clock K times faster than wall time (tick period, waypoint
+timeout, watchdog limits): for the stand-in vehicle's ``--speedup K`` in closed-loop tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.contract import Pose
+from runtime.loop import Decision, DecisionLoop
+from runtime.record import DecisionRecorder
+from runtime.state import RuntimeState, percentiles
+from runtime.vehicle import LinkConfig, VehicleError, VehicleLink
+from runtime.watchdog import (
+    DEADLINE_MISSES,
+    FRAME_STALE,
+    HOLD,
+    LAND,
+    LINK_LOST,
+    MODEL_FAULT,
+    NAN_OUTPUT,
+    NOMINAL,
+    OFFBOARD_LOST,
+    Transition,
+    Watchdog,
+    WatchdogConfig,
+)
+
+PROG = "cade-runtime"
+EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """Settings of the live loop (times in simulation seconds unless noted)."""
+
+    rate_hz: float = 20.0
+    """Loop rate."""
+    altitude_m: float = 5.0
+    """Start altitude of the offboard climb (the river world's cruise altitude)."""
+    waypoint_timeout_s: float = 3.0
+    """The policy steps again after this long even if the waypoint was not reached."""
+    duration_s: float | None = None
+    """Stop (hold) after this long in flight; None runs until SIGINT."""
+    time_scale: float = 1.0
+    """Simulation seconds per wall second (1 on a real vehicle)."""
+    first_frame_timeout_s: float = 15.0
+    """Wall seconds to wait for the first camera frame before take-off."""
+    land_at_end: bool = False
+    """Land (instead of hold) at the end of ``duration_s`` or on SIGINT."""
+
+    def __post_init__(self) -> None:
+        if not (self.rate_hz > 0 and self.time_scale > 0 and self.waypoint_timeout_s > 0):
+            raise ValueError("rate_hz, time_scale and waypoint_timeout_s must be positive")
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+
+
+@dataclass
+class LiveStats:
+    ticks: int = 0
+    decisions: int = 0
+    waypoints: int = 0
+    retargets: int = 0
+    deadline_misses: int = 0
+    stale_ticks: int = 0
+    hold_ticks: int = 0
+    offboard_restarts: int = 0
+    tick_ms: list[float] = field(default_factory=list)
+    """Work time of each tick in wall milliseconds (the deadline is the wall period)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ticks": self.ticks, "decisions": self.decisions, "waypoints": self.waypoints,
+                "retargets": self.retargets, "deadline_misses": self.deadline_misses,
+                "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
+                "offboard_restarts": self.offboard_restarts,
+                "tick_ms": percentiles(self.tick_ms[-20000:])}
+
+
+def _pose_dict(p: Pose | None) -> dict[str, float] | None:
+    if p is None:
+        return None
+    return {"north": p.north, "east": p.east, "altitude": p.altitude, "yaw_deg": p.yaw_deg}
+
+
+class LiveRunner:
+    """Runs the live loop: take-off, ticks, watchdog, clean stop."""
+
+    def __init__(
+        self,
+        loop: DecisionLoop,
+        source: Any,
+        vehicle: VehicleLink,
+        state: RuntimeState,
+        recorder: DecisionRecorder,
+        config: LiveConfig | None = None,
+        watchdog_config: WatchdogConfig | None = None,
+        publisher: Any = None,
+    ) -> None:
+        self.loop, self.source, self.vehicle = loop, source, vehicle
+        self.state, self.recorder, self.publisher = state, recorder, publisher
+        self.config = config or LiveConfig()
+        self.stats = LiveStats()
+        self.watchdog = Watchdog(watchdog_config, on_hold=self._on_hold,
+                                 on_land=self.vehicle.land_blocking,
+                                 on_transition=self._on_transition,
+                                 time_scale=self.config.time_scale)
+        self._stop = asyncio.Event()
+        self._transitions: list[Transition] = []
+        self._last_frame_id: int | None = None
+        self._last_frame_t: float | None = None
+        self._base: Pose | None = None
+        self._executing: np.ndarray | None = None
+        self._wp_started = 0.0
+        self._misses_in_row = 0
+        self._offboard_task: asyncio.Task | None = None
+        self._offboard_unconfirmed = False
+        """Set on a link loss: offboard is restarted (not trusted from old telemetry)."""
+        self.stop_reason: str | None = None
+        self.error: str | None = None
+        self._aloop: asyncio.AbstractEventLoop | None = None
+        self.flying = False
+        """True from the end of the climb until the loop stops."""
+
+    # --- clock and callbacks -----------------------------------------------------------------
+
+    def now(self) -> float:
+        return time.monotonic() * self.config.time_scale
+
+    def _on_hold(self) -> None:
+        self.vehicle.hold_here()
+        self._base = self.vehicle.commanded
+
+    def _on_transition(self, tr: Transition) -> None:
+        self._transitions.append(tr)  # written by the loop (the recorder is not thread-safe)
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Stop after the current tick (call on the event loop's thread)."""
+        self.stop_reason = self.stop_reason or reason
+        self._stop.set()
+
+    def request_stop_threadsafe(self, reason: str = "stop requested") -> None:
+        """:meth:`request_stop` from another thread (tests, embedding applications)."""
+        aloop = self._aloop
+        if aloop is None or aloop.is_closed():
+            self.stop_reason = self.stop_reason or reason
+            return
+        with contextlib.suppress(RuntimeError):  # closed meanwhile: the run is over anyway
+            aloop.call_soon_threadsafe(self.request_stop, reason)
+
+    # --- status ------------------------------------------------------------------------------
+
+    def live_info(self) -> dict[str, Any]:
+        return {"camera": self.source.info(), "vehicle": self.vehicle.telemetry.to_dict(),
+                "setpoint": _pose_dict(self.vehicle.commanded),
+                "watchdog": self.watchdog.info(), "loop": self.stats.to_dict(),
+                "time_scale": self.config.time_scale}
+
+    def _publish_status(self, force: bool = False) -> None:
+        self.state.set_source(self.live_info(), f"live:{self.watchdog.state}")
+        if self.publisher is not None:
+            self.publisher.publish_status(self.state.status(), force=force)
+
+    def _flush_transitions(self) -> None:
+        while self._transitions:
+            tr = self._transitions.pop(0)
+            line = {"event": "watchdog", "t_wall": time.time(), **tr.to_dict(),
+                    "pose": _pose_dict(self.vehicle.telemetry.pose)}
+            self.recorder.write(line)
+            for f in tr.faults:
+                self.state.record_fault(f"watchdog:{f}")
+            self._publish_status(force=True)
+
+    # --- one tick ----------------------------------------------------------------------------
+
+    def _fresh_frame(self, now: float) -> Any:
+        frame = self.source.latest()
+        if frame is None:
+            return None
+        if frame.id != self._last_frame_id or self._last_frame_t is None:
+            self._last_frame_id, self._last_frame_t = frame.id, now
+            frame_new = True
+        else:
+            frame_new = False
+        if now - self._last_frame_t > self.watchdog.config.frame_age_limit_s:
+            return None
+        return frame, frame_new
+
+    def _decide(self, frame: Any, frame_new: bool, now: float, faults: set[str]) -> None:
+        v = self.vehicle
+        commanded = v.commanded
+        assert commanded is not None
+        new_wp = v.reached(commanded) or now - self._wp_started >= self.config.waypoint_timeout_s
+        if not new_wp and not frame_new:
+            return
+        try:
+            if new_wp:
+                self.loop.pose = commanded
+                d = self.loop.step(frame, new_waypoint=True)
+            else:
+                assert self._base is not None
+                self.loop.pose = self._base
+                d = self.loop.step(frame, new_waypoint=False)
+        except Exception as e:  # a model raised: hold (watchdog), say why in the record
+            self.state.record_fault(f"decision: {type(e).__name__}")
+            faults.add(MODEL_FAULT)
+            return
+        self.stats.decisions += 1
+        if d.faults:
+            faults.add(NAN_OUTPUT if any("finite" in f for f in d.faults) else MODEL_FAULT)
+        retarget = False
+        if new_wp and not d.faults:
+            self._base, self._executing, self._wp_started = commanded, d.action, now
+            v.command(d.waypoint)
+            self.stats.waypoints += 1
+        elif not d.faults and self._executing is not None and \
+                not np.array_equal(d.action, self._executing):
+            self._executing = d.action
+            self.loop.prev_action = d.action
+            v.command(d.waypoint)
+            self.stats.retargets += 1
+            retarget = True
+        self._record(d, new_wp, retarget, now)
+
+    def _record(self, d: Decision, new_wp: bool, retarget: bool, now: float) -> None:
+        line = d.record()
+        line.update({
+            "t_sim": now, "new_waypoint": new_wp, "retarget": retarget,
+            "setpoint": _pose_dict(self.vehicle.commanded),
+            "vehicle": self.vehicle.telemetry.to_dict(), "watchdog": self.watchdog.state,
+        })
+        self.recorder.write(line)
+        self.state.record_decision(line)
+        if self.publisher is not None:
+            self.publisher.publish_decision(line)
+
+    async def _restart_offboard(self) -> None:
+        pose = self.vehicle.hold_here()
+        if pose is None:
+            return
+        self.stats.offboard_restarts += 1
+        try:
+            await self.vehicle.start_offboard(pose)
+            self._offboard_unconfirmed = False
+        except VehicleError as e:
+            self.state.record_fault("offboard_restart")
+            self.error = str(e)
+
+    def tick(self) -> None:
+        now = self.now()
+        self.stats.ticks += 1
+        self.watchdog.beat()
+        faults: set[str] = set()
+        tel = self.vehicle.telemetry
+        if not tel.connected:
+            faults.add(LINK_LOST)
+            self._offboard_unconfirmed = True  # the mode we last heard of may be stale
+        elif (tel.flight_mode != "OFFBOARD" or self._offboard_unconfirmed) and \
+                self.watchdog.state != LAND:
+            faults.add(OFFBOARD_LOST)
+        if self._misses_in_row >= self.watchdog.config.deadline_miss_limit:
+            faults.add(DEADLINE_MISSES)
+        got = self._fresh_frame(now)
+        if got is None:
+            faults.add(FRAME_STALE)
+            self.stats.stale_ticks += 1
+        elif self.watchdog.state == NOMINAL and not faults:
+            self._decide(*got, now, faults)
+        state = self.watchdog.update(faults)
+        if state == HOLD:
+            self.stats.hold_ticks += 1
+            if (OFFBOARD_LOST in faults and LINK_LOST not in faults
+                    and (self._offboard_task is None or self._offboard_task.done())):
+                self._offboard_task = asyncio.create_task(self._restart_offboard())
+        if state == NOMINAL and self._executing is None and self._base is None:
+            self._base = self.vehicle.commanded
+        self._flush_transitions()
+
+    # --- the run -----------------------------------------------------------------------------
+
+    async def wait_first_frame(self) -> None:
+        deadline = time.monotonic() + self.config.first_frame_timeout_s
+        while self.source.latest() is None:
+            if time.monotonic() > deadline or self._stop.is_set():
+                raise VehicleError(f"no camera frame within {self.config.first_frame_timeout_s:g}"
+                                   " s: is the camera publishing on the expected key?")
+            await asyncio.sleep(0.02)
+
+    async def run(self, connect: bool = True) -> LiveStats:
+        c = self.config
+        v = self.vehicle
+        self._aloop = asyncio.get_running_loop()
+        if self.stop_reason is not None:
+            return self.stats
+        if connect:
+            await v.connect()
+        await self.wait_first_frame()
+        start = await v.take_off(c.altitude_m, speedup=c.time_scale)
+        self.loop.pose = start
+        self._base = start
+        self._wp_started = self.now()
+        self.watchdog.start()
+        self.flying = True
+        period = 1.0 / (c.rate_hz * c.time_scale)
+        t_end = None if c.duration_s is None else self.now() + c.duration_s
+        next_t = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                if self.watchdog.state == LAND and not v.telemetry.armed:
+                    self.request_stop("landed by the watchdog")
+                    break
+                if t_end is not None and self.now() >= t_end:
+                    self.request_stop("duration reached")
+                    break
+                t0 = time.monotonic()
+                self.tick()
+                work = time.monotonic() - t0
+                self.stats.tick_ms.append(work * 1e3)
+                if work > period:
+                    self.stats.deadline_misses += 1
+                    self._misses_in_row += 1
+                else:
+                    self._misses_in_row = 0
+                self._publish_status()
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay < 0:
+                    next_t = time.monotonic()  # do not try to catch up missed ticks
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), max(0.0, delay))
+        finally:
+            self.flying = False
+            self.watchdog.stop()
+            await self._finish()
+        return self.stats
+
+    async def _finish(self) -> None:
+        v = self.vehicle
+        if self._offboard_task is not None and not self._offboard_task.done():
+            self._offboard_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._offboard_task
+        if self.watchdog.state != LAND and v.telemetry.connected:
+            try:
+                if self.config.land_at_end:
+                    await v.land()
+                else:
+                    v.hold_here()
+                    await v.hold_mode()
+            except (VehicleError, TimeoutError) as e:
+                self.error = self.error or f"final hold/land: {e}"
+        self._flush_transitions()
+        self.recorder.write({"event": "stop", "t_wall": time.time(),
+                             "reason": self.stop_reason, "stats": self.stats.to_dict(),
+                             "watchdog": self.watchdog.info(),
+                             "pose": _pose_dict(v.telemetry.pose)})
+        self.state.finished = True
+        self._publish_status(force=True)
+
+
+# --- CLI ---------------------------------------------------------------------------------------
+
+
+def parser() -> argparse.ArgumentParser:
+    from runtime.cli import _Parser, _positive_float
+    from runtime.zenoh_io import add_zenoh_arguments
+
+    p = _Parser(prog=PROG, description="Live flight: frames from Zenoh, waypoints to PX4 over "
+                "MAVSDK offboard, with the shield and the watchdog.")
+    p.add_argument("--zenoh", nargs="?", const="", metavar="CONFIG", required=True,
+                   help="live frames from Zenoh (optional settings file, same as --zenoh-config)")
+    p.add_argument("--mavsdk", required=True, metavar="URL",
+                   help="MAVSDK connection, e.g. udpin://0.0.0.0:14540 (PX4 SITL's offboard port)")
+    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
+    p.add_argument("--out", type=Path, default=Path("cade-out/live"), help="record folder")
+    p.add_argument("--rate", type=_positive_float, default=20.0, help="loop rate, Hz")
+    p.add_argument("--altitude", type=_positive_float, default=5.0, help="start altitude, m")
+    p.add_argument("--duration", type=_positive_float, help="flight time (sim s), then hold")
+    p.add_argument("--time-scale", type=_positive_float, default=1.0,
+                   help="sim seconds per wall second (match the stand-in's --speedup)")
+    p.add_argument("--waypoint-timeout", type=_positive_float, default=3.0,
+                   help="policy steps again after this many seconds without reaching")
+    p.add_argument("--frame-age-limit", type=_positive_float, default=0.5,
+                   help="watchdog: hold when the newest frame is older (s)")
+    p.add_argument("--land-after", type=_positive_float, default=10.0,
+                   help="watchdog: land after this long of persistent fault (s)")
+    p.add_argument("--no-recover", action="store_true",
+                   help="watchdog: stay in hold after a fault clears")
+    p.add_argument("--land-at-end", action="store_true", help="land at the end, not hold")
+    p.add_argument("--gt-mask", action="store_true",
+                   help="perceive from the simulator's ground-truth mask key (no segmenter)")
+    p.add_argument("--shield", choices=("on", "off"), default="on")
+    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz /readyz /status /metrics")
+    p.add_argument("--seed", type=int, default=0)
+    add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: list[str]) -> int:
+    from runtime.bundle import BundleError, load_bundle
+    from runtime.cli import _build_shield, default_bundle_path
+    from runtime.models import Policy, Segmenter
+    from runtime.perception import Perception
+    from runtime.zenoh_io import (
+        DecisionPublisher,
+        ZenohFrameSource,
+        open_session,
+        settings_from_args,
+    )
+    from server.app import parse_bind, start_server
+
+    args = parser().parse_args(argv)
+    if args.zenoh and args.zenoh_config is None:
+        args.zenoh_config = Path(args.zenoh)
+
+    def fail(code: int, msg: str) -> int:
+        print(f"{PROG}: error: {msg}", file=sys.stderr)
+        return code
+
+    try:
+        settings = settings_from_args(args)
+        http = parse_bind(args.http) if args.http else None
+        vehicle = VehicleLink(args.mavsdk, LinkConfig())
+        config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
+                            time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
+                            land_at_end=args.land_at_end)
+        wconfig = WatchdogConfig(frame_age_limit_s=args.frame_age_limit,
+                                 land_after_s=args.land_after, recover=not args.no_recover)
+    except (ValueError, OSError) as e:
+        return fail(EXIT_INPUT, str(e))
+    bundle_path = args.bundle or default_bundle_path()
+    try:
+        bundle = load_bundle(bundle_path)
+    except BundleError as e:
+        return fail(EXIT_BUNDLE, str(e))
+    if not args.gt_mask and not bundle.has_segmenter:
+        return fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB frames need "
+                    "one (or pass --gt-mask in simulation)")
+    seg = Segmenter(bundle) if bundle.has_segmenter and not args.gt_mask else None
+    loop = DecisionLoop(Perception(seg), Policy(bundle), _build_shield(args, bundle),
+                        bundle.manifest.action.step_sizes, carry_gru=True, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    state = RuntimeState()
+    state.set_bundle(bundle.info())
+    try:
+        session = open_session(settings)
+    except ValueError as e:
+        return fail(EXIT_INPUT, str(e))
+    server = None
+    with session, DecisionRecorder(args.out / "decisions.jsonl") as rec:
+        source = ZenohFrameSource(session, settings, "mask" if args.gt_mask else "camera")
+        publisher = DecisionPublisher(session, settings)
+        if http is not None:
+            server = start_server(state, *http)
+            print(f"{PROG}: serving {server.url}", file=sys.stderr)
+        runner = LiveRunner(loop, source, vehicle, state, rec, config, wconfig, publisher)
+        code = asyncio.run(_run_with_signals(runner))
+        source.close()
+        publisher.close()
+        if server is not None:
+            server.stop()
+    s = runner.stats.to_dict()
+    (args.out / "summary.json").write_text(json.dumps(
+        {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
+         "watchdog": runner.watchdog.info()}, indent=2) + "\n")
+    lat = s["tick_ms"]
+    print(f"ticks {s['ticks']}  waypoints {s['waypoints']}  deadline misses "
+          f"{s['deadline_misses']}  tick p99 {lat['p99'] or 0:.2f} ms  watchdog "
+          f"{runner.watchdog.state}  stopped: {runner.stop_reason}")
+    if runner.error:
+        print(f"{PROG}: error: {runner.error}", file=sys.stderr)
+    return code
+
+
+async def _run_with_signals(runner: LiveRunner) -> int:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, runner.request_stop, f"signal {sig.name}")
+    try:
+        await runner.run()
+        return EXIT_FAULT if runner.error else EXIT_OK
+    except VehicleError as e:
+        runner.error = str(e)
+        return EXIT_FAULT
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        await runner.vehicle.close()

@@ -1,0 +1,191 @@
+"""Live-loop fault tests on the loopback rig (``cade-sim vehicle`` + ``cade-sim camera``).
+
+Each test flies the rig of ``tests/test_closed_loop.py`` with a crafted bundle (a policy that
+flies forward, the sim's ground-truth mask as perception) and injects one kind of fault.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.vehicle import LinkConfig, VehicleError
+from runtime.watchdog import FRAME_STALE, HOLD, LINK_LOST, LOOP_STALLED, NOMINAL, WatchdogConfig
+from tests.runtime.bundle_factory import make_bundle, policy_onnx
+from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
+
+pytestmark = pytest.mark.timeout(180)
+SPEEDUP = 2.0
+FRAME_AGE_LIMIT_S = 0.5
+
+
+@pytest.fixture(scope="module")
+def forward_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bias = np.zeros(12)
+    bias[[1, 4, 6, 10]] = 10.0  # vertical hold, yaw hold, forward, lateral hold
+    return make_bundle(tmp_path_factory.mktemp("bundle") / "b",
+                       policy=policy_onnx(logit_bias=bias))
+
+
+def _rig(tmp: Path, bundle: Path, **kw) -> Rig:
+    opts = RigOptions(bundle, difficulty="easy", seed=1003, speedup=SPEEDUP, gt_mask=True,
+                      shield=False, watchdog=WatchdogConfig(frame_age_limit_s=FRAME_AGE_LIMIT_S,
+                                                            land_after_s=30.0), **kw)
+    return Rig(tmp, opts).start()
+
+
+def _transitions(rig: Rig) -> list:
+    return list(rig.runner.watchdog.transitions)
+
+
+def _dist(a, b) -> float:
+    return math.dist((a.north, a.east, a.altitude), (b.north, b.east, b.altitude))
+
+
+def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_bundle: Path):
+    from runtime.zenoh_io import FrameHeader, mask_key, open_session
+
+    rig = _rig(tmp_path, forward_bundle)
+    try:
+        rig.wait_flying()
+        rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
+        # 1. the camera feed stops -> HOLD within 250 ms after the frame-age limit
+        rig.pause("camera")
+        rig.wait_until(lambda: rig.runner.watchdog.state == HOLD, 5, "hold on a stale feed")
+        tr = _transitions(rig)[-1]
+        assert FRAME_STALE in tr.faults
+        late = tr.t - rig.runner._last_frame_t - FRAME_AGE_LIMIT_S
+        assert 0.0 <= late <= 0.25, late
+        held = rig.link.commanded
+        here = rig.link.telemetry.pose
+        assert held is not None and here is not None and _dist(held, here) < 0.5
+        time.sleep(1.0 / SPEEDUP)
+        assert _dist(rig.link.telemetry.pose, held) < 0.3  # it stays there
+        # 2. corrupt JPEG and wrong-size raw payloads are dropped and counted
+        ticks = rig.runner.stats.ticks
+        before = rig.source.counters.dropped_corrupt
+        with open_session(rig.settings.with_overrides(listen=(),
+                                                      connect=rig.settings.listen)) as s:
+            assert rig.source.key == mask_key(rig.settings.vehicle, rig.settings.camera)
+            bad = FrameHeader(10_000, time.time(), "jpeg", 128, 128, 1).to_bytes()
+            raw = FrameHeader(10_001, time.time(), "raw", 128, 128, 1).to_bytes()
+            pub = s.declare_publisher(rig.source.key)
+            deadline = time.monotonic() + 5
+            while rig.source.counters.dropped_corrupt < before + 2:
+                assert time.monotonic() < deadline, rig.source.counters
+                pub.put(b"\xff\xd8 not a jpeg", attachment=bad)
+                time.sleep(0.1)
+                pub.put(b"\x00" * 100, attachment=raw)
+                time.sleep(0.1)
+        assert rig.runner.stats.ticks > ticks and not rig.runtime_done()
+        # 3. the feed returns -> NOMINAL again, the policy steps again
+        rig.resume("camera")
+        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery")
+        wps = rig.runner.stats.waypoints
+        rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "a waypoint after recovery")
+        # 4. a stalled loop (a decision that blocks) -> the monitor thread commands the hold
+        step = rig.runner.loop.step
+
+        def slow_step(*a, **k):
+            time.sleep(1.0)
+            rig.runner.loop.step = step
+            return step(*a, **k)
+
+        rig.runner.loop.step = slow_step
+        rig.wait_until(lambda: any(LOOP_STALLED in t.faults for t in _transitions(rig)), 10,
+                       "hold on a stalled loop")
+        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery after stall")
+    finally:
+        rig.close()
+    events = [r for r in rig.records() if r.get("event") == "watchdog"]
+    assert [e["to"] for e in events][:2] == [HOLD, NOMINAL]
+    assert rig.state.status()["faults"].get("watchdog:frame_stale", 0) >= 1
+
+
+def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundle: Path):
+    rig = _rig(tmp_path, forward_bundle)
+    try:
+        rig.wait_flying()
+        rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
+        rig.set_link(False)
+        rig.wait_until(lambda: rig.runner.watchdog.state == HOLD, 10, "hold on link loss")
+        rig.wait_until(lambda: LINK_LOST in rig.runner.watchdog.faults, 10, "link lost")
+        rig.set_link(True)
+        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 20, "recovery")
+        assert rig.runner.stats.offboard_restarts >= 1
+        assert rig.link.telemetry.flight_mode == "OFFBOARD"
+        wps = rig.runner.stats.waypoints
+        rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "flying again")
+    finally:
+        rig.close()
+    faults = {f for t in rig.runner.watchdog.transitions for f in t.faults}
+    assert LINK_LOST in faults
+    modes = [json.loads(line)["mode"] for line in (tmp_path / "vehicle.jsonl").open()]
+    changes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
+    # PX4's own offboard-loss failsafe (setpoints stopped arriving), then offboard again
+    assert changes[-3:] == ["OFFBOARD", "AUTO.LOITER", "OFFBOARD"] or \
+        changes[-4:-1] == ["OFFBOARD", "AUTO.LOITER", "OFFBOARD"], changes
+
+
+def test_offboard_denied_retries_then_fails_clearly(tmp_path: Path, forward_bundle: Path):
+    rig = _rig(tmp_path, forward_bundle, deny_offboard=True,
+               link=LinkConfig(offboard_retries=3, retry_backoff_s=0.1))
+    try:
+        rig.wait_until(rig.runtime_done, 60, "the refused start")
+    finally:
+        with pytest.raises(VehicleError, match="offboard start refused 3 times") as e:
+            rig.close()
+    assert "COMMAND_DENIED" in str(e.value)
+    assert rig.link.offboard_attempts == 3
+
+
+def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Path):
+    """The real ``cade-runtime --zenoh --mavsdk`` CLI against the sim processes."""
+    from runtime.zenoh_io import free_tcp_port
+
+    mav, cam, zport = free_udp_port(), free_udp_port(), free_tcp_port()
+    river = ["--difficulty", "easy", "--seed", "1003"]
+    vehicle_log = tmp_path / "vehicle.jsonl"
+    procs = [
+        subprocess.Popen([str(SIM), "vehicle", "--connect", f"udpout:127.0.0.1:{mav}",
+                          "--connect", f"udpout:127.0.0.1:{cam}", "--speedup", str(SPEEDUP),
+                          "--log", str(vehicle_log), *river], stderr=subprocess.DEVNULL),
+        subprocess.Popen([str(SIM), "camera", "--mavlink", f"udpin:127.0.0.1:{cam}", *river,
+                          "--rate", "40", "--listen", "tcp/127.0.0.1:0", "--connect",
+                          f"tcp/127.0.0.1:{zport}"], stderr=subprocess.DEVNULL),
+    ]
+    out = tmp_path / "live"
+    runtime = subprocess.Popen(
+        [str(SIM.parent / "cade-runtime"), "--zenoh", "--mavsdk", f"udpin://127.0.0.1:{mav}",
+         "--bundle", str(forward_bundle), "--gt-mask", "--shield", "off", "--out", str(out),
+         "--time-scale", str(SPEEDUP), "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        rec = out / "decisions.jsonl"
+        while not (rec.exists() and sum(1 for _ in rec.open()) >= 20):
+            assert runtime.poll() is None, runtime.communicate()
+            assert time.monotonic() < deadline, "the CLI never started flying"
+            time.sleep(0.1)
+        runtime.send_signal(signal.SIGINT)
+        stdout, stderr = runtime.communicate(timeout=30)
+    finally:
+        if runtime.poll() is None:
+            runtime.kill()
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            p.wait(timeout=10)
+    assert runtime.returncode == 0, stderr
+    assert "stopped: signal SIGINT" in stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop_reason"] == "signal SIGINT" and summary["error"] is None
+    last = json.loads(vehicle_log.read_text().splitlines()[-1])
+    assert last["mode"] == "AUTO.LOITER" and last["armed"] and last["altitude"] > 4.0
