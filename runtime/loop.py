@@ -11,12 +11,17 @@ paper's real-video study does. The pose is dead-reckoned from the executed actio
 
 Faults (non-finite segmenter / policy / shield outputs) make the executed action the no-op
 (hold) and are listed in the decision's ``faults``.
+
+Every decision records its ``inputs`` (``new_waypoint``, whether the policy stepped, the
+previous action it was given, the GRU mode and the sampling generator's state before the step)
+and its base ``pose``; the first decision also records the loop's ``run`` settings. With the
+observation that is all ``runtime.replay`` needs to re-run the decision exactly.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -42,6 +47,8 @@ class Decision:
     waypoint: Pose
     latency_ms: dict[str, float]
     faults: list[str] = field(default_factory=list)
+    inputs: dict[str, Any] = field(default_factory=dict)
+    """What a replay needs besides the observation (see the module docstring)."""
 
     def record(self) -> dict[str, Any]:
         """The decision-record line (JSON-ready)."""
@@ -70,12 +77,39 @@ class Decision:
             },
             "action": self.action.tolist(),
             "action_names": action_names(self.action),
+            "pose": {"north": self.pose.north, "east": self.pose.east,
+                     "altitude": self.pose.altitude, "yaw_deg": self.pose.yaw_deg},
+            "inputs": self.inputs,
             "waypoint": {"north": self.waypoint.north, "east": self.waypoint.east,
                          "altitude": self.waypoint.altitude, "yaw_deg": self.waypoint.yaw_deg},
             "latency_ms": {k: round(x, 4) for k, x in self.latency_ms.items()},
             "faults": list(self.faults),
             **({"file": self.frame.meta["file"]} if "file" in self.frame.meta else {}),
         }
+
+
+def encode_rng(rng: np.random.Generator) -> str:
+    """The generator's exact state as text: ``"PCG64:<state>:<inc>:<has_uint32>:<uinteger>"``."""
+    st = rng.bit_generator.state
+    if st["bit_generator"] != "PCG64":
+        raise ValueError(f"only PCG64 generators are recorded, got {st['bit_generator']}")
+    return (f"PCG64:{st['state']['state']:x}:{st['state']['inc']:x}:{st['has_uint32']}:"
+            f"{st['uinteger']}")
+
+
+def decode_rng(text: str) -> np.random.Generator:
+    """Inverse of :func:`encode_rng`."""
+    try:
+        name, state, inc, has, uint = text.split(":")
+        st = {"bit_generator": name, "state": {"state": int(state, 16), "inc": int(inc, 16)},
+              "has_uint32": int(has), "uinteger": int(uint)}
+    except (ValueError, AttributeError):
+        raise ValueError(f"not a recorded generator state: {text!r}") from None
+    if name != "PCG64":
+        raise ValueError(f"only PCG64 generator states can be restored, got {name}")
+    rng = np.random.default_rng()
+    rng.bit_generator.state = st
+    return rng
 
 
 def action_names(action: np.ndarray) -> list[str]:
@@ -103,6 +137,21 @@ class DecisionLoop:
         self.h = policy.initial_state()
         self.prev_action = np.array(NOOP, np.int64)
         self._pending: PolicyStep | None = None
+        self.seed = seed
+        self._decisions = 0
+
+    def settings(self) -> dict[str, Any]:
+        """The loop's settings (recorded with the first decision)."""
+        s = self.shield
+        return {
+            "carry_gru": self.carry_gru, "sample_policy": self.sample_policy, "seed": self.seed,
+            "steps": asdict(self.steps),
+            "shield": None if s is None else {
+                "horizon": s.horizon, "samples": s.samples, "threshold": s.threshold,
+                "discount": s.discount, "mode": s.mode, "revert_noop": s.revert_noop,
+                "deadline_s": s.deadline_s,
+            },
+        }
 
     def perceive(self, frame: Frame) -> Perceived:
         if frame.mask is not None:
@@ -114,6 +163,13 @@ class DecisionLoop:
     def step(self, frame: Frame, new_waypoint: bool = True) -> Decision:
         t0 = time.perf_counter()
         faults: list[str] = []
+        inputs: dict[str, Any] = {"new_waypoint": new_waypoint, "policy_stepped": False,
+                                  "prev_action": None,
+                                  "gru": "carry" if self.carry_gru else "reset",
+                                  "rng": encode_rng(self.rng)}
+        if self._decisions == 0:
+            inputs["run"] = self.settings()
+        self._decisions += 1
         perceived = self.perceive(frame)
         t1 = time.perf_counter()
         if perceived.fault:
@@ -126,6 +182,8 @@ class DecisionLoop:
                 if not self.carry_gru:
                     self.h = self.policy.initial_state()
                     self.prev_action = np.array(NOOP, np.int64)
+                inputs["policy_stepped"] = True
+                inputs["prev_action"] = self.prev_action.tolist()
                 step = self.policy.step(
                     perceived.obs, self.prev_action, self.h,
                     self.rng if self.sample_policy else None,
@@ -164,4 +222,5 @@ class DecisionLoop:
             "shield": (t3 - t2) * 1e3,
             "total": (t4 - t0) * 1e3,
         }
-        return Decision(frame, perceived, step, verdict, action, pose, waypoint, latency, faults)
+        return Decision(frame, perceived, step, verdict, action, pose, waypoint, latency, faults,
+                        inputs)
