@@ -6,6 +6,7 @@
     cade-runtime --images DIR ...    (an image folder instead of a video)
     cade-runtime --masks DIR ...     (ground-truth water masks: no segmenter needed)
     cade-runtime check BUNDLE [--checkpoint CKPT]
+    cade-runtime replay RECORD [--bundle DIR]   (re-run a decision record: runtime.replay)
 
 Exit codes: 0 ok; 2 bad arguments or input (missing/empty/undecodable file, unreadable image);
 3 bad bundle (refused by ``load_bundle`` or ``check``); 4 runtime fault (a model produced
@@ -289,6 +290,7 @@ def run_main(argv: list[str]) -> int:
                 line = d.record()
                 rec.write(line)
                 state.record_decision(line)
+                state.set_view(frame.id, frame.rgb, d.perceived.mask)
                 summary.add(d)
                 sheet.offer(d)
                 if video is not None:
@@ -354,6 +356,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "check":
         return check_main(argv[1:])
+    if argv and argv[0] == "replay":
+        from runtime.replay import main as replay_main
+
+        return replay_main(argv[1:])
     if "--mavsdk" in argv or "--zenoh" in argv:  # live flight (runtime.live)
         from runtime.live import main as live_main
 
