@@ -1,0 +1,135 @@
+"""``cade-runtime replay``: a video run replays identically; tampering is reported."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.cli import main
+from runtime.contract import patchify
+from runtime.record import read_records
+from runtime.replay import EXIT_INPUT, EXIT_MISMATCH, EXIT_OK, obs_mask
+from tests.runtime.bundle_factory import make_bundle, realistic_bundle
+from tests.runtime.media import write_video
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return realistic_bundle(tmp_path_factory.mktemp("b") / "bundle")
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_video(tmp_path_factory.mktemp("v") / "clip.mp4", frames=16)
+
+
+def _record(bundle: Path, video: Path, out: Path, *flags: str) -> Path:
+    code = main(["--video", str(video), "--bundle", str(bundle), "--out", str(out), "--quiet",
+                 "--no-video-out", *flags])
+    assert code == 0
+    return out / "decisions.jsonl"
+
+
+def _replay(capsys: pytest.CaptureFixture[str], record: Path, bundle: Path) -> tuple[int, str]:
+    code = main(["replay", str(record), "--bundle", str(bundle), "--quiet"])
+    out, err = capsys.readouterr()
+    return code, out + err
+
+
+def _rewrite(src: Path, dst: Path, edit: dict[int, dict]) -> Path:
+    lines = src.read_text().splitlines()
+    for i, change in edit.items():
+        rec = json.loads(lines[i])
+        for key, value in change.items():
+            rec[key] = value
+        lines[i] = json.dumps(rec)
+    dst.write_text("\n".join(lines) + "\n")
+    return dst
+
+
+def test_default_video_run_replays_identically(bundle: Path, video: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o")
+    capsys.readouterr()
+    code, out = _replay(capsys, rec, bundle)
+    assert code == EXIT_OK, out
+    assert "replayed 16 decisions" in out and "identical" in out
+
+
+def test_carried_gru_sampling_and_overrides_replay_identically(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o", "--carry-gru", "--sample-actions",
+                  "--threshold", "0", "--horizon", "3", "--seed", "7")
+    recs = read_records(rec)
+    assert sum(r["shield"]["overridden"] for r in recs) > 0  # the shield really intervened
+    assert recs[0]["inputs"]["run"]["carry_gru"] is True
+    capsys.readouterr()
+    code, out = _replay(capsys, rec, bundle)
+    assert code == EXIT_OK, out
+
+
+def test_deadline_cut_shield_decisions_replay_identically(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o", "--horizon", "10", "--threshold", "0",
+                  "--shield-deadline-ms", "0.3")
+    assert any(r["shield"]["steps_completed"] < 10 for r in read_records(rec))
+    capsys.readouterr()
+    code, out = _replay(capsys, rec, bundle)
+    assert code == EXIT_OK, out
+
+
+def test_tampered_action_and_probabilities_are_reported(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o", "--threshold", "0")
+    recs = read_records(rec)
+    other = [int(x) for x in (np.array(recs[3]["action"]) + 1) % 3]
+    probs = recs[5]["policy"]["probs"]
+    probs[0] = [round(p + d, 4) for p, d in zip(probs[0], (0.01, -0.01, 0.0), strict=True)]
+    bad = _rewrite(rec, tmp_path / "bad.jsonl",
+                   {3: {"action": other}, 5: {"policy": {**recs[5]["policy"], "probs": probs}}})
+    capsys.readouterr()
+    code, out = _replay(capsys, bad, bundle)
+    assert code == EXIT_MISMATCH
+    assert "MISMATCH: 2 of 16 decisions differ" in out
+    assert f"line 4 frame {recs[3]['frame']}: action recorded {other}" in out
+    assert "line 6" in out and "policy.probs" in out
+
+
+def test_another_bundle_does_not_reproduce_the_record(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o")
+    other = make_bundle(tmp_path / "other")
+    capsys.readouterr()
+    code, out = _replay(capsys, rec, other)
+    assert code == EXIT_MISMATCH and "was the record made with this bundle?" in out
+
+
+def test_event_lines_are_skipped_and_counted(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _record(bundle, video, tmp_path / "o")
+    with rec.open("a") as f:
+        f.write(json.dumps({"event": "watchdog", "from": "NOMINAL", "to": "HOLD"}) + "\n")
+    capsys.readouterr()
+    code, out = _replay(capsys, rec, bundle)
+    assert code == EXIT_OK and "1 other lines" in out
+
+
+def test_unreplayable_records_fail_with_one_line(
+        bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    old = tmp_path / "old.jsonl"
+    old.write_text(json.dumps({"frame": 0, "obs": "00" * 32, "action": [1, 1, 1, 1]}) + "\n")
+    for path, message in ((old, "has no replay inputs"), (tmp_path / "none.jsonl",
+                                                          "no such record file")):
+        code, out = _replay(capsys, path, bundle)
+        assert code == EXIT_INPUT and message in out
+        assert len(out.strip().splitlines()) == 1 and "Traceback" not in out
+
+
+def test_obs_mask_patchifies_back_to_the_observation() -> None:
+    obs = (np.random.default_rng(0).random(256) > 0.5).astype(np.float32)
+    mask = obs_mask(obs)
+    assert mask.shape == (128, 128) and mask.dtype == np.bool_
+    np.testing.assert_array_equal(patchify(mask), obs)
