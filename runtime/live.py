@@ -30,6 +30,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import signal
 import sys
 import time
@@ -147,6 +148,7 @@ class LiveRunner:
         self._wp_started = 0.0
         self._misses_in_row = 0
         self._offboard_task: asyncio.Task | None = None
+        self._last_status = -math.inf
         self._offboard_unconfirmed = False
         """Set on a link loss: offboard is restarted (not trusted from old telemetry)."""
         self.stop_reason: str | None = None
@@ -190,9 +192,14 @@ class LiveRunner:
                 "time_scale": self.config.time_scale}
 
     def _publish_status(self, force: bool = False) -> None:
+        """Refresh ``/status`` (every tick) and the Zenoh status (at the publisher's rate)."""
         self.state.set_source(self.live_info(), f"live:{self.watchdog.state}")
-        if self.publisher is not None:
-            self.publisher.publish_status(self.state.status(), force=force)
+        if self.publisher is None:
+            return
+        now = time.monotonic()
+        if force or now - self._last_status >= self.publisher.min_status_interval_s:
+            self._last_status = now
+            self.publisher.publish_status(self.state.status(), force=True)
 
     def _flush_transitions(self) -> None:
         while self._transitions:
@@ -487,7 +494,10 @@ def main(argv: list[str]) -> int:
             server = start_server(state, *http)
             print(f"{PROG}: serving {server.url}", file=sys.stderr)
         runner = LiveRunner(loop, source, vehicle, state, rec, config, wconfig, publisher)
-        code = asyncio.run(_run_with_signals(runner))
+        try:
+            code = asyncio.run(_run_with_signals(runner))
+        except KeyboardInterrupt:  # before the signal handlers were installed: nothing flew
+            code, runner.stop_reason = 130, "interrupted before take-off"
         source.close()
         publisher.close()
         if server is not None:

@@ -17,7 +17,15 @@ import numpy as np
 import pytest
 
 from runtime.vehicle import LinkConfig, VehicleError
-from runtime.watchdog import FRAME_STALE, HOLD, LINK_LOST, LOOP_STALLED, NOMINAL, WatchdogConfig
+from runtime.watchdog import (
+    FRAME_STALE,
+    HOLD,
+    LAND,
+    LINK_LOST,
+    LOOP_STALLED,
+    NOMINAL,
+    WatchdogConfig,
+)
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
 
@@ -34,10 +42,10 @@ def forward_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
                        policy=policy_onnx(logit_bias=bias))
 
 
-def _rig(tmp: Path, bundle: Path, **kw) -> Rig:
+def _rig(tmp: Path, bundle: Path, land_after_s: float = 30.0, **kw) -> Rig:
     opts = RigOptions(bundle, difficulty="easy", seed=1003, speedup=SPEEDUP, gt_mask=True,
                       shield=False, watchdog=WatchdogConfig(frame_age_limit_s=FRAME_AGE_LIMIT_S,
-                                                            land_after_s=30.0), **kw)
+                                                            land_after_s=land_after_s), **kw)
     return Rig(tmp, opts).start()
 
 
@@ -105,7 +113,8 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
     finally:
         rig.close()
     events = [r for r in rig.records() if r.get("event") == "watchdog"]
-    assert [e["to"] for e in events][:2] == [HOLD, NOMINAL]
+    stale = next(i for i, e in enumerate(events) if FRAME_STALE in e["faults"])
+    assert events[stale]["to"] == HOLD and events[stale + 1]["to"] == NOMINAL
     assert rig.state.status()["faults"].get("watchdog:frame_stale", 0) >= 1
 
 
@@ -132,6 +141,23 @@ def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundl
     # PX4's own offboard-loss failsafe (setpoints stopped arriving), then offboard again
     assert changes[-3:] == ["OFFBOARD", "AUTO.LOITER", "OFFBOARD"] or \
         changes[-4:-1] == ["OFFBOARD", "AUTO.LOITER", "OFFBOARD"], changes
+
+
+def test_persistent_fault_escalates_hold_to_land(tmp_path: Path, forward_bundle: Path):
+    rig = _rig(tmp_path, forward_bundle, land_after_s=2.0)
+    try:
+        rig.wait_flying()
+        rig.pause("camera")
+        rig.wait_until(rig.runtime_done, 30, "hold, land and the end of the run")
+    finally:
+        rig.close()
+    hold, land = rig.runner.watchdog.transitions[-2:]  # (a loaded machine may add holds
+    assert (hold.new, land.new) == (HOLD, LAND)         # on deadline misses before these)
+    assert FRAME_STALE in hold.faults
+    assert 2.0 <= land.t - hold.t <= 2.0 + 0.25
+    assert rig.runner.stop_reason == "landed by the watchdog"
+    last = json.loads((tmp_path / "vehicle.jsonl").read_text().splitlines()[-1])
+    assert last["altitude"] == 0.0 and not last["armed"]
 
 
 def test_offboard_denied_retries_then_fails_clearly(tmp_path: Path, forward_bundle: Path):
