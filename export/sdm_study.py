@@ -48,8 +48,12 @@ from runtime.contract import (
     water_mask,
 )
 
-MODELS = ("SDM", "SDM-MLP", "LDM", "LDM-MLP", "identity")
-"""Models of the study, in table order."""
+MODELS = ("SDM", "SDM-MLP", "LDM", "LDM-MLP", "identity", "SDM (soft rollout)",
+          "SDM (border padding)")
+"""Models of the study, in table order. The last two rows are ablations that are not in the
+paper: "SDM (soft rollout)" is the trained SDM fed its own unrounded prediction (as the
+shield's imagined rollouts do); "SDM (border padding)" is an SDM trained and evaluated with
+the public code's border padding instead of the 0.5 fill."""
 
 
 @dataclass
@@ -361,19 +365,21 @@ def binarise(pred: torch.Tensor) -> torch.Tensor:
 
 
 class MaskPredictor(Predictor):
-    """SDM and SDM-MLP: the binarised prediction is the next input (as the authors'
-    evaluation does: ``predict(..., round_to_int=True)`` fed back)."""
+    """SDM and SDM-MLP. By default the binarised prediction is the next input (as the
+    authors' evaluation does: ``predict(..., round_to_int=True)`` fed back); with
+    ``soft=True`` the unrounded prediction is (only the reported mask is binarised)."""
 
     def __init__(self, name: str, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-                 module: nn.Module) -> None:
-        self.name, self.fn, self.module = name, fn, module
+                 module: nn.Module, soft: bool = False) -> None:
+        self.name, self.fn, self.module, self.soft = name, fn, module, soft
 
     def start(self, ds: RiverDataset, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(ds.obs[idx])
 
     def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        nxt = binarise(self.fn(state, action))
-        return nxt, nxt
+        pred = self.fn(state, action)
+        mask = binarise(pred)
+        return mask, (pred if self.soft else mask)
 
     def parameters(self) -> int:
         return count_parameters(self.module)
@@ -454,8 +460,9 @@ def rollout(model: Predictor, ds: RiverDataset, starts: np.ndarray, horizon: int
 
 @torch.no_grad()
 def time_model(model: Predictor, ds: RiverDataset, starts: np.ndarray, steps: int,
-               reps: int) -> tuple[float, float]:
-    """Mean and std (ms) of ``steps`` predictions from one start, batch 1, torch, 1 thread.
+               reps: int) -> tuple[float, float, float]:
+    """Median, mean and std (ms) of ``steps`` predictions from one start: batch 1, torch,
+    one thread (the median resists other processes sharing the CPU).
 
     ``steps=1`` is one obs -> next obs prediction (for LDMs: encode, dynamics, decode,
     patchify); ``steps=10`` is a 10-step rollout, which is what the authors' script timed.
@@ -471,7 +478,7 @@ def time_model(model: Predictor, ds: RiverDataset, starts: np.ndarray, steps: in
             _, state = model.step(state, a)
         if r >= 5:  # warm-up excluded
             times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.mean(times)), float(np.std(times))
+    return float(np.median(times)), float(np.mean(times)), float(np.std(times))
 
 
 def evaluate(models: list[Predictor], test: RiverDataset, args: Args) -> dict[str, Any]:
@@ -513,8 +520,8 @@ def markdown_table(results: dict[str, Any], horizon: int, vae_params: int) -> st
     """A Table-3-like summary: parameters, inference time, IoU / L1 at step 1 and step H."""
     h = horizon
     lines = [
-        f"| Model | Parameters | Time, 1 step (ms) | Time, {h}-step rollout (ms) | IoU@1 | L1@1 "
-        f"| IoU@{h} | L1@{h} |",
+        f"| Model | Parameters | Time, 1 step (ms): median (mean ± std) | Time, {h}-step rollout "
+        f"(ms) | IoU@1 | L1@1 | IoU@{h} | L1@{h} |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in results["models"].items():
@@ -523,7 +530,8 @@ def markdown_table(results: dict[str, Any], horizon: int, vae_params: int) -> st
             params += f" (+ VAE {vae_params:,})"
         t1, th = r["time_step_ms"], r["time_rollout_ms"]
         lines.append(
-            f"| {name} | {params} | {t1[0]:.3f} ± {t1[1]:.3f} | {th[0]:.3f} ± {th[1]:.3f} "
+            f"| {name} | {params} | {t1[0]:.3f} ({t1[1]:.3f} ± {t1[2]:.3f}) "
+            f"| {th[0]:.3f} ({th[1]:.3f} ± {th[2]:.3f}) "
             f"| {r['iou_mean'][0]:.3f} ± {r['iou_std'][0]:.3f} "
             f"| {r['l1_mean'][0]:.3f} ± {r['l1_std'][0]:.3f} "
             f"| {r['iou_mean'][h - 1]:.3f} ± {r['iou_std'][h - 1]:.3f} "
@@ -542,8 +550,9 @@ def markdown_table(results: dict[str, Any], horizon: int, vae_params: int) -> st
     return "\n".join(lines + per_step) + "\n"
 
 
-def plot_metric(results: dict[str, Any], metric: str, path: Path) -> None:
-    """One line per model of ``metric`` ('iou' or 'l1') against the prediction step."""
+def plot_metric(results: dict[str, Any], metric: str, paths: list[Path]) -> None:
+    """One line per model of ``metric`` ('iou' or 'l1') against the prediction step, saved
+    to every path of ``paths``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -553,7 +562,10 @@ def plot_metric(results: dict[str, Any], metric: str, path: Path) -> None:
     for name, r in results["models"].items():
         mean, std = np.array(r[f"{metric}_mean"]), np.array(r[f"{metric}_std"])
         k = np.arange(1, len(mean) + 1)
-        ax.plot(k, mean, marker="o", label=name, linestyle="--" if name == "identity" else "-")
+        style = {"identity": "--", "SDM (soft rollout)": ":", "SDM (border padding)": ":"}.get(
+            name, "-"
+        )
+        ax.plot(k, mean, marker="o", label=name, linestyle=style)
         ax.fill_between(k, mean - std, mean + std, alpha=0.12)
     ax.set_xlabel("prediction step")
     ax.set_ylabel("IoU (higher is better)" if metric == "iou" else "L1 (lower is better)")
@@ -563,7 +575,8 @@ def plot_metric(results: dict[str, Any], metric: str, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    for path in paths:
+        fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
@@ -575,9 +588,10 @@ def action_label(action: np.ndarray) -> str:
 
 
 def plot_strip(results: dict[str, Any], test: RiverDataset, horizon: int, n_starts: int,
-               path: Path) -> None:
+               paths: list[Path]) -> None:
     """Qualitative strip: ground-truth RGB and patchified mask, then every model's
-    recursive prediction, columns = steps 0..H, the action under each column."""
+    recursive prediction, columns = steps 0..H, the action under each column; saved to
+    every path of ``paths``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -586,10 +600,10 @@ def plot_strip(results: dict[str, Any], test: RiverDataset, horizon: int, n_star
     starts = results["_starts"]
     # Spread the shown starts over the test set.
     picks = np.linspace(0, len(starts) - 1, n_starts + 2)[1:-1].astype(int)
-    names = list(results["models"])
+    names = [n for n in results["models"] if n in MODELS[:5]]  # the paper's five models
     rows = 2 + len(names)
     fig, axes = plt.subplots(rows * n_starts, horizon + 1,
-                             figsize=(1.1 * (horizon + 1), 1.15 * rows * n_starts), squeeze=False)
+                             figsize=(1.1 * (horizon + 1), 1.0 * rows * n_starts), squeeze=False)
     for j, p in enumerate(picks):
         s = int(starts[p])
         for k in range(horizon + 1):
@@ -616,8 +630,9 @@ def plot_strip(results: dict[str, Any], test: RiverDataset, horizon: int, n_star
                     ax.set_xlabel(action_label(test.actions[s + k]), fontsize=6)
     fig.suptitle("Recursive predictions (water = blue); the label under column k is the action "
                  "taken from step k to k+1", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.985))
+    for path in paths:
+        fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -639,6 +654,9 @@ def run(args: Args) -> dict[str, Any]:
     sdm_net = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC)
     sdm_loss = train_mask_model(sdm_net.sdm_predict, list(sdm_net.sdm.parameters()), train,
                                 args, "SDM")
+    sdm_border = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC, sdm_padding="border")
+    sdm_border_loss = train_mask_model(sdm_border.sdm_predict, list(sdm_border.sdm.parameters()),
+                                       train, args, "SDM (border padding)")
     sdm_mlp = SDMMLP()
     sdm_mlp_loss = train_mask_model(sdm_mlp, list(sdm_mlp.parameters()), train, args,
                                     "SDM-MLP")
@@ -649,7 +667,7 @@ def run(args: Args) -> dict[str, Any]:
     ldm_loss = train_latent_gru(ldm, z, train, args)
     ldm_mlp = LatentMLP()
     ldm_mlp_loss = train_latent_mlp(ldm_mlp, z, train, args)
-    for m in (sdm_net, sdm_mlp, ldm, ldm_mlp):
+    for m in (sdm_net, sdm_border, sdm_mlp, ldm, ldm_mlp):
         m.eval()
     t_train = time.perf_counter() - t_start - t_data
     print(f"training done ({t_train:.0f} s)")
@@ -660,12 +678,16 @@ def run(args: Args) -> dict[str, Any]:
         LatentPredictor("LDM", vae, ldm),
         LatentPredictor("LDM-MLP", vae, ldm_mlp),
         IdentityPredictor(),
+        MaskPredictor("SDM (soft rollout)", sdm_net.sdm_predict, sdm_net.sdm, soft=True),
+        MaskPredictor("SDM (border padding)", sdm_border.sdm_predict, sdm_border.sdm),
     ]
+    assert [m.name for m in models] == list(MODELS)
     results = evaluate(models, test, args)
     vae_params = count_parameters(vae)
     results["vae_parameters"] = vae_params
     results["train_loss"] = {"SDM": sdm_loss, "SDM-MLP": sdm_mlp_loss, "VAE": vae_loss,
-                             "LDM": ldm_loss, "LDM-MLP": ldm_mlp_loss}
+                             "LDM": ldm_loss, "LDM-MLP": ldm_mlp_loss,
+                             "SDM (border padding)": sdm_border_loss}
     results["vae_mask_iou"] = vae_mask_iou(vae, test)
     results["dataset"] = {"train": train.summary(), "test": test.summary()}
     results["args"] = asdict(args)
@@ -675,10 +697,11 @@ def run(args: Args) -> dict[str, Any]:
     fig_dirs = [out] + ([Path(args.figures_dir)] if args.figures_dir else [])
     for d in fig_dirs:
         d.mkdir(parents=True, exist_ok=True)
-        plot_metric(results, "iou", d / "sdm_iou_per_step.png")
-        plot_metric(results, "l1", d / "sdm_l1_per_step.png")
-        if args.strip_starts:
-            plot_strip(results, test, args.horizon, args.strip_starts, d / "sdm_strip.png")
+    plot_metric(results, "iou", [d / "sdm_iou_per_step.png" for d in fig_dirs])
+    plot_metric(results, "l1", [d / "sdm_l1_per_step.png" for d in fig_dirs])
+    if args.strip_starts:
+        plot_strip(results, test, args.horizon, args.strip_starts,
+                   [d / "sdm_strip.png" for d in fig_dirs])
     table = markdown_table(results, args.horizon, vae_params)
     (out / "results.md").write_text(table)
     public = {k: v for k, v in results.items() if not k.startswith("_")}

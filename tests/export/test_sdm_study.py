@@ -11,7 +11,7 @@ import pytest
 from export.cade.network import CADENetwork
 from export.dynamics.data import RiverDataset, behaviour_action, collect_dataset
 from export.dynamics.models import count_parameters
-from export.sdm_study import MODELS, action_label, iou_l1, main
+from export.sdm_study import MODELS, action_label, iou_l1, load_or_collect, main, parse_args
 from runtime.contract import ACTION_NVEC, OBS_DIM, PATCH_GRID, patchify
 
 
@@ -99,10 +99,13 @@ def test_cli_runs_the_whole_study_on_a_tiny_budget(tmp_path: Path,
     for d in (out, figs):
         for name in ("sdm_iou_per_step.png", "sdm_l1_per_step.png", "sdm_strip.png"):
             assert (d / name).read_bytes()[:4] == b"\x89PNG"
-    # a second run with the same data settings reuses the cached dataset
+    # the same data settings reuse the cached dataset; other settings collect again
     capsys.readouterr()
-    main(argv)
+    train, test = load_or_collect(parse_args(argv))
     assert "reusing the dataset" in capsys.readouterr().out
+    assert train.n_transitions == 40 and test.n_transitions == 30
+    train, _ = load_or_collect(parse_args([*argv, "--train-transitions", "20"]))
+    assert "reusing" not in capsys.readouterr().out and train.n_transitions == 20
 
 
 def test_cli_rejects_bad_arguments_with_one_line(capsys: pytest.CaptureFixture) -> None:
