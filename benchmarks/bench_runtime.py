@@ -6,6 +6,8 @@ Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (de
 excluded), per frame. Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
 Budgets (DESIGN §7): p99 <= 10 ms with the segmenter; >= 100 frames/s at 720x480.
+CPU time (this thread) is printed next to wall time: on a shared, loaded machine the wall
+figures include time spent descheduled.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import contextlib
 import io
 import json
+import os
 import sys
 import tempfile
 import time
@@ -37,6 +40,16 @@ from shield.shield import Shield  # noqa: E402
 SAMPLE = ROOT / "sim" / "assets" / "sample_river.mp4"
 
 
+def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[float]]:
+    """Per-frame latencies (wall, from the loop) and this thread's CPU time per frame (ms)."""
+    lat, cpu = [], []
+    for f in frames:
+        c0 = time.thread_time()
+        lat.append(loop.step(f).latency_ms)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    return lat, cpu
+
+
 def pct(ms: list[float]) -> str:
     a = np.asarray(ms[len(ms) // 20:])
     return f"p50 {np.percentile(a, 50):6.3f}  p90 {np.percentile(a, 90):6.3f}  " \
@@ -50,6 +63,7 @@ def main() -> None:
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle)
     print(f"bundle: {label}")
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     tmp_dir = tempfile.TemporaryDirectory(prefix="cade-bench-")
     tmp = Path(tmp_dir.name)
     if SAMPLE.exists():
@@ -67,15 +81,17 @@ def main() -> None:
     steps = bundle.manifest.action.step_sizes
     if bundle.has_segmenter:
         loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, steps)
-        lat = [loop.step(f).latency_ms for f in frames]
+        lat, cpu = timed(loop, frames)
         print(f"with segmenter    total {pct([x['total'] for x in lat])}")
+        print(f"  cpu time   {pct(cpu)}")
         print(f"  perception {pct([x['perception'] for x in lat])}")
         print(f"  policy     {pct([x['policy'] for x in lat])}")
         print(f"  shield     {pct([x['shield'] for x in lat])}")
     masks = [Frame(f.id, f.t_capture, None, mask=(f.rgb[..., 2] > 150)) for f in frames]
     loop = DecisionLoop(Perception(None), Policy(bundle), shield, steps)
-    lat = [loop.step(f).latency_ms for f in masks]
+    lat, cpu = timed(loop, masks)
     print(f"ground-truth mask total {pct([x['total'] for x in lat])}")
+    print(f"  cpu time   {pct(cpu)}")
     if bundle.has_segmenter:
         for extra in (["--no-video-out"], []):
             out = tmp / ("novid" if extra else "vid")

@@ -81,7 +81,7 @@ def _info_panel(d: Decision) -> np.ndarray:
         _text(img, d.verdict.reason, (130, 45), color, 0.55)
         c = d.verdict.min_check_cost
         if np.isfinite(c):
-            _text(img, f"cost {c:.2f}", (130, 70), color)
+            _text(img, f"cost {max(c, 0.0):.2f}", (130, 70), color)
     if d.policy is not None and d.verdict is not None and d.verdict.overridden:
         _text(img, "policy " + "".join(str(x) for x in d.policy.action), (130, 95), GREY)
     _text(img, "act " + "".join(str(x) for x in d.action), (130, 120))
