@@ -215,6 +215,13 @@ def training_info(ckpt: dict[str, Any], **override: Any) -> rb.TrainingInfo:
     return rb.TrainingInfo(**fields)
 
 
+def interim_from(ckpt: dict[str, Any]) -> rb.Interim:
+    """Interim flag from the checkpoint: its config's ``interim_note`` (written by
+    ``cade-export default-bundle`` for the behaviour-cloned stand-in) marks it interim."""
+    note = (ckpt.get("config") or {}).get("interim_note")
+    return rb.Interim(True, str(note)) if note else rb.Interim()
+
+
 def shield_defaults(ckpt: dict[str, Any], **override: Any) -> rb.ShieldDefaults:
     """Manifest shield defaults from the checkpoint's ``safety_*`` config keys (the safety layer
     it trained with); ``override`` (not None values) wins; missing keys keep the schema's."""
@@ -294,7 +301,7 @@ def export_bundle(
         sdm=rb.SdmSpec(padding=net.sdm_padding),
         shield=shield or shield_defaults(ckpt),
         segmenter=seg_spec,
-        interim=interim,
+        interim=interim or interim_from(ckpt),
         created=created,
     )
     rb.write_bundle(out, files, manifest)

@@ -38,7 +38,6 @@ from tqdm import tqdm
 from export.bundle import SegmenterSource, export_bundle
 from export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
 from export.evaluate import evaluate
-from runtime.bundle import Interim, ShieldDefaults
 from runtime.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
 from sim.river.env import RiverFollowEnv
 from sim.river.follower import RiverFollower
@@ -60,7 +59,7 @@ class DefaultBundleArgs:
     """Folder for the interim checkpoint and its evaluation."""
     difficulty: str = "medium"
     """RiverFollow difficulty of the demonstrations and the evaluation."""
-    episodes: int = 80
+    episodes: int = 60
     """Demonstration episodes (each on a new river)."""
     max_steps: int = 250
     """Step limit of a demonstration episode."""
@@ -68,7 +67,7 @@ class DefaultBundleArgs:
     """Probability that a demonstration step executes a random action."""
     window: int = 8
     """Steps per behaviour-cloning window (GRU starts from zero at each window)."""
-    epochs: int = 15
+    epochs: int = 8
     """Passes over the demonstrations."""
     batch_size: int = 64
     """Windows (policy) or transitions (SDM, cost) per optimiser step."""
@@ -80,8 +79,8 @@ class DefaultBundleArgs:
     """Shield cost threshold recorded in the bundle (the paper's river value)."""
     seed: int = 0
     """Seed of the demonstrations, initialisation and training."""
-    threads: int = 2
-    """torch CPU threads."""
+    threads: int = 1
+    """torch CPU threads (1: on a shared 2-core machine more threads only contend)."""
 
 
 @dataclass
@@ -144,6 +143,7 @@ def _windows(d: Demos, window: int) -> np.ndarray:
 
 def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, float]]:
     """Behaviour cloning + SDM + cost estimator training; returns the network and its fit."""
+    torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     g = torch.Generator().manual_seed(args.seed)
     net = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC)
@@ -171,7 +171,7 @@ def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, flo
             logits, _ = net.sequence(obs[idx], p)
             pol = sum(F.cross_entropy(x.reshape(-1, 3), expert[idx][..., k].reshape(-1))
                       for k, x in enumerate(torch.split(logits, list(ACTION_NVEC), dim=-1)))
-            t = idx.reshape(-1)
+            t = idx[:, 0]  # window starts: every transition once per epoch on average
             sdm = jaccard_loss(net.sdm_predict(obs[t], exe_oh[t]), nxt[t]).mean()
             cst = F.mse_loss(net.cost(nxt[t]), cost[t])
             loss = pol + sdm + cst
@@ -202,11 +202,10 @@ def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, flo
 
 def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
     """Demonstrations -> cloned network -> evaluation -> ``WORK/checkpoint.pt``."""
-    torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     demos = collect(args)
     net, fit = clone(demos, args)
-    config = {
+    config: dict = {
         "world": "river", "difficulty": args.difficulty,
         "method": "behaviour-cloning of sim.river.follower (interim)",
         "seed": args.seed, "total_steps": int(len(demos.obs)),
@@ -225,6 +224,7 @@ def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
         "demo_transitions": float(len(demos.obs)),
         "build_seconds": round(time.perf_counter() - t0, 1),
     }
+    config["interim_note"] = interim_note(args, metrics)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     path = work / "checkpoint.pt"
@@ -234,26 +234,29 @@ def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
     return path, metrics
 
 
+def interim_note(args: DefaultBundleArgs, m: dict[str, float]) -> str:
+    """The manifest's interim note: how the interim checkpoint was made and how it does."""
+    return (
+        f"Interim: behaviour cloning of the scripted river follower (sim.river.follower, which "
+        f"reads the river geometry) on {int(m['demo_transitions'])} RiverFollow-v0 "
+        f"{args.difficulty} steps ({args.episodes} episodes, {args.explore:.0%} random "
+        f"exploration steps, seed {args.seed}); SDM and cost estimator fitted on the same data. "
+        f"Greedy policy on the {args.eval_episodes} first evaluation episodes: EpR "
+        f"{m['eval_EpR_mean']:.1f}, EpC {m['eval_EpC_mean']:.2f}, success "
+        f"{m['eval_success_rate']:.0%}. Not a CADE-trained policy; replace with "
+        f"'cade-export default-bundle --checkpoint runs/river-default/checkpoint.pt'."
+    )
+
+
 def build(args: DefaultBundleArgs) -> Path:
-    """The whole recipe of the module docstring; returns the bundle directory."""
+    """The whole recipe of the module docstring; returns the bundle directory.
+
+    With ``--checkpoint`` it exports that checkpoint (an interim checkpoint written by this
+    module stays marked interim: its config carries the note)."""
     seg_ckpt = Path(args.segmenter_checkpoint)
     if not seg_ckpt.is_file():
         from export.segmenter import SegmenterArgs, run
 
         run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
-    if args.checkpoint:
-        return export_bundle(args.checkpoint, args.out,
-                             segmenter=SegmenterSource(checkpoint=seg_ckpt))
-    ckpt, m = build_interim_checkpoint(args)
-    note = (
-        f"Interim: behaviour cloning of the scripted river follower (sim.river.follower, which "
-        f"reads the river geometry) on {int(m['demo_transitions'])} RiverFollow-v0 "
-        f"{args.difficulty} steps ({args.episodes} episodes, {args.explore:.0%} random "
-        f"exploration steps, seed {args.seed}); SDM and cost estimator fitted on the same data. "
-        f"Greedy policy on the evaluation rivers: EpR {m['eval_EpR_mean']:.1f}, "
-        f"EpC {m['eval_EpC_mean']:.2f}. Not a CADE-trained policy; replace with "
-        f"'cade-export default-bundle --checkpoint runs/river-default/checkpoint.pt'."
-    )
-    shield = ShieldDefaults(threshold=args.shield_threshold)
-    return export_bundle(ckpt, args.out, segmenter=SegmenterSource(checkpoint=seg_ckpt),
-                         shield=shield, interim=Interim(True, note))
+    ckpt = Path(args.checkpoint) if args.checkpoint else build_interim_checkpoint(args)[0]
+    return export_bundle(ckpt, args.out, segmenter=SegmenterSource(checkpoint=seg_ckpt))

@@ -63,7 +63,7 @@ class SegmenterArgs:
     """Folder of real image/mask pairs (``images/*.jpg`` + ``masks/*.png``, same stems; mask
     pixel > 127 (or > 0 for 0/1 masks) is water). When given, the segmenter trains on it
     instead of renders; a deterministic 15 % of the pairs is held out for the IoU."""
-    train_seeds: int = 60
+    train_seeds: int = 48
     """Number of river worlds (seeds) rendered for training (difficulties cycle)."""
     heldout_seeds: int = 12
     """Number of held-out river worlds (other seeds) rendered for the reported IoU."""
@@ -73,7 +73,7 @@ class SegmenterArgs:
     """Fraction of frames from off-river or bank-facing poses (little or no water in view)."""
     jpeg_fraction: float = 0.5
     """Fraction of rendered frames passed through JPEG compression (video-like artefacts)."""
-    epochs: int = 12
+    epochs: int = 6
     """Passes over the training set."""
     batch_size: int = 32
     """Images per optimiser step."""

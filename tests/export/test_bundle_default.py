@@ -1,0 +1,72 @@
+"""The shipped default bundle (``runtime/bundles/default``) and the ``cade-export
+default-bundle`` recipe that rebuilds it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from export import segmenter as seg
+from runtime.bundle import check_bundle, load_bundle
+from runtime.contract import patchify
+
+DEFAULT = Path(__file__).resolve().parents[2] / "runtime" / "bundles" / "default"
+
+
+def test_shipped_bundle_is_valid_small_and_marked() -> None:
+    b = load_bundle(DEFAULT)
+    assert set(b.sessions) == {"policy", "sdm", "cost", "segmenter"}
+    m = b.manifest
+    assert m.training.env == "RiverFollow-v0"
+    if m.interim.is_interim:
+        assert "behaviour cloning" in m.interim.note
+    assert m.segmenter is not None and m.segmenter.heldout_iou is not None
+    assert m.segmenter.heldout_iou > 0.8
+    assert m.action.step_sizes.block_backward is True
+    report = check_bundle(DEFAULT)  # replays the recorded torch outputs (check.npz)
+    assert report.ok, report.text()
+    size = sum(p.stat().st_size for p in DEFAULT.iterdir())
+    assert size < 3_000_000
+
+
+def test_shipped_segmenter_finds_water_in_unseen_renders() -> None:
+    sess = load_bundle(DEFAULT).sessions["segmenter"]
+    rng = np.random.default_rng(7)
+    rgb, mask = seg.render_dataset([seg.HELDOUT_SEED_BASE + 500 + i for i in range(3)], 4,
+                                   0.25, 0.5, rng, desc="test")
+    prob = sess.run(None, {"rgb": rgb})[0]
+    pred, true = prob > 0.5, mask > 0.5
+    iou = np.sum(pred & true) / max(1, np.sum(pred | true))
+    assert iou > 0.8
+    cells = np.mean(patchify(pred[:, 0]) == patchify(true[:, 0]))
+    assert cells > 0.9
+
+
+@pytest.mark.slow
+def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
+    """The real CLI end to end with a tiny budget: demonstrations, cloning, evaluation,
+    export with a segmenter and parity."""
+    seg_dir = tmp_path / "seg"
+    seg_dir.mkdir()
+    torch.manual_seed(0)
+    seg.save_checkpoint(seg.TinyUNet(2).eval(), {"heldout": {"iou": 0.5}},
+                        seg_dir / "segmenter.pt")
+    out = tmp_path / "bundle"
+    r = subprocess.run(
+        [sys.executable, "-m", "export.cli", "default-bundle", "--out", str(out),
+         "--work", str(tmp_path / "work"), "--segmenter-checkpoint", str(seg_dir / "segmenter.pt"),
+         "--episodes", "2", "--max-steps", "40", "--epochs", "1", "--eval-episodes", "1"],
+        capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["interim"]["is_interim"] and "behaviour cloning" in m["interim"]["note"]
+    assert m["segmenter"]["heldout_iou"] == 0.5
+    assert m["shield"]["threshold"] == 0.5
+    assert "bc_expert_agreement" in m["training"]["metrics"]
+    assert check_bundle(out).ok
