@@ -55,6 +55,8 @@ class RuntimeState:
         self._latency_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.finished = False
         self.world: str | None = None
+        self.run_settings: dict[str, Any] | None = None
+        """The loop's settings, from the first decision's ``inputs.run`` (shield threshold...)."""
         """``difficulty:seed`` of the simulated river the camera sees (the dashboard's map)."""
         self._view: tuple[int, np.ndarray | None, np.ndarray | None] | None = None
         self._view_seq = 0
@@ -96,6 +98,9 @@ class RuntimeState:
             self._last_frame_mono = time.monotonic()
             self._latency_ms.append(lat["total"])
             self.actions[str(decision["action"])] += 1
+            run = (decision.get("inputs") or {}).get("run")
+            if run is not None:
+                self.run_settings = run
             wp = decision.get("waypoint")
             if wp is not None:
                 self._track.append((wp["north"], wp["east"]))
@@ -212,6 +217,7 @@ class RuntimeState:
                 "finished": self.finished,
                 "last_decision": self.last_decision,
                 "world": self.world,
+                "run": self.run_settings,
                 "view_seq": self._view_seq,
                 "control": self._control_info(),
             }
