@@ -45,6 +45,8 @@ from runtime.sources import (
 from runtime.state import RuntimeState, percentiles
 from runtime.visual import ContactSheet, VideoWriterThread
 from server.app import parse_bind, start_server
+from server.control import add_control_arguments, resolve_token
+from server.dashboard import add_dashboard_arguments, parse_world
 from shield.shield import MODES, Shield
 
 EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
@@ -105,7 +107,10 @@ def run_parser() -> argparse.ArgumentParser:
                    help="sample the policy's action per axis instead of the argmax")
     p.add_argument("--seed", type=int, default=0, help="seed of the shield's (and policy's) "
                    "sampling")
-    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz /readyz /status /metrics")
+    p.add_argument("--http", metavar="HOST:PORT", help="serve the dashboard at / and /healthz "
+                   "/readyz /status /metrics")
+    add_dashboard_arguments(p)
+    add_control_arguments(p)
     p.add_argument("--no-video-out", action="store_true", help="skip the annotated video")
     p.add_argument("--fsync", action="store_true", help="fsync the record after every decision")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -227,10 +232,13 @@ def _print_summary(s: dict[str, Any]) -> None:
 
 def run_main(argv: list[str]) -> int:
     args = run_parser().parse_args(argv)
-    http = None
+    http, token = None, None
     if args.http:
         try:
             http = parse_bind(args.http)
+            token = resolve_token(args.control_token_file)
+            if args.sim_world is not None:
+                parse_world(args.sim_world)
         except ValueError as e:
             return _fail(EXIT_INPUT, str(e))
     try:
@@ -265,7 +273,7 @@ def run_main(argv: list[str]) -> int:
     server = None
     if http is not None:
         try:
-            server = start_server(state, *http)
+            server = start_server(state, *http, control_token=token, sim_world=args.sim_world)
         except (RuntimeError, OSError) as e:
             source.close()
             return _fail(EXIT_INPUT, f"--http {args.http}: {e}")
