@@ -259,6 +259,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2) // 2))
     p.add_argument("--update-mode", choices=("episode", "batch"), default="episode")
     p.add_argument("--methods", help="comma list: only these of the experiment's methods")
+    p.add_argument(
+        "--shield-eval",
+        choices=("auto", "off"),
+        default="auto",
+        help="'off' skips the evaluations with the safety layer at inference",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/study"))
     ns = p.parse_args(argv)
     try:
@@ -273,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
             if bad or not chosen:
                 raise ValueError(f"--methods {bad} not in {ns.experiment}: {exp.methods}")
             exp = dataclasses.replace(exp, methods=chosen)
+        if ns.shield_eval == "off":
+            exp = dataclasses.replace(exp, shield_eval=False)
         seeds = [int(s) for s in ns.seeds.split(",") if s.strip()]
         if not seeds or ns.episodes < 1 or ns.jobs < 1:
             raise ValueError("--seeds, --episodes and --jobs must be non-empty / positive")
