@@ -195,14 +195,17 @@ def test_prefix_deduplication_is_exact() -> None:
 
 def test_deadline_returns_best_so_far_in_time() -> None:
     table = np.full(81, 0.9)
-    f = Fakes(table, sdm_delay_s=0.02)
-    shield = Shield(f.models(), horizon=10, deadline_s=0.07)
+    f = Fakes(table, sdm_delay_s=0.05)
+    shield = Shield(f.models(), horizon=10, deadline_s=0.2)
     t0 = time.perf_counter()
     v = shield.certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
     elapsed = time.perf_counter() - t0
-    assert v.deadline_hit and 1 <= v.steps_completed < 10
-    assert elapsed <= 0.07 + 0.015  # never starts a step that would end past the deadline
+    assert v.deadline_hit and 1 <= v.steps_completed <= 3
+    # a step is not started when the slowest one so far would end past the deadline; the
+    # slack covers sleep overshoot on a loaded machine, not another 50 ms step
+    assert elapsed <= 0.2 + 0.04
     assert v.reason in ("no_safer", "overridden")
+    assert v.predicted_costs.shape == (20,)
 
 
 def test_deadline_with_no_finished_step_returns_proposed() -> None:
