@@ -223,8 +223,8 @@ def test_http_server_is_live_during_the_run(bundle: Path, tmp_path: Path, monkey
     handles = []
     real_start = cli.start_server
 
-    def spy(state, host, port):
-        h = real_start(state, host, port)
+    def spy(state, host, port, **kw):
+        h = real_start(state, host, port, **kw)
         handles.append(h)
         return h
 
