@@ -133,3 +133,28 @@ def test_obs_mask_patchifies_back_to_the_observation() -> None:
     mask = obs_mask(obs)
     assert mask.shape == (128, 128) and mask.dtype == np.bool_
     np.testing.assert_array_equal(patchify(mask), obs)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_live_flight_record_replays_identically(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A flight on the loopback rig (shipped bundle, shield on, carried GRU, shield re-checks
+    between waypoints) replays decision for decision."""
+    from runtime.live import LiveConfig
+    from tests.test_closed_loop import Rig, RigOptions, shipped_bundle
+
+    bundle = shipped_bundle()
+    rig = Rig(tmp_path, RigOptions(bundle, difficulty="easy", seed=1003, speedup=2.0,
+                                   gt_mask=True, live=LiveConfig(duration_s=12.0))).start()
+    try:
+        rig.wait_until(rig.runtime_done, 150.0, "the end of the flight")
+    finally:
+        rig.close()
+    recs = [r for r in rig.records() if "obs" in r]
+    assert len(recs) > 20
+    assert any(not r["inputs"]["new_waypoint"] for r in recs)  # shield re-checks happened
+    assert recs[0]["inputs"]["gru"] == "carry"
+    capsys.readouterr()
+    code, out = _replay(capsys, tmp_path / "decisions.jsonl", bundle)
+    assert code == EXIT_OK, out
