@@ -89,8 +89,10 @@ def main() -> None:
     rng = np.random.default_rng(0)
     n_obs = len(obs_all)
 
-    print(f"{'N':>4}{'H':>4}  {'torch wall p50':>14}{'p99':>8}{'cpu p99':>9}  "
-          f"{'runtime wall p50':>16}{'p99':>8}{'cpu p99':>9}  {'p99 ratio':>9}  (ms)")
+    print(f"{'':8}{'torch (wall)':>16}{'(cpu)':>16}{'runtime (wall)':>16}{'(cpu)':>16}"
+          f"{'torch/runtime':>16}")
+    print(f"{'N':>4}{'H':>4}" + f"{'p50':>8}{'p99':>8}" * 4 + f"{'wall p50':>9}{'cpu p50':>8}"
+          "  (ms)")
     for mode, n, h in CASES:
         cfg = SafetyConfig(horizon=h, samples=n, threshold=-1.0, mode=mode)
         shield = Shield(models, horizon=h, samples=n, threshold=-1.0, mode=mode)
@@ -110,8 +112,8 @@ def main() -> None:
             r_wall.append(time.perf_counter() - t0)
         tw, rw = _pct(t_wall), _pct(r_wall)
         tc, rc = _pct(t_cpu), _pct(r_cpu)
-        print(f"{n:>4}{h:>4}  {tw[0]:>14.3f}{tw[1]:>8.3f}{tc[1]:>9.3f}  "
-              f"{rw[0]:>16.3f}{rw[1]:>8.3f}{rc[1]:>9.3f}  {tw[1] / rw[1]:>8.1f}x")
+        cells = "".join(f"{v:>8.3f}" for v in (*tw, *tc, *rw, *rc))
+        print(f"{n:>4}{h:>4}{cells}{tw[0] / rw[0]:>8.1f}x{tc[0] / rc[0]:>7.1f}x")
 
     # deterministic cross-check: exhaustive candidates, H=1, a threshold that sometimes keeps
     with torch.no_grad():

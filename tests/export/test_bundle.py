@@ -191,3 +191,22 @@ def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     junk.write_bytes(b"not a checkpoint")
     r = _cli("bundle", str(junk), "--out", str(tmp_path / "b"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_segmenter_onnx_is_included_with_its_metrics(ckpt: Path, bundle_dir: Path,
+                                                     tmp_path: Path) -> None:
+    from export import segmenter as seg
+    from export.bundle import SegmenterSource
+
+    seg_dir = tmp_path / "seg"
+    seg_dir.mkdir()
+    seg.export_onnx(seg.TinyUNet(2).eval(), seg_dir / "segmenter.onnx")
+    (seg_dir / "metrics.json").write_text(json.dumps({"heldout": {"iou": 0.77}}))
+    out = export_bundle(ckpt, tmp_path / "b",
+                        segmenter=SegmenterSource(onnx=seg_dir / "segmenter.onnx"))
+    b = load_bundle(out)
+    assert b.has_segmenter and b.manifest.segmenter.heldout_iou == 0.77
+    # a model that is not a segmenter is refused with the contract's message
+    r = _cli("bundle", str(ckpt), "--out", str(tmp_path / "bad"), "--segmenter",
+             str(bundle_dir / "cost.onnx"))
+    assert r.returncode == 2 and "segmenter does not fit the bundle contract" in r.stderr
