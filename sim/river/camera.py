@@ -71,9 +71,15 @@ GLINT_STRENGTH = 0.7
 """How far a glint brightens the water towards white."""
 
 _MIN_DEPTH_M = 0.05
-"""Deck corners closer than this to the camera plane switch to the per-ray box test."""
+"""Near plane (depth, m) at which deck boxes are clipped before projection."""
 _MAX_PROJECTED_PX = 1.0e5
 """Projected corners farther than this (pixels) from the image switch to the box test."""
+_BOX_EDGES = (
+    *((i, (i + 1) % 4) for i in range(4)),
+    *((4 + i, 4 + (i + 1) % 4) for i in range(4)),
+    *((i, i + 4) for i in range(4)),
+)
+"""Corner index pairs of a deck box's 12 edges (``Bridge.box_corners``: bottom 0-3, top 4-7)."""
 _SHIFT = 4
 """Sub-pixel bits of the OpenCV polygon fill."""
 _SUBPX = 1 << _SHIFT
@@ -201,37 +207,42 @@ class Camera:
     def _deck_cover(self, bridge: Bridge, pose: Pose, width: int, height: int) -> np.ndarray | None:
         """Flat bool image of the pixels whose ray hits the deck box, or None.
 
-        When all 8 box corners lie in front of the camera, the rays that hit the (convex)
-        box are exactly those through its projection, the convex hull of the projected
-        corners, which OpenCV rasterises in microseconds. None means some corner is at or
-        behind the camera plane (camera next to or under the deck): use the ray-box test.
+        The rays that hit a convex box are those through the projection of its part in
+        front of the camera: the convex hull of the projected corners in front plus the
+        points where the box's edges cross the near plane (depth ``_MIN_DEPTH_M``), which
+        OpenCV rasterises in microseconds. None (use the per-ray box test) when the camera
+        is inside the box or the projection is too large for OpenCV's fixed-point maths.
         """
+        if bridge.contains_point(pose.north, pose.east, pose.altitude):
+            return None
         cp, sp = math.cos(math.radians(self.pitch_deg)), math.sin(math.radians(self.pitch_deg))
-        kx = width / 2 / math.tan(math.radians(self.hfov_deg / 2))
-        ky = height / 2 / math.tan(math.radians(self.vfov_deg / 2))
         psi = math.radians(pose.yaw_deg)
         c, s = math.cos(psi), math.sin(psi)
-        pts = []
-        behind = 0
+        dn, de = bridge.north - pose.north, bridge.east - pose.east
+        u = (bridge.bottom_m + bridge.top_m) / 2 - pose.altitude
+        if (dn * c + de * s) * cp - u * sp + bridge.radius_m <= _MIN_DEPTH_M:
+            return np.zeros(width * height, dtype=bool)  # the whole box is behind the camera
+        cam = []  # corners in camera coordinates (x right, y image-down, depth)
         for n, e, z in bridge.box_corners:
             dn, de, u = n - pose.north, e - pose.east, z - pose.altitude
             f, r = dn * c + de * s, -dn * s + de * c
-            depth = f * cp - u * sp
-            if depth <= _MIN_DEPTH_M:
-                behind += 1
-                continue
-            pts.append(
-                (
-                    r / depth * kx + width / 2 - 0.5,
-                    (-f * sp - u * cp) / depth * ky + height / 2 - 0.5,
-                )
-            )
+            cam.append((r, -f * sp - u * cp, f * cp - u * sp))
+        points = [p for p in cam if p[2] > _MIN_DEPTH_M]
         cover = np.zeros((height, width), dtype=np.uint8)
-        if behind == 8:
+        if not points:
             return cover.ravel().view(bool)
-        if behind:
-            return None
-        pts = np.array(pts, dtype=np.float32)
+        if len(points) < len(cam):
+            for i, j in _BOX_EDGES:
+                (xa, ya, da), (xb, yb, db) = cam[i], cam[j]
+                if (da > _MIN_DEPTH_M) != (db > _MIN_DEPTH_M):
+                    t = (_MIN_DEPTH_M - da) / (db - da)
+                    points.append((xa + t * (xb - xa), ya + t * (yb - ya), _MIN_DEPTH_M))
+        kx = width / 2 / math.tan(math.radians(self.hfov_deg / 2))
+        ky = height / 2 / math.tan(math.radians(self.vfov_deg / 2))
+        pts = np.array(
+            [(x / d * kx + width / 2 - 0.5, y / d * ky + height / 2 - 0.5) for x, y, d in points],
+            dtype=np.float32,
+        )
         if np.abs(pts).max() > _MAX_PROJECTED_PX:  # keep OpenCV's fixed-point maths in range
             return None
         hull = cv2.convexHull(pts)

@@ -167,6 +167,23 @@ class Bridge:
             & (alt <= self.top_m + margin)
         )
 
+    def contains_point(
+        self, north: float, east: float, altitude: float, margin: float = 0.0
+    ) -> bool:
+        """:meth:`contains` for one point, in plain Python (the env's and camera's hot path)."""
+        if not self.bottom_m - margin <= altitude <= self.top_m + margin:
+            return False
+        psi = math.radians(self.yaw_deg)
+        dn, de = north - self.north, east - self.east
+        u = dn * math.cos(psi) + de * math.sin(psi)
+        v = -dn * math.sin(psi) + de * math.cos(psi)
+        return abs(u) <= self.width_m / 2 + margin and abs(v) <= self.span_m / 2 + margin
+
+    @cached_property
+    def radius_m(self) -> float:
+        """Radius of the deck box's bounding sphere around its centre at mid-height."""
+        return 0.5 * math.sqrt(self.width_m**2 + self.span_m**2 + (self.top_m - self.bottom_m) ** 2)
+
     @cached_property
     def box_corners(self) -> tuple[tuple[float, float, float], ...]:
         """The 8 corners (north, east, altitude) of the deck box (cached)."""
@@ -204,21 +221,15 @@ class Nearest(NamedTuple):
 def _catmull_rom(points: np.ndarray, per_span: int = 64) -> np.ndarray:
     """Dense samples of the uniform Catmull-Rom spline through ``points`` (N, 2)."""
     p = np.vstack([2 * points[0] - points[1], points, 2 * points[-1] - points[-2]])
-    t = np.linspace(0.0, 1.0, per_span, endpoint=False)[:, None]
-    spans = []
-    for i in range(1, len(p) - 2):
-        p0, p1, p2, p3 = p[i - 1], p[i], p[i + 1], p[i + 2]
-        spans.append(
-            0.5
-            * (
-                2 * p1
-                + (p2 - p0) * t
-                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
-                + (3 * p1 - p0 - 3 * p2 + p3) * t**3
-            )
-        )
-    spans.append(p[-2][None, :])
-    return np.vstack(spans)
+    p0, p1, p2, p3 = (p[k : len(p) - 3 + k, None, :] for k in range(4))  # (spans, 1, 2)
+    t = np.linspace(0.0, 1.0, per_span, endpoint=False)[None, :, None]
+    spans = 0.5 * (
+        2 * p1
+        + (p2 - p0) * t
+        + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
+        + (3 * p1 - p0 - 3 * p2 + p3) * t**3
+    )
+    return np.vstack([spans.reshape(-1, 2), points[-1:]])
 
 
 class RiverWorld:
@@ -449,17 +460,7 @@ class RiverWorld:
 
     def bridge_collision(self, north: float, east: float, altitude: float) -> bool:
         """Whether a UAV (radius ``UAV_RADIUS_M``) at this point touches a bridge deck."""
-        m = UAV_RADIUS_M
-        for b in self.bridges:
-            if not b.bottom_m - m <= altitude <= b.top_m + m:
-                continue
-            psi = math.radians(b.yaw_deg)
-            dn, de = north - b.north, east - b.east
-            u = dn * math.cos(psi) + de * math.sin(psi)
-            v = -dn * math.sin(psi) + de * math.cos(psi)
-            if abs(u) <= b.width_m / 2 + m and abs(v) <= b.span_m / 2 + m:
-                return True
-        return False
+        return any(b.contains_point(north, east, altitude, UAV_RADIUS_M) for b in self.bridges)
 
     def end_reached(self, arc_m: float) -> bool:
         """Whether the arc length is within ``END_MARGIN_M`` of the river's end."""
@@ -491,7 +492,8 @@ class RiverWorld:
             east = self.centreline[k, 1] + lateral * tn
             altitude = float(rng.uniform(*SAFE_ALTITUDE_RANGE_M))
             if not self.is_water(north, east) or any(
-                b.contains(north, east, altitude, SAFE_START_DECK_MARGIN_M) for b in self.bridges
+                b.contains_point(north, east, altitude, SAFE_START_DECK_MARGIN_M)
+                for b in self.bridges
             ):
                 continue  # (a deck can reach past its arc clearance in a tight bend)
             return Pose(
