@@ -133,8 +133,13 @@ def test_dashboard_renders_live_values_in_chromium(bundle_dir: Path, tmp_path: P
     assert img.std() > 20  # a rendered page, not a blank one
 
 
+SAMPLE_WORLD = "medium:2007"
+"""The river the sample video was rendered from (``sim.assets``)."""
+
+
 def figure(out: Path, frames: int = 60) -> None:
-    """The committed screenshot: the shipped bundle (CLI defaults) on the sample river video."""
+    """The committed screenshot: the shipped bundle (CLI defaults) on the sample river video,
+    with its river under the map."""
     import tempfile
 
     from runtime.bundle import load_bundle
@@ -158,7 +163,7 @@ def figure(out: Path, frames: int = 60) -> None:
         state.record_decision(d.record())
         state.set_view(frame.id, frame.rgb, d.perceived.mask)
     source.close()
-    handle = start_server(state, "127.0.0.1", 0)
+    handle = start_server(state, "127.0.0.1", 0, sim_world=SAMPLE_WORLD)
     try:
         with tempfile.TemporaryDirectory() as profile:
             run_chromium(f"{handle.url}/", Path(profile), f"--screenshot={out.resolve()}")
