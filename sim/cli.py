@@ -180,8 +180,12 @@ def run_video(args: argparse.Namespace) -> int:
 # --- entry point -------------------------------------------------------------------------------
 
 SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
-    add_video_parser, sitl_publish.add_parser, sitl_camera.add_parser, sitl_vehicle.add_parser,
-    sitl_score.add_parser)
+    add_video_parser,
+    sitl_publish.add_parser,
+    sitl_camera.add_parser,
+    sitl_vehicle.add_parser,
+    sitl_score.add_parser,
+)
 """Each registers one sub-command on the ``cade-sim`` parser."""
 
 
