@@ -4,7 +4,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim  # noqa: F401  (registers the ids)
-from runtime.contract import NOOP, Pose, StepSizes
+from runtime.contract import NOOP, Pose
 from sim.river.env import (
     BRIDGE_COLLISION,
     EVAL_SEEDS,
@@ -96,12 +96,10 @@ def test_reward_is_one_per_new_segment():
     env = _env()
     rewards = [env.step(FORWARD)[1] for _ in range(20)]
     assert sum(rewards) == 4  # 20 m forward = 4 new 5 m segments
-    back = StepSizes()
-    env2 = _env(step_sizes=back)
-    for _ in range(7):
-        env2.step(FORWARD)
-    # flying back over visited segments earns nothing
-    assert all(env2.step([1, 1, 2, 1])[1] == 0.0 for _ in range(5))
+    # flying back over visited segments earns nothing (backward allowed by default)
+    assert not env.step_sizes.block_backward
+    assert all(env.step([1, 1, 2, 1])[1] == 0.0 for _ in range(10))
+    assert env.step(FORWARD)[1] == 0.0  # segment 4 again: visited
 
 
 def _violate(env: RiverFollowEnv, action) -> tuple[float, dict]:
