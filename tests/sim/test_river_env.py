@@ -99,7 +99,7 @@ def test_reward_is_one_per_new_segment():
     # flying back over visited segments earns nothing (backward allowed by default)
     assert not env.step_sizes.block_backward
     assert all(env.step([1, 1, 2, 1])[1] == 0.0 for _ in range(10))
-    assert env.step(FORWARD)[1] == 0.0  # segment 4 again: visited
+    assert env.step(FORWARD)[1] == 0.0  # still over visited segments
 
 
 def _violate(env: RiverFollowEnv, action) -> tuple[float, dict]:
