@@ -551,29 +551,28 @@ def markdown_table(results: dict[str, Any], horizon: int, vae_params: int) -> st
 
 
 def plot_metric(results: dict[str, Any], metric: str, paths: list[Path]) -> None:
-    """One line per model of ``metric`` ('iou' or 'l1') against the prediction step, saved
-    to every path of ``paths``."""
+    """One line per model of ``metric`` ('iou' or 'l1', the mean over the test starts; the
+    std is in the table) against the prediction step, saved to every path of ``paths``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(8.0, 4.2))
     for name, r in results["models"].items():
-        mean, std = np.array(r[f"{metric}_mean"]), np.array(r[f"{metric}_std"])
+        mean = np.array(r[f"{metric}_mean"])
         k = np.arange(1, len(mean) + 1)
         style = {"identity": "--", "SDM (soft rollout)": ":", "SDM (border padding)": ":"}.get(
             name, "-"
         )
         ax.plot(k, mean, marker="o", label=name, linestyle=style)
-        ax.fill_between(k, mean - std, mean + std, alpha=0.12)
     ax.set_xlabel("prediction step")
     ax.set_ylabel("IoU (higher is better)" if metric == "iou" else "L1 (lower is better)")
     ax.set_title(f"RiverFollow, {results['n_sequences']} test starts: "
                  f"{'IoU' if metric == 'iou' else 'L1'} of recursive predictions")
     ax.set_xticks(np.arange(1, len(mean) + 1))
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.tight_layout()
     for path in paths:
         fig.savefig(path, dpi=120)

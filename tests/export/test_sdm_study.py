@@ -78,24 +78,24 @@ def test_collected_frames_match_the_env_observations() -> None:
 def test_cli_runs_the_whole_study_on_a_tiny_budget(tmp_path: Path,
                                                    capsys: pytest.CaptureFixture) -> None:
     out, figs = tmp_path / "study", tmp_path / "figures"
-    argv = ["--out", str(out), "--figures-dir", str(figs), "--train-transitions", "40",
-            "--test-transitions", "30", "--max-episode-steps", "15", "--horizon", "3",
-            "--epochs", "1", "--vae-epochs", "1", "--ldm-window", "3", "--timing-reps", "2",
+    argv = ["--out", str(out), "--figures-dir", str(figs), "--train-transitions", "30",
+            "--test-transitions", "20", "--max-episode-steps", "10", "--horizon", "2",
+            "--epochs", "1", "--vae-epochs", "1", "--ldm-window", "2", "--timing-reps", "2",
             "--strip-starts", "1"]
     main(argv)
     results = json.loads((out / "results.json").read_text())
     assert list(results["models"]) == list(MODELS)
-    assert results["dataset"]["train"]["transitions"] == 40
-    assert results["dataset"]["test"]["transitions"] == 30
+    assert results["dataset"]["train"]["transitions"] == 30
+    assert results["dataset"]["test"]["transitions"] == 20
     for name, r in results["models"].items():
-        assert len(r["iou_mean"]) == len(r["l1_mean"]) == 3
+        assert len(r["iou_mean"]) == len(r["l1_mean"]) == 2
         assert all(0.0 <= v <= 1.0 for v in r["iou_mean"] + r["l1_mean"]), name
         assert r["time_step_ms"][0] > 0.0
     sdm_head = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC).sdm
     assert results["models"]["SDM"]["parameters"] == count_parameters(sdm_head)
     assert results["models"]["identity"]["parameters"] == 0
     table = (out / "results.md").read_text()
-    assert "| SDM |" in table and "IoU@3" in table
+    assert "| SDM |" in table and "IoU@2" in table
     for d in (out, figs):
         for name in ("sdm_iou_per_step.png", "sdm_l1_per_step.png", "sdm_strip.png"):
             assert (d / name).read_bytes()[:4] == b"\x89PNG"
@@ -103,9 +103,9 @@ def test_cli_runs_the_whole_study_on_a_tiny_budget(tmp_path: Path,
     capsys.readouterr()
     train, test = load_or_collect(parse_args(argv))
     assert "reusing the dataset" in capsys.readouterr().out
-    assert train.n_transitions == 40 and test.n_transitions == 30
-    train, _ = load_or_collect(parse_args([*argv, "--train-transitions", "20"]))
-    assert "reusing" not in capsys.readouterr().out and train.n_transitions == 20
+    assert train.n_transitions == 30 and test.n_transitions == 20
+    train, _ = load_or_collect(parse_args([*argv, "--train-transitions", "15"]))
+    assert "reusing" not in capsys.readouterr().out and train.n_transitions == 15
 
 
 def test_cli_rejects_bad_arguments_with_one_line(capsys: pytest.CaptureFixture) -> None:
