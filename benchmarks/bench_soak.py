@@ -85,7 +85,7 @@ def main() -> int:
               f"deadline misses {st['deadline_misses']}  hold ticks {st['hold_ticks']}")
         lat = st["tick_ms"]
         print(f"tick work ms  p50 {lat['p50']:.2f}  p90 {lat['p90']:.2f}  p99 {lat['p99']:.2f}  "
-              f"max {max(rig.runner.stats.tick_ms):.2f}")
+              f"max {lat['max']:.2f}")
         print(f"runtime CPU {100 * cpu / wall:.1f} % of one core")
         print(f"RSS {after_warmup[0]:.1f} -> {after_warmup[-1]:.1f} MB "
               f"(growth {after_warmup[-1] - after_warmup[0]:+.1f} MB after the first minute)")

@@ -34,6 +34,7 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,8 @@ from runtime.watchdog import (
 
 PROG = "cade-runtime"
 EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
+TICK_WINDOW = 20000
+"""Ticks kept for the work-time percentiles (about 17 minutes at 20 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -100,15 +103,16 @@ class LiveStats:
     stale_ticks: int = 0
     hold_ticks: int = 0
     offboard_restarts: int = 0
-    tick_ms: list[float] = field(default_factory=list)
-    """Work time of each tick in wall milliseconds (the deadline is the wall period)."""
+    tick_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TICK_WINDOW))
+    """Work time of the last ticks in wall milliseconds (the deadline is the wall period)."""
+    tick_ms_max: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return {"ticks": self.ticks, "decisions": self.decisions, "waypoints": self.waypoints,
                 "retargets": self.retargets, "deadline_misses": self.deadline_misses,
                 "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
                 "offboard_restarts": self.offboard_restarts,
-                "tick_ms": percentiles(self.tick_ms[-20000:])}
+                "tick_ms": {**percentiles(self.tick_ms), "max": self.tick_ms_max}}
 
 
 def _pose_dict(p: Pose | None) -> dict[str, float] | None:
@@ -312,8 +316,6 @@ class LiveRunner:
             if (OFFBOARD_LOST in faults and LINK_LOST not in faults
                     and (self._offboard_task is None or self._offboard_task.done())):
                 self._offboard_task = asyncio.create_task(self._restart_offboard())
-        if state == NOMINAL and self._executing is None and self._base is None:
-            self._base = self.vehicle.commanded
         self._flush_transitions()
 
     # --- the run -----------------------------------------------------------------------------
@@ -356,6 +358,7 @@ class LiveRunner:
                 self.tick()
                 work = time.monotonic() - t0
                 self.stats.tick_ms.append(work * 1e3)
+                self.stats.tick_ms_max = max(self.stats.tick_ms_max, work * 1e3)
                 if work > period:
                     self.stats.deadline_misses += 1
                     self._misses_in_row += 1

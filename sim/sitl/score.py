@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -37,9 +38,9 @@ def _pose(d: dict[str, Any]) -> Pose:
     return Pose(float(d["north"]), float(d["east"]), float(d["altitude"]), float(d["yaw_deg"]))
 
 
-def load_flight(path: Path) -> tuple[list[Pose], list[tuple[float, Pose]]]:
-    """(policy-step poses, timed path samples) from a decision record or a telemetry log."""
-    steps: list[Pose] = []
+def load_flight(path: Path) -> tuple[list[tuple[float, Pose]], list[tuple[float, Pose]]]:
+    """(timed policy-step poses, timed path samples) from a decision record or a telemetry log."""
+    steps: list[tuple[float, Pose]] = []
     samples: list[tuple[float, Pose]] = []
     text = path.read_text(encoding="utf-8")
     for i, line in enumerate(text.splitlines()):
@@ -57,10 +58,10 @@ def load_flight(path: Path) -> tuple[list[Pose], list[tuple[float, Pose]]]:
             pose = rec["vehicle"].get("pose")
             if pose is None:
                 continue
-            p = _pose(pose)
+            p, t = _pose(pose), float(rec["t_sim"])
             if rec.get("new_waypoint"):
-                steps.append(p)
-            samples.append((float(rec["t_sim"]), p))
+                steps.append((t, p))
+            samples.append((t, p))
         elif "t_sim" in rec and "north" in rec:  # stand-in telemetry log
             if rec.get("mode") != "OFFBOARD" or not rec.get("armed"):
                 continue
@@ -76,13 +77,16 @@ def load_flight(path: Path) -> tuple[list[Pose], list[tuple[float, Pose]]]:
         last = -1e9
         for t, p in samples:
             if t - last >= 1.0:
-                steps.append(p)
+                steps.append((t, p))
                 last = t
     return steps, samples
 
 
-def score_flight(steps: list[Pose], samples: list[tuple[float, Pose]], difficulty: str,
-                 seed: int, sample_hz: float = DEFAULT_SAMPLE_HZ) -> dict[str, Any]:
+def score_flight(steps: list[tuple[float, Pose]], samples: list[tuple[float, Pose]],
+                 difficulty: str, seed: int, sample_hz: float = DEFAULT_SAMPLE_HZ
+                 ) -> dict[str, Any]:
+    """The score of a flight; path samples after the episode's end (success or a violation)
+    are not checked (``flown_after_end_s`` says how long the flight went on)."""
     from sim.river.env import RiverFollowEnv
 
     env = RiverFollowEnv(difficulty=difficulty, world_seed=seed, start="start",
@@ -92,12 +96,13 @@ def score_flight(steps: list[Pose], samples: list[tuple[float, Pose]], difficult
     episode_reason = None
     info: dict[str, Any] = {"segments_visited": 1}
     steps_done = 0
-    for p in steps:
+    t_end = math.inf
+    for t, p in steps:
         env.pose = p
         _, _, term, trunc, info = env.step(NOOP)
         steps_done += 1
         if term or trunc:
-            episode_reason = info["reason"]
+            episode_reason, t_end = info["reason"], t
             break
     violations: list[dict[str, Any]] = []
     if episode_reason not in (None, "success"):
@@ -107,6 +112,8 @@ def score_flight(steps: list[Pose], samples: list[tuple[float, Pose]], difficult
     last_t = -1e9
     checked = 0
     for t, p in samples:
+        if t > t_end:
+            break
         if t - last_t < 1.0 / sample_hz:
             continue
         last_t = t
@@ -120,7 +127,8 @@ def score_flight(steps: list[Pose], samples: list[tuple[float, Pose]], difficult
     t0, t1 = samples[0][0], samples[-1][0]
     return {
         "difficulty": difficulty, "seed": seed,
-        "flight_s": t1 - t0, "policy_steps": steps_done, "path_samples_checked": checked,
+        "flight_s": t1 - t0, "flown_after_end_s": max(0.0, t1 - t_end),
+        "policy_steps": steps_done, "path_samples_checked": checked,
         "segments_visited": int(info["segments_visited"]),
         "segments_total": int(env.world.n_segments),
         "episode_end": episode_reason,

@@ -72,3 +72,14 @@ def test_telemetry_log_and_bad_input(tmp_path: Path, capsys) -> None:
     assert sim_main(["score", str(bad)]) == 1
     assert "no vehicle pose" in capsys.readouterr().err
     assert sim_main(["score", str(tmp_path / "missing.jsonl")]) == 1
+
+
+def test_flying_on_after_the_river_end_is_not_scored(tmp_path: Path) -> None:
+    poses = _centreline_poses(301)
+    poses += [{**poses[-1], "east": poses[-1]["east"] + 50.0}] * 5  # then off over the land
+    rec = _record(tmp_path / "decisions.jsonl", poses)
+    code = sim_main(["score", str(rec), "--difficulty", "easy", "--seed", str(SEED),
+                     "--json", str(tmp_path / "s.json")])
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert code == 0 and s["success"] and s["violations"] == []
+    assert s["segments_visited"] == s["segments_total"] and s["flown_after_end_s"] > 0
