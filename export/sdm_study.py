@@ -47,6 +47,7 @@ from runtime.contract import (
     patchify,
     water_mask,
 )
+from sim.river.world import difficulty_params
 
 MODELS = ("SDM", "SDM-MLP", "LDM", "LDM-MLP", "identity", "SDM (soft rollout)",
           "SDM (border padding)")
@@ -151,6 +152,7 @@ def check_args(args: Args) -> None:
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got "
                              f"{getattr(args, name)}")
+    difficulty_params(args.difficulty)  # ValueError naming the valid levels
     if not 0.0 <= args.random_action_prob <= 1.0:
         raise ValueError(f"--random-action-prob must be in [0, 1], got {args.random_action_prob}")
     for name in ("lr", "vae_lr"):

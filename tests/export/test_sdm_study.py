@@ -108,9 +108,20 @@ def test_cli_runs_the_whole_study_on_a_tiny_budget(tmp_path: Path,
     assert "reusing" not in capsys.readouterr().out and train.n_transitions == 15
 
 
-def test_cli_rejects_bad_arguments_with_one_line(capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--epochs", "0"], "--epochs"),
+        (["--difficulty", "extreme"], "difficulty 'extreme'"),
+        (["--random-action-prob", "1.5"], "--random-action-prob"),
+        (["--max-episode-steps", "10", "--horizon", "10"], "--max-episode-steps"),
+    ],
+)
+def test_cli_rejects_bad_arguments_with_one_line(
+    argv: list[str], named: str, capsys: pytest.CaptureFixture
+) -> None:
     with pytest.raises(SystemExit) as exc:
-        main(["--epochs", "0"])
+        main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "--epochs" in err
+    assert err.count("\n") == 0 and named in err
