@@ -215,3 +215,18 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
     assert summary["stop_reason"] == "signal SIGINT" and summary["error"] is None
     last = json.loads(vehicle_log.read_text().splitlines()[-1])
     assert last["mode"] == "AUTO.LOITER" and last["armed"] and last["altitude"] > 4.0
+
+
+def test_cli_bad_input_is_one_line_and_non_zero(tmp_path: Path) -> None:
+    exe = str(SIM.parent / "cade-runtime")
+    cases = [
+        ([exe, "--zenoh"], 2, "--mavsdk"),
+        ([exe, "--zenoh", "--mavsdk", "14540", "--listen", "tcp/127.0.0.1:0"], 2,
+         "expected a MAVSDK URL"),
+        ([exe, "--zenoh", "--mavsdk", "udpin://127.0.0.1:9", "--bundle", str(tmp_path / "no"),
+          "--listen", "tcp/127.0.0.1:0"], 3, "no such bundle"),
+    ]
+    for argv, code, text in cases:
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+        assert r.returncode == code, r.stderr
+        assert text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
