@@ -42,7 +42,6 @@ from runtime.contract import (
     ACTION_NVEC,
     OBS_DIM,
     PATCH_GRID,
-    WATER_PROB_THRESHOLD,
     one_hot,
     patchify,
     water_mask,
@@ -361,9 +360,9 @@ class Predictor:
 
 
 def binarise(pred: torch.Tensor) -> torch.Tensor:
-    """A predicted cell is water when its value is strictly above 0.5 (the contract's rule,
-    so the SDM's 0.5 fill counts as not water)."""
-    return (pred > WATER_PROB_THRESHOLD).float()
+    """A predicted cell is water when its value is strictly above 0.5 (the contract's
+    :func:`~runtime.contract.water_mask`, so the SDM's 0.5 fill counts as not water)."""
+    return torch.from_numpy(water_mask(pred.detach().numpy()).astype(np.float32))
 
 
 class MaskPredictor(Predictor):
@@ -437,7 +436,7 @@ def iou_l1(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
     IoU is 1 when both masks hold no water (nothing to overlap, nothing missed).
     """
-    p, g = pred > 0.5, truth > 0.5
+    p, g = water_mask(pred), water_mask(truth)
     inter = (p & g).sum(-1)
     union = (p | g).sum(-1)
     iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
