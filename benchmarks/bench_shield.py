@@ -1,7 +1,11 @@
 """Shield decision latency (p50/p99) on the shipped bundle, or a generated one of the paper's
 network sizes when none is shipped.
 
-    python benchmarks/bench_shield.py [--bundle DIR] [--decisions 2000]
+    python benchmarks/bench_shield.py [--bundle DIR] [--offsets-only] [--decisions 2000]
+
+``--offsets-only`` benchmarks a copy of the bundle whose ``sdm.onnx`` keeps only the
+``offsets`` output (the shield warps in numpy; a graph that also computes ``next_obs`` makes
+onnxruntime run the exported warp on every call, ~1 ms, for an output nobody reads).
 
 Budget (DESIGN §7): p99 <= 2 ms for N = 10, H = 10 on one core.
 
@@ -12,7 +16,9 @@ figures include time spent descheduled; the CPU figures are what the decision co
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -24,7 +30,7 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
 
-from runtime.bundle import load_bundle  # noqa: E402
+from runtime.bundle import load_bundle, sha256_file  # noqa: E402
 from runtime.cli import default_bundle_path  # noqa: E402
 from runtime.models import Policy, shield_models  # noqa: E402
 from shield.shield import Shield  # noqa: E402
@@ -34,8 +40,29 @@ CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhausti
          ("exhaustive", 10, 3)]
 
 
-def open_bundle(path: Path | None):
+def offsets_only_copy(path: Path) -> Path:
+    """A temporary copy of the bundle directory ``path`` with ``sdm.onnx`` pruned to the
+    ``offsets`` output (manifest hashes updated)."""
+    import onnx.utils
+
+    tmp = tempfile.TemporaryDirectory(prefix="cade-bench-offsets-")
+    _KEEP.append(tmp)
+    out = Path(tmp.name) / "bundle"
+    shutil.copytree(path, out)
+    onnx.utils.extract_model(str(path / "sdm.onnx"), str(out / "sdm.onnx"), ["obs", "action"],
+                             ["offsets"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["files"]["sdm.onnx"] = sha256_file(out / "sdm.onnx")
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return out
+
+
+def open_bundle(path: Path | None, offsets_only: bool = False):
+    """Load ``path`` (default: the shipped bundle, else a generated paper-size one)."""
     path = path or default_bundle_path()
+    if offsets_only and (path / "manifest.json").exists():
+        pruned = offsets_only_copy(path)
+        return load_bundle(pruned), f"{path} (sdm.onnx pruned to offsets)"
     if (path / "manifest.json").exists() or path.is_file():
         return load_bundle(path), str(path)
     from tests.runtime.bundle_factory import realistic_bundle
@@ -49,9 +76,11 @@ def open_bundle(path: Path | None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", type=Path)
+    ap.add_argument("--offsets-only", action="store_true",
+                    help="prune sdm.onnx to its offsets output first (bundle directories only)")
     ap.add_argument("--decisions", type=int, default=2000)
     args = ap.parse_args()
-    bundle, label = open_bundle(args.bundle)
+    bundle, label = open_bundle(args.bundle, args.offsets_only)
     print(f"bundle: {label}")
     policy = Policy(bundle)
     rng = np.random.default_rng(0)

@@ -16,8 +16,15 @@ padding_mode="fill", fill_value=0.5)``):
   of ``fill_value`` and clamping sample coordinates into the padded grid.
 * ``"border"``: coordinates are clamped into the grid (edge cells repeat; the public code's mode).
 
-The inverse map comes in closed form (square -> quad homography and its adjugate), not from a
-batched 8x8 solve: same transform, about half the time for the shield's batches of 20.
+Speed (the shield warps a batch of up to 20 grids per horizon step): the batches are small, so
+the cost is the number of numpy calls, not arithmetic. The inverse map comes in closed form
+(Heckbert's square -> quad homography and its adjugate, entries-first ``(3, 3, B)`` so each
+entry is one vectorised operation) rather than a batched 8x8 solve; the cell scaling and the
+padding shift are one constant 3x3 matrix; all source coordinates come from one 2-D matrix
+product and are divided, clamped and floored as one ``(B, 2, HW)`` array; the four neighbours
+are four 1-D gathers of contiguous ``(B, HW)`` index arrays (one gather of ``(B, HW, 4)`` and a
+strided blend measured 3x slower). Coordinates stay float64 (float32 saved nothing measurable
+and would end the bit-identity with the previous implementation); values are float32.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 PADDING_MODES = ("fill", "border")
+
 
 
 def corners(height: int, width: int) -> np.ndarray:
@@ -35,35 +43,37 @@ def corners(height: int, width: int) -> np.ndarray:
 
 
 def _square_to_quad(quads: np.ndarray) -> np.ndarray:
-    """Homographies mapping the unit square (0,0),(1,0),(1,1),(0,1) onto ``quads`` ``(B, 4, 2)``.
+    """Homographies mapping the unit square (0,0),(1,0),(1,1),(0,1) onto ``quads`` ``(B, 4, 2)``,
+    as ``(3, 3, B)`` (entries first: small batches cost numpy calls, not arithmetic).
 
-    Heckbert's closed form (Fundamentals of Texture Mapping, 1989): no linear solve, so a batch
-    costs a few dozen vectorised operations instead of a batched 8x8 solve.
+    Heckbert's closed form (Fundamentals of Texture Mapping, 1989), with the x and y halves of
+    each step computed together: ``d1 = q1 - q2``, ``d2 = q3 - q2``, ``d3 = q0 - q1 + q2 - q3``,
+    ``g = (d3 x d2) / (d1 x d2)``, ``h = (d1 x d3) / (d1 x d2)`` (2-D cross products); columns
+    ``q1 (1 + g) - q0``, ``q3 (1 + h) - q0``, ``q0``; bottom row ``(g, h, 1)``. Degenerate
+    quads give non-finite entries.
     """
-    x0, x1, x2, x3 = (quads[:, i, 0] for i in range(4))
-    y0, y1, y2, y3 = (quads[:, i, 1] for i in range(4))
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        den = dx1 * dy2 - dx2 * dy1
-        g = (dx3 * dy2 - dx2 * dy3) / den
-        h = (dx1 * dy3 - dx3 * dy1) / den
-    m = np.empty((quads.shape[0], 3, 3))
-    m[:, 0, 0], m[:, 0, 1], m[:, 0, 2] = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-    m[:, 1, 0], m[:, 1, 1], m[:, 1, 2] = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-    m[:, 2, 0], m[:, 2, 1], m[:, 2, 2] = g, h, 1.0
+    q = quads.transpose(2, 1, 0)  # (xy, corner, B)
+    q0, q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    d1, d2 = q1 - q2, q3 - q2
+    d3 = q0 - q1 - d2
+    den = d1[0] * d2[1] - d1[1] * d2[0]
+    g = (d3[0] * d2[1] - d3[1] * d2[0]) / den
+    h = (d1[0] * d3[1] - d1[1] * d3[0]) / den
+    m = np.empty((3, 3, quads.shape[0]))
+    np.subtract(q1 * (1.0 + g), q0, out=m[:2, 0])
+    np.subtract(q3 * (1.0 + h), q0, out=m[:2, 1])
+    m[:2, 2] = q0
+    m[2, 0], m[2, 1], m[2, 2] = g, h, 1.0
     return m
 
 
 def _adjugate(m: np.ndarray) -> np.ndarray:
-    """Adjugate of ``(B, 3, 3)`` matrices: the inverse up to scale (enough for a homography)."""
-    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-    d, e, f = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
-    g, h, i = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    """Adjugate of ``(3, 3, B)`` matrices (the inverse up to scale, enough for a homography)."""
+    (a, b, c), (d, e, f), (g, h, i) = m
     adj = np.empty_like(m)
-    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
-    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
-    adj[:, 2, 0], adj[:, 2, 1], adj[:, 2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    adj[0, 0], adj[0, 1], adj[0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
+    adj[1, 0], adj[1, 1], adj[1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
+    adj[2, 0], adj[2, 1], adj[2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
     return adj
 
 
@@ -71,7 +81,7 @@ def homographies_from_offsets(offsets: np.ndarray, height: int, width: int) -> n
     """Forward homographies ``H`` (corners -> corners + offsets), ``(B, 8)`` -> ``(B, 3, 3)``,
     normalised to ``H[2, 2] = 1`` like ``cv2.getPerspectiveTransform``."""
     off = np.asarray(offsets, dtype=np.float64).reshape(-1, 4, 2)
-    m = _square_to_quad(corners(height, width) + off)
+    m = _square_to_quad(corners(height, width) + off).transpose(2, 0, 1)
     fwd = m @ np.diag([1.0 / (width - 1), 1.0 / (height - 1), 1.0])
     return fwd / fwd[:, 2:, 2:]
 
@@ -79,12 +89,13 @@ def homographies_from_offsets(offsets: np.ndarray, height: int, width: int) -> n
 def inverse_homographies_from_offsets(offsets: np.ndarray, height: int, width: int) -> np.ndarray:
     """``H^-1`` up to scale (moved corners -> corners), ``(B, 8)`` -> ``(B, 3, 3)``."""
     off = np.asarray(offsets, dtype=np.float64).reshape(-1, 4, 2)
-    adj = _adjugate(_square_to_quad(corners(height, width) + off))
+    adj = _adjugate(_square_to_quad(corners(height, width) + off)).transpose(2, 0, 1)
     return np.diag([width - 1.0, height - 1.0, 1.0]) @ adj
 
 
 class GridWarper:
-    """Warps batches of ``height x width`` grids; precomputes the pixel grid once."""
+    """Warps batches of ``height x width`` grids; the pixel grid, the scaling/shift matrix and
+    the neighbour offsets are computed once. Holds no per-call state (safe to share)."""
 
     def __init__(
         self, height: int = 16, width: int = 16, padding: str = "fill", fill_value: float = 0.5
@@ -95,6 +106,15 @@ class GridWarper:
         self.padding, self.fill_value = padding, float(fill_value)
         ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
         self._dst = np.stack([xs.ravel(), ys.ravel(), np.ones(height * width)])  # (3, HW)
+        pad = 1 if padding == "fill" else 0  # fill: sample the grid padded by one ring
+        self._rows, self._cols = height + 2 * pad, width + 2 * pad
+        # unit square -> cells, then the padding shift: source = left @ adj(m) @ (x, y, 1)
+        self._left = np.array([[width - 1.0, 0.0, 0.0], [0.0, height - 1.0, 0.0], [0.0, 0.0, 1.0]])
+        self._left[:2, :] += pad * self._left[2:, :]
+        self._high = np.array([[self._cols - 1.0], [self._rows - 1.0]])  # clamp (x, y)
+        self._high_cell = np.array([[self._cols - 2], [self._rows - 2]], dtype=np.intp)
+        self._corners = corners(height, width)[None]  # (1, 4, 2)
+        self._bases: dict[int, np.ndarray] = {}
 
     def __call__(self, grids: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """Warp ``grids`` ``(B, H*W)`` (or ``(B, H, W)``) by ``offsets`` ``(B, 8)``.
@@ -105,38 +125,50 @@ class GridWarper:
         shape = g.shape
         b = shape[0]
         g = g.reshape(b, self.height, self.width)
-        inv = inverse_homographies_from_offsets(offsets, self.height, self.width)
-        p = inv @ self._dst  # (B, 3, HW): source coordinates of every destination cell
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sx, sy = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
-        bad = ~(np.isfinite(sx) & np.isfinite(sy))
-        any_bad = bool(bad.any())  # degenerate corners: those cells read the fill value
-        if any_bad:
-            sx, sy = np.where(bad, 0.0, sx), np.where(bad, 0.0, sy)
+        off = np.asarray(offsets, dtype=np.float64).reshape(b, 4, 2)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            adj = _adjugate(_square_to_quad(self._corners + off))  # (3, 3, B)
+            inv = np.matmul(self._left, adj.transpose(2, 0, 1))  # (B, 3, 3)
+            # (B*3, 3) @ (3, HW): one 2-D product for all source coordinates
+            p = (inv.reshape(-1, 3) @ self._dst).reshape(b, 3, -1)
+            sxy = p[:, :2] / p[:, 2:]  # (B, 2, HW), in (padded) grid cells
+            total = float(sxy.sum())
+            bad = None
+            if total - total != 0.0:  # degenerate corners: those cells read the fill value
+                bad = ~np.isfinite(sxy).all(axis=1)  # (B, HW)
+                sxy[np.repeat(bad[:, None], 2, axis=1)] = 0.0
         if self.padding == "fill":
-            src = np.full((b, self.height + 2, self.width + 2), self.fill_value, np.float32)
+            src = np.full((b, self._rows, self._cols), self.fill_value, np.float32)
             src[:, 1:-1, 1:-1] = g
-            sx = np.clip(sx + 1.0, 0.0, self.width + 1.0)
-            sy = np.clip(sy + 1.0, 0.0, self.height + 1.0)
         else:
             src = g
-            sx = np.clip(sx, 0.0, self.width - 1.0)
-            sy = np.clip(sy, 0.0, self.height - 1.0)
-        rows, cols = src.shape[1:]
-        # sx, sy >= 0 here, so truncation is floor; the last row/column uses the cell before it
-        x0 = np.minimum(sx.astype(np.intp), cols - 2)
-        y0 = np.minimum(sy.astype(np.intp), rows - 2)
-        fx, fy = (sx - x0).astype(np.float32), (sy - y0).astype(np.float32)
-        i00 = y0 * cols + x0 + (np.arange(b) * (rows * cols))[:, None]
-        flat = src.ravel()
+        np.minimum(np.maximum(sxy, 0.0, out=sxy), self._high, out=sxy)
+        # sxy >= 0 here, so truncation is floor; the last row/column uses the cell before it
+        cell = sxy.astype(np.intp)
+        np.minimum(cell, self._high_cell, out=cell)
+        frac = (sxy - cell).astype(np.float32)
+        fx, fy = frac[:, 0], frac[:, 1]
+        i00 = cell[:, 1] * self._cols
+        i00 += cell[:, 0]
+        i00 += self._batch_base(b)
+        flat = src.reshape(-1)
         v00, v01 = flat[i00], flat[i00 + 1]
-        v10, v11 = flat[i00 + cols], flat[i00 + cols + 1]
+        i00 += self._cols
+        v10, v11 = flat[i00], flat[i00 + 1]
         top = v00 + (v01 - v00) * fx
         bottom = v10 + (v11 - v10) * fx
         out = top + (bottom - top) * fy
-        if any_bad and self.padding == "fill":
+        if bad is not None and self.padding == "fill":
             out[bad] = self.fill_value
-        return out.astype(np.float32).reshape(shape)
+        return out.reshape(shape)
+
+    def _batch_base(self, b: int) -> np.ndarray:
+        """``(b, 1)`` flat offset of each grid in the stacked source."""
+        base = self._bases.get(b)
+        if base is None:
+            base = (np.arange(b, dtype=np.intp) * (self._rows * self._cols))[:, None]
+            self._bases[b] = base
+        return base
 
 
 def warp_grids(

@@ -11,7 +11,7 @@ import pytest
 from runtime.bundle import make_session
 from runtime.contract import NOOP, one_hot
 from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
-from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions
+from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions, unique_index
 from shield.warp import GridWarper
 from tests.runtime.bundle_factory import cost_onnx, policy_onnx, sdm_onnx
 
@@ -270,3 +270,14 @@ def test_onnx_models_override_to_largest_shift(tmp_path) -> None:
     # and the SDM adapter agrees with an explicit one-hot call
     np.testing.assert_allclose(models.sdm(obs[None], one_hot(np.array([[1, 1, 1, 1]]))),
                                obs[None], atol=1e-6)
+
+
+@pytest.mark.parametrize("rows", [1, 2, 20, 91])
+def test_unique_index_matches_numpy_unique(rows: int) -> None:
+    rng = np.random.default_rng(rows)
+    for _ in range(20):
+        key = rng.integers(0, max(2, rows // 3), rows)
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        got_first, got_inverse = unique_index(key)
+        np.testing.assert_array_equal(got_first, first)
+        np.testing.assert_array_equal(got_inverse, inverse.reshape(-1))
