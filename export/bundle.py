@@ -29,9 +29,10 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 import runtime.bundle as rb
-from export.cade.network import CADENetwork, load_checkpoint
+from export.cade.network import SDM_FILL_VALUE, CADENetwork, load_checkpoint
 from runtime.contract import NOOP, OBS_DIM, StepSizes, one_hot
 from shield.warp import warp_grids
 
@@ -63,8 +64,52 @@ class PolicyGraph(nn.Module):
         return self.net.policy_step(obs, prev_action, h)
 
 
+def closed_form_warp(grid: torch.Tensor, offsets: torch.Tensor, padding: str,
+                     fill_value: float) -> torch.Tensor:
+    """The SDM warp of :meth:`CADENetwork.warp` (``export.cade.network`` docstring) in a form
+    that exports to ~70 ONNX nodes: ``grid[B,1,R,C]``, ``offsets[B,8]`` -> ``[B,1,R,C]``.
+
+    Why not export ``CADENetwork.warp`` itself: kornia's 8x8 solve and its helpers export to
+    ~800 nodes that cost ~1.1 ms per call in onnxruntime (per-node overhead), and onnxruntime
+    runs the whole graph even when only ``offsets`` is requested, so every shield step would
+    pay it. Here the homography is the closed-form unit-square-to-quad map (Heckbert), its
+    inverse the adjugate, and the sample one ``GridSample``: the same transform, so the parity
+    check holds it to the training warp within 1e-4.
+    """
+    rows, cols = grid.shape[-2:]
+    unit = torch.tensor([0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0])  # corners (x, y) in [0, 1]
+    scale = torch.tensor([cols - 1.0, rows - 1.0] * 4)
+    # destination corners in unit coordinates
+    x0, y0, x1, y1, x2, y2, x3, y3 = (unit + offsets / scale).unbind(-1)
+    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
+    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
+    den = dx1 * dy2 - dx2 * dy1
+    g = (sx * dy2 - dx2 * sy) / den
+    h = (dx1 * sy - sx * dy1) / den
+    a, bb, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
+    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
+    # inverse (up to scale) of [[a, bb, c], [d, e, f], [g, h, 1]]: destination -> source
+    inv = torch.stack([e - f * h, c * h - bb, bb * f - c * e,
+                       f * g - d, a - c * g, c * d - a * f,
+                       d * h - e * g, bb * g - a * h, a * e - bb * d], dim=-1).view(-1, 3, 3)
+    v, u = torch.meshgrid(torch.linspace(0.0, 1.0, rows), torch.linspace(0.0, 1.0, cols),
+                          indexing="ij")
+    pts = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(rows * cols)])  # [3, R*C]
+    src = inv @ pts  # [B, 3, R*C]
+    su, sv = src[:, 0] / src[:, 2], src[:, 1] / src[:, 2]
+    sample = torch.stack([2.0 * su - 1.0, 2.0 * sv - 1.0], dim=-1).view(-1, rows, cols, 2)
+    if padding == "border":
+        return F.grid_sample(grid, sample, mode="bilinear", padding_mode="border",
+                             align_corners=True)
+    # fill rule: zero-padded sample + fill * (1 - zero-padded sample of ones), in one sample
+    shifted = F.grid_sample(grid - fill_value, sample, mode="bilinear", padding_mode="zeros",
+                            align_corners=True)
+    return shifted + fill_value
+
+
 class SdmGraph(nn.Module):
-    """``(obs, action) -> (next_obs, offsets)``: the offsets and their warp (one SDM pass)."""
+    """``(obs, action) -> (next_obs, offsets)``: the SDM's offsets and their warp
+    (:func:`closed_form_warp`, equal to :meth:`CADENetwork.sdm_predict`)."""
 
     def __init__(self, net: CADENetwork) -> None:
         super().__init__()
@@ -73,7 +118,10 @@ class SdmGraph(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         offsets = self.net.sdm_offsets(obs, action)
-        return self.net.warp(obs, offsets), offsets
+        rows, cols = self.net.obs_shape
+        grid = obs.view(-1, 1, rows, cols)
+        nxt = closed_form_warp(grid, offsets, self.net.sdm_padding, SDM_FILL_VALUE)
+        return nxt.reshape(-1, rows * cols), offsets
 
 
 class CostGraph(nn.Module):
@@ -169,14 +217,19 @@ def record_inputs(net: CADENetwork, rows: int = RECORD_ROWS, seed: int = 0
 
 @torch.no_grad()
 def torch_outputs(net: CADENetwork, recorded: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The training code's outputs for the recorded inputs (same keys as ``check.npz``)."""
-    out: dict[str, np.ndarray] = {}
-    for model, graph in GRAPHS.items():
-        inputs, outputs = rb.MODEL_SIGNATURES[model]
-        res = graph(net)(*(torch.from_numpy(recorded[f"{model}/{n}"]) for n in inputs))
-        res = res if isinstance(res, tuple) else (res,)
-        out.update({f"{model}/{n}": r.numpy() for n, r in zip(outputs, res, strict=True)})
-    return out
+    """The training code's outputs for the recorded inputs (same keys as ``check.npz``):
+    ``policy_step``, ``sdm_predict`` / ``sdm_offsets`` and ``cost`` of the network itself,
+    not the export wrappers, so parity compares the bundle with what training computes."""
+    def t(key: str) -> torch.Tensor:
+        return torch.from_numpy(recorded[key])
+
+    logits, h_next = net.policy_step(t("policy/obs"), t("policy/prev_action"), t("policy/h"))
+    return {
+        "policy/logits": logits.numpy(), "policy/h_next": h_next.numpy(),
+        "sdm/next_obs": net.sdm_predict(t("sdm/obs"), t("sdm/action")).numpy(),
+        "sdm/offsets": net.sdm_offsets(t("sdm/obs"), t("sdm/action")).numpy(),
+        "cost/cost": net.cost(t("cost/obs")).numpy(),
+    }
 
 
 # --- manifest content ------------------------------------------------------------------------

@@ -210,3 +210,25 @@ def test_segmenter_onnx_is_included_with_its_metrics(ckpt: Path, bundle_dir: Pat
     r = _cli("bundle", str(ckpt), "--out", str(tmp_path / "bad"), "--segmenter",
              str(bundle_dir / "cost.onnx"))
     assert r.returncode == 2 and "segmenter does not fit the bundle contract" in r.stderr
+
+
+@pytest.mark.parametrize("padding", ["fill", "border"])
+def test_export_warp_equals_training_warp_for_large_offsets(padding: str) -> None:
+    """The exported SDM graph's closed-form warp is the training code's kornia warp."""
+    from export.bundle import closed_form_warp
+
+    net = _random_net(5, padding)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(64, 256, generator=g)
+    offsets = (torch.rand(64, 8, generator=g) - 0.5) * 8.0  # up to 4 cells per corner
+    with torch.no_grad():
+        ref = net.warp(obs, offsets)
+        got = closed_form_warp(obs.view(-1, 1, 16, 16), offsets, padding, 0.5).view(-1, 256)
+    assert float((ref - got).abs().max()) < TOLERANCE
+
+
+def test_sdm_graph_is_small(bundle_dir: Path) -> None:
+    """Per-node overhead dominates in onnxruntime: the kornia export had ~800 nodes (~1 ms)."""
+    import onnx
+
+    assert len(onnx.load(bundle_dir / "sdm.onnx").graph.node) < 400
