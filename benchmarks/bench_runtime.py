@@ -1,13 +1,16 @@
 """Frame-to-waypoint latency (with and without the segmenter) and open-loop video throughput.
 
-    python benchmarks/bench_runtime.py [--bundle DIR] [--frames 600]
+    python benchmarks/bench_runtime.py [--bundle DIR] [--offsets-only] [--frames 600]
 
 Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (decode
 excluded), per frame. Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
 Budgets (DESIGN §7): p99 <= 10 ms with the segmenter; >= 100 frames/s at 720x480.
 CPU time (this thread) is printed next to wall time: on a shared, loaded machine the wall
-figures include time spent descheduled.
+figures include time spent descheduled. For the video runs the process CPU time per frame (all
+threads: decode, decisions, annotation, encoding) and the main thread's share are printed too:
+``1000 / main-thread ms`` bounds the throughput an unloaded machine reaches when the other
+threads run on the second core. ``--offsets-only``: see ``bench_shield.py``.
 """
 
 from __future__ import annotations
@@ -59,9 +62,11 @@ def pct(ms: list[float]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", type=Path)
+    ap.add_argument("--offsets-only", action="store_true",
+                    help="prune sdm.onnx to its offsets output first (bundle directories only)")
     ap.add_argument("--frames", type=int, default=600)
     args = ap.parse_args()
-    bundle, label = open_bundle(args.bundle)
+    bundle, label = open_bundle(args.bundle, args.offsets_only)
     print(f"bundle: {label}")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     tmp_dir = tempfile.TemporaryDirectory(prefix="cade-bench-")
@@ -95,15 +100,19 @@ def main() -> None:
     if bundle.has_segmenter:
         for extra in (["--no-video-out"], []):
             out = tmp / ("novid" if extra else "vid")
-            t0 = time.perf_counter()
+            t0, p0, c0 = time.perf_counter(), time.process_time(), time.thread_time()
             with contextlib.redirect_stdout(io.StringIO()):
                 code = cli_main(["--video", str(video), "--bundle", str(bundle.source), "--out",
                                  str(out), "--quiet", *extra])
             wall = time.perf_counter() - t0
+            proc_ms, main_ms = (time.process_time() - p0) * 1e3, (time.thread_time() - c0) * 1e3
             s = json.loads((out / "summary.json").read_text())
+            n = max(s["frames"], 1)
             print(f"cade-runtime --video {' '.join(extra) or '(annotated video on)':<22} "
                   f"exit {code}  {s['frames']} frames  loop {s['throughput_fps']:.1f} frames/s  "
-                  f"(process incl. load {s['frames'] / wall:.1f} frames/s)")
+                  f"(process incl. load {s['frames'] / wall:.1f} frames/s)\n"
+                  f"  cpu per frame: process {proc_ms / n:.2f} ms, main thread {main_ms / n:.2f} "
+                  f"ms -> main-thread bound {1e3 * n / main_ms:.0f} frames/s (budget >= 100)")
     print("budgets: frame-to-waypoint p99 <= 10 ms with segmenter; >= 100 frames/s at 720x480")
 
 

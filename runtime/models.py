@@ -81,12 +81,16 @@ class Segmenter:
         self.spec = spec
         self.mean = np.asarray(spec.mean, np.float32).reshape(3, 1, 1)
         self.inv_std = (1.0 / np.asarray(spec.std, np.float32)).reshape(3, 1, 1)
+        self.normalise = bool(np.any(self.mean != 0.0) or np.any(self.inv_std != 1.0))
 
     def __call__(self, rgb128: np.ndarray) -> np.ndarray:
         """``rgb128`` uint8 ``(128, 128, 3)`` -> probability ``(128, 128)`` float32."""
-        x = rgb128.transpose(2, 0, 1).astype(np.float32) * (1.0 / 255.0)
-        x = (x - self.mean) * self.inv_std
-        return self.session.run(["water_prob"], {"rgb": x[None]})[0][0, 0]
+        x = np.empty((1, 3, *rgb128.shape[:2]), np.float32)
+        np.multiply(rgb128.transpose(2, 0, 1), np.float32(1.0 / 255.0), out=x[0])
+        if self.normalise:  # identity for mean 0, std 1 (the shipped segmenter)
+            x -= self.mean
+            x *= self.inv_std
+        return self.session.run(["water_prob"], {"rgb": x})[0][0, 0]
 
 
 def shield_models(bundle: Bundle) -> ShieldModels:
