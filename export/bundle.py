@@ -67,14 +67,14 @@ class PolicyGraph(nn.Module):
 def closed_form_warp(grid: torch.Tensor, offsets: torch.Tensor, padding: str,
                      fill_value: float) -> torch.Tensor:
     """The SDM warp of :meth:`CADENetwork.warp` (``export.cade.network`` docstring) in a form
-    that exports to ~70 ONNX nodes: ``grid[B,1,R,C]``, ``offsets[B,8]`` -> ``[B,1,R,C]``.
+    that exports to a small ONNX graph: ``grid[B,1,R,C]``, ``offsets[B,8]`` -> ``[B,1,R,C]``.
 
     Why not export ``CADENetwork.warp`` itself: kornia's 8x8 solve and its helpers export to
     ~800 nodes that cost ~1.1 ms per call in onnxruntime (per-node overhead), and onnxruntime
     runs the whole graph even when only ``offsets`` is requested, so every shield step would
     pay it. Here the homography is the closed-form unit-square-to-quad map (Heckbert), its
-    inverse the adjugate, and the sample one ``GridSample``: the same transform, so the parity
-    check holds it to the training warp within 1e-4.
+    inverse the adjugate, and the bilinear sample four gathers (:func:`_bilinear`): the same
+    transform, so the parity check holds it to the training warp within 1e-4.
     """
     rows, cols = grid.shape[-2:]
     unit = torch.tensor([0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0])  # corners (x, y) in [0, 1]
@@ -96,15 +96,38 @@ def closed_form_warp(grid: torch.Tensor, offsets: torch.Tensor, padding: str,
                           indexing="ij")
     pts = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(rows * cols)])  # [3, R*C]
     src = inv @ pts  # [B, 3, R*C]
-    su, sv = src[:, 0] / src[:, 2], src[:, 1] / src[:, 2]
-    sample = torch.stack([2.0 * su - 1.0, 2.0 * sv - 1.0], dim=-1).view(-1, rows, cols, 2)
+    sx = src[:, 0] / src[:, 2] * (cols - 1.0)  # source pixel coordinates
+    sy = src[:, 1] / src[:, 2] * (rows - 1.0)
+    # degenerate quads: a NaN coordinate reads outside (fill) / the corner (border)
+    sx = torch.where(torch.isnan(sx), torch.full_like(sx, -2.0), sx)
+    sy = torch.where(torch.isnan(sy), torch.full_like(sy, -2.0), sy)
+    return _bilinear(grid, sx, sy, padding, fill_value).view(-1, 1, rows, cols)
+
+
+def _bilinear(grid: torch.Tensor, sx: torch.Tensor, sy: torch.Tensor, padding: str,
+              fill_value: float) -> torch.Tensor:
+    """Bilinear sample of ``grid[B,1,R,C]`` at pixel coordinates ``sx, sy [B,N]`` (centres at
+    integers, ``align_corners=True``) with four gathers: about half the time of onnxruntime's
+    ``GridSample``. ``"fill"``: neighbours outside the grid read ``fill_value`` (a ring of
+    fill around the grid, coordinates clamped into it, as ``shield/warp.py``); ``"border"``:
+    coordinates clamped into the grid."""
+    rows, cols = grid.shape[-2:]
     if padding == "border":
-        return F.grid_sample(grid, sample, mode="bilinear", padding_mode="border",
-                             align_corners=True)
-    # fill rule: zero-padded sample + fill * (1 - zero-padded sample of ones), in one sample
-    shifted = F.grid_sample(grid - fill_value, sample, mode="bilinear", padding_mode="zeros",
-                            align_corners=True)
-    return shifted + fill_value
+        src, w = grid.reshape(-1, rows * cols), cols
+        sx, sy = sx.clamp(0.0, cols - 1.0), sy.clamp(0.0, rows - 1.0)
+        x0, y0 = sx.floor().clamp(max=cols - 2.0), sy.floor().clamp(max=rows - 2.0)
+    else:
+        src = F.pad(grid - fill_value, (1, 1, 1, 1)).reshape(-1, (rows + 2) * (cols + 2))
+        w = cols + 2
+        sx, sy = (sx + 1.0).clamp(0.0, cols + 1.0), (sy + 1.0).clamp(0.0, rows + 1.0)
+        x0, y0 = sx.floor().clamp(max=float(cols)), sy.floor().clamp(max=float(rows))
+    fx, fy = sx - x0, sy - y0
+    i = (y0 * w + x0).long()
+    v00, v01 = src.gather(1, i), src.gather(1, i + 1)
+    v10, v11 = src.gather(1, i + w), src.gather(1, i + w + 1)
+    top = v00 + fx * (v01 - v00)
+    out = top + fy * (v10 + fx * (v11 - v10) - top)
+    return out if padding == "border" else out + fill_value
 
 
 class SdmGraph(nn.Module):
