@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import threading
 import time
 import warnings
 import zlib
@@ -163,34 +161,6 @@ def _off_river_pose(world: RiverWorld, rng: np.random.Generator) -> Pose:
     )
 
 
-WORLD_TIMEOUT_S = 5.0
-"""Time allowed to generate one river world (normally ~0.1 s)."""
-
-
-def _generate_world(seed: int, difficulty: str) -> RiverWorld | None:
-    """``RiverWorld.generate`` with a time limit: its bridge placement can loop forever when the
-    random draws leave no room for the last bridge (seen for some "hard" seeds, e.g. 100002).
-    Such a world is skipped with a warning (rendering needs only some worlds, not all)."""
-    main = threading.current_thread() is threading.main_thread()
-    if not hasattr(signal, "setitimer") or not main:
-        return RiverWorld.generate(seed=seed, difficulty=difficulty)
-
-    def _timeout(signum: int, frame: object) -> None:
-        raise TimeoutError
-
-    previous = signal.signal(signal.SIGALRM, _timeout)
-    signal.setitimer(signal.ITIMER_REAL, WORLD_TIMEOUT_S)
-    try:
-        return RiverWorld.generate(seed=seed, difficulty=difficulty)
-    except TimeoutError:
-        warnings.warn(f"river world seed {seed} ({difficulty}) did not generate within "
-                      f"{WORLD_TIMEOUT_S} s; skipped", stacklevel=2)
-        return None
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, previous)
-
-
 def render_dataset(
     seeds: list[int], frames_per_seed: int, off_river_fraction: float, jpeg_fraction: float,
     rng: np.random.Generator, desc: str = "render",
@@ -204,9 +174,7 @@ def render_dataset(
     cam = Camera()
     rgbs, masks = [], []
     for i, seed in enumerate(tqdm(seeds, desc=desc, unit="world")):
-        world = _generate_world(seed, DIFFICULTIES[i % len(DIFFICULTIES)])
-        if world is None:
-            continue
+        world = RiverWorld.generate(seed=seed, difficulty=DIFFICULTIES[i % len(DIFFICULTIES)])
         for _ in range(frames_per_seed):
             if rng.random() < off_river_fraction:
                 pose = _off_river_pose(world, rng)
