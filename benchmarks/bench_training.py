@@ -54,6 +54,7 @@ def main() -> None:
     ns = p.parse_args()
     torch.set_num_threads(1)
     budgets = {"cliff": 200_000, "river": 500_000}
+    bench_train("cliff", 1, "batch")  # warm-up: first-use imports (Adam pulls in torch._dynamo)
     for name, steps in (("cliff", ns.cliff_steps), ("river", ns.river_steps)):
         for mode in ("batch", "episode"):
             rate = bench_train(name, steps, mode)
