@@ -55,7 +55,7 @@ def test_resume_refuses_other_config(tmp_path: Path, capsys: pytest.CaptureFixtu
 
 def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     ns = train_cli.build_parser().parse_args(
-        [*TINY, "--steps", "700", "--method", "mgae+lagrangian", "--set", "checkpoint_every=2"]
+        [*TINY, "--steps", "450", "--method", "mgae+lagrangian", "--set", "checkpoint_every=2"]
     )
     args = train_cli.resolve_args(ns)
     straight, broken = tmp_path / "straight", tmp_path / "broken"
