@@ -2,7 +2,8 @@
 
     cade-runtime --zenoh [CONFIG] --mavsdk udpin://0.0.0.0:14540 [--bundle DIR] [--out DIR]
                  [--rate 20] [--altitude 5] [--duration S] [--time-scale K] [--gt-mask]
-                 [--http 127.0.0.1:8080] [--land-at-end] [zenoh flags]
+                 [--http 127.0.0.1:8080 [--control-token-file FILE] [--sim-world D:SEED]]
+                 [--land-at-end] [zenoh flags]
 
 Every tick (``rate_hz``, simulation time) the loop takes the newest frame (never a queue),
 checks the watchdog inputs, and — while the watchdog is NOMINAL — runs one decision:
@@ -13,6 +14,13 @@ checks the watchdog inputs, and — while the watchdog is NOMINAL — runs one d
 * otherwise, on a new frame, the shield re-checks the pending action with the newest
   observation (no GRU step); when it now picks another action, the current waypoint is
   re-targeted to ``apply_action(base pose, new action)`` from the same base pose.
+
+Operator control (``POST /control/{hold,land,resume}`` with the bearer token, queued on the
+:class:`~runtime.state.RuntimeState`) is taken at the start of every tick while flying: *hold*
+commands a hold at the current position and stops stepping the policy until *resume*; *resume*
+returns to policy flight when the watchdog has no active fault; *land* commands AUTO.LAND
+(final, like the watchdog's LAND; the run ends when the vehicle disarms). Every request and its
+outcome is an ``{"event": "operator", ...}`` line of the record and listed in ``/status``.
 
 A tick whose work overruns its period is a deadline miss (counted; consecutive misses are a
 watchdog fault). The watchdog (:mod:`runtime.watchdog`) holds the vehicle at its current
@@ -103,6 +111,8 @@ class LiveStats:
     stale_ticks: int = 0
     hold_ticks: int = 0
     offboard_restarts: int = 0
+    operator_hold_ticks: int = 0
+    operator_requests: int = 0
     tick_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TICK_WINDOW))
     """Work time of the last ticks in wall milliseconds (the deadline is the wall period)."""
     tick_ms_max: float = 0.0
@@ -112,6 +122,8 @@ class LiveStats:
                 "retargets": self.retargets, "deadline_misses": self.deadline_misses,
                 "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
                 "offboard_restarts": self.offboard_restarts,
+                "operator_hold_ticks": self.operator_hold_ticks,
+                "operator_requests": self.operator_requests,
                 "tick_ms": {**percentiles(self.tick_ms), "max": self.tick_ms_max}}
 
 
@@ -160,6 +172,12 @@ class LiveRunner:
         self._aloop: asyncio.AbstractEventLoop | None = None
         self.flying = False
         """True from the end of the climb until the loop stops."""
+        self.operator_hold = False
+        """An operator's hold: the policy does not step until a resume."""
+        self.operator_land = False
+        """The operator commanded the landing (final)."""
+        self._land_task: asyncio.Task | None = None
+        state.set_vehicle_link(False)  # live mode: /readyz also checks the vehicle link
 
     # --- clock and callbacks -----------------------------------------------------------------
 
@@ -172,6 +190,14 @@ class LiveRunner:
 
     def _on_transition(self, tr: Transition) -> None:
         self._transitions.append(tr)  # written by the loop (the recorder is not thread-safe)
+
+    @property
+    def flight_state(self) -> str:
+        """NOMINAL (the policy flies), HOLD (watchdog or operator) or LAND (final, either)."""
+        wd = self.watchdog.state
+        if self.operator_land or wd == LAND:
+            return LAND
+        return HOLD if self.operator_hold else wd
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop after the current tick (call on the event loop's thread)."""
@@ -193,11 +219,13 @@ class LiveRunner:
         return {"camera": self.source.info(), "vehicle": self.vehicle.telemetry.to_dict(),
                 "setpoint": _pose_dict(self.vehicle.commanded),
                 "watchdog": self.watchdog.info(), "loop": self.stats.to_dict(),
+                "operator": {"hold": self.operator_hold, "land": self.operator_land},
                 "time_scale": self.config.time_scale}
 
     def _publish_status(self, force: bool = False) -> None:
         """Refresh ``/status`` (every tick) and the Zenoh status (at the publisher's rate)."""
-        self.state.set_source(self.live_info(), f"live:{self.watchdog.state}")
+        self.state.set_source(self.live_info(), f"live:{self.flight_state}")
+        self.state.set_vehicle_link(self.vehicle.telemetry.connected)
         if self.publisher is None:
             return
         now = time.monotonic()
@@ -213,6 +241,8 @@ class LiveRunner:
             self.recorder.write(line)
             for f in tr.faults:
                 self.state.record_fault(f"watchdog:{f}")
+            if tr.new == LAND:
+                self.state.accept_control(False)
             self._publish_status(force=True)
 
     # --- one tick ----------------------------------------------------------------------------
@@ -228,6 +258,8 @@ class LiveRunner:
             frame_new = False
         if now - self._last_frame_t > self.watchdog.config.frame_age_limit_s:
             return None
+        if frame_new:
+            self.state.note_frame()
         return frame, frame_new
 
     def _decide(self, frame: Any, frame_new: bool, now: float, faults: set[str]) -> None:
@@ -275,6 +307,7 @@ class LiveRunner:
         })
         self.recorder.write(line)
         self.state.record_decision(line)
+        self.state.set_view(d.frame.id, d.frame.rgb, d.perceived.mask)
         if self.publisher is not None:
             self.publisher.publish_decision(line)
 
@@ -290,10 +323,70 @@ class LiveRunner:
             self.state.record_fault("offboard_restart")
             self.error = str(e)
 
+    # --- operator control --------------------------------------------------------------------
+
+    def _take_control(self, now: float) -> None:
+        """Act on the queued operator requests, oldest first; record each with its outcome."""
+        for req in self.state.take_control_requests():
+            self.stats.operator_requests += 1
+            outcome, detail = self._control(req["command"])
+            self._record_control(req, outcome, detail, now)
+
+    def _record_control(self, req: dict[str, Any], outcome: str, detail: str,
+                        now: float) -> None:
+        self.state.resolve_control(req["id"], outcome, detail)
+        self.recorder.write({"event": "operator", "who": "operator", "id": req["id"],
+                             "command": req["command"], "origin": req["origin"],
+                             "t_request": req["t_wall"], "t_wall": time.time(), "t_sim": now,
+                             "outcome": outcome, "detail": detail,
+                             "watchdog": self.watchdog.state,
+                             "pose": _pose_dict(self.vehicle.telemetry.pose)})
+        self._publish_status(force=True)
+
+    def _control(self, command: str) -> tuple[str, str]:
+        """``(outcome, detail)`` of one operator command: done, ignored or refused."""
+        if self.flight_state == LAND:
+            return "refused", "landing: LAND is final"
+        if command == "hold":
+            was = self.operator_hold
+            self.operator_hold = True
+            self._on_hold()
+            return "done", ("already holding; " if was else "") + \
+                "holding at the current position until resume"
+        if command == "land":
+            self.operator_land = True
+            self.state.accept_control(False)
+            self.watchdog.stop()  # PX4 lands by itself: no hold may interrupt the landing
+            self._land_task = asyncio.create_task(self._land())
+            return "done", "landing (AUTO.LAND)"
+        faults = self.watchdog.faults  # resume
+        if faults:
+            return "refused", f"watchdog fault active: {', '.join(sorted(faults))}"
+        if self.watchdog.state == HOLD and not self.watchdog.config.recover:
+            return "refused", "the watchdog holds and its recovery is disabled (--no-recover)"
+        if not self.operator_hold:
+            return "ignored", "not holding: the policy is flying"
+        self.operator_hold = False
+        return "done", "policy flight resumed" + (
+            "" if self.watchdog.state == NOMINAL else " once the watchdog recovers")
+
+    async def _land(self) -> None:
+        try:
+            await self.vehicle.land()
+        except (VehicleError, TimeoutError) as e:
+            self.state.record_fault("operator_land")
+            self.error = f"operator land: {e}"
+
+    # --- one tick (continued) ----------------------------------------------------------------
+
     def tick(self) -> None:
         now = self.now()
         self.stats.ticks += 1
         self.watchdog.beat()
+        self._take_control(now)
+        if self.operator_land:  # PX4 lands; nothing to decide or guard
+            self._flush_transitions()
+            return
         faults: set[str] = set()
         tel = self.vehicle.telemetry
         if not tel.connected:
@@ -308,6 +401,8 @@ class LiveRunner:
         if got is None:
             faults.add(FRAME_STALE)
             self.stats.stale_ticks += 1
+        elif self.operator_hold:
+            self.stats.operator_hold_ticks += 1
         elif self.watchdog.state == NOMINAL and not faults:
             self._decide(*got, now, faults)
         state = self.watchdog.update(faults)
@@ -343,13 +438,15 @@ class LiveRunner:
         self._wp_started = self.now()
         self.watchdog.start()
         self.flying = True
+        self.state.accept_control(True)
         period = 1.0 / (c.rate_hz * c.time_scale)
         t_end = None if c.duration_s is None else self.now() + c.duration_s
         next_t = time.monotonic()
         try:
             while not self._stop.is_set():
-                if self.watchdog.state == LAND and not v.telemetry.armed:
-                    self.request_stop("landed by the watchdog")
+                if self.flight_state == LAND and not v.telemetry.armed:
+                    who = "operator" if self.operator_land else "watchdog"
+                    self.request_stop(f"landed by the {who}")
                     break
                 if t_end is not None and self.now() >= t_end:
                     self.request_stop("duration reached")
@@ -379,11 +476,16 @@ class LiveRunner:
 
     async def _finish(self) -> None:
         v = self.vehicle
+        self.state.accept_control(False)
+        for req in self.state.take_control_requests():  # queued during the last tick
+            self._record_control(req, "refused", "the flight has stopped", self.now())
+        if self._land_task is not None:
+            await self._land_task  # the land command's own timeout bounds this
         if self._offboard_task is not None and not self._offboard_task.done():
             self._offboard_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._offboard_task
-        if self.watchdog.state != LAND and v.telemetry.connected:
+        if self.flight_state != LAND and v.telemetry.connected:
             try:
                 if self.config.land_at_end:
                     await v.land()
@@ -407,6 +509,8 @@ class LiveRunner:
 def parser() -> argparse.ArgumentParser:
     from runtime.cli import _Parser, _positive_float
     from runtime.zenoh_io import add_zenoh_arguments
+    from server.control import add_control_arguments
+    from server.dashboard import add_dashboard_arguments
 
     p = _Parser(prog=PROG, description="Live flight: frames from Zenoh, waypoints to PX4 over "
                 "MAVSDK offboard, with the shield and the watchdog.")
@@ -433,7 +537,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-mask", action="store_true",
                    help="perceive from the simulator's ground-truth mask key (no segmenter)")
     p.add_argument("--shield", choices=("on", "off"), default="on")
-    p.add_argument("--http", metavar="HOST:PORT", help="serve /healthz /readyz /status /metrics")
+    p.add_argument("--http", metavar="HOST:PORT", help="serve the dashboard at / and /healthz "
+                   "/readyz /status /metrics /control")
+    add_dashboard_arguments(p)
+    add_control_arguments(p)
     p.add_argument("--seed", type=int, default=0)
     add_zenoh_arguments(p)
     return p
@@ -451,6 +558,8 @@ def main(argv: list[str]) -> int:
         settings_from_args,
     )
     from server.app import parse_bind, start_server
+    from server.control import resolve_token
+    from server.dashboard import parse_world
 
     args = parser().parse_args(argv)
     if args.zenoh and args.zenoh_config is None:
@@ -463,6 +572,12 @@ def main(argv: list[str]) -> int:
     try:
         settings = settings_from_args(args)
         http = parse_bind(args.http) if args.http else None
+        if args.control_token_file is not None and http is None:
+            raise ValueError("--control-token-file needs --http HOST:PORT (the control "
+                             "endpoints are served there)")
+        token = resolve_token(args.control_token_file) if http is not None else None
+        if args.sim_world is not None:
+            parse_world(args.sim_world)
         vehicle = VehicleLink(args.mavsdk, LinkConfig())
         config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
                             time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
@@ -490,12 +605,17 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         return fail(EXIT_INPUT, str(e))
     server = None
+    if http is not None:
+        try:
+            server = start_server(state, *http, control_token=token, sim_world=args.sim_world)
+        except (RuntimeError, OSError) as e:
+            session.close()
+            return fail(EXIT_INPUT, f"--http {args.http}: {e}")
+        print(f"{PROG}: serving {server.url} (control "
+              f"{'enabled' if token else 'disabled: no token'})", file=sys.stderr)
     with session, DecisionRecorder(args.out / "decisions.jsonl") as rec:
         source = ZenohFrameSource(session, settings, "mask" if args.gt_mask else "camera")
         publisher = DecisionPublisher(session, settings)
-        if http is not None:
-            server = start_server(state, *http)
-            print(f"{PROG}: serving {server.url}", file=sys.stderr)
         runner = LiveRunner(loop, source, vehicle, state, rec, config, wconfig, publisher)
         try:
             code = asyncio.run(_run_with_signals(runner))

@@ -19,7 +19,8 @@ LATENCY_WINDOW = 2000
 """Decisions kept for the latency percentiles in ``/status``."""
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
 FRESH_FRAME_S = 2.0
-"""A frame older than this (monotonic seconds since it was processed) is stale for ``/readyz``."""
+"""A frame older than this (monotonic seconds since it was processed, or received during a live
+hold) is stale for ``/readyz``."""
 TRACK_WINDOW = 5000
 """Waypoints (and vehicle positions) kept for the dashboard's map."""
 CONTROL_COMMANDS = ("hold", "land", "resume")
@@ -66,6 +67,8 @@ class RuntimeState:
         self._control_pending: deque[dict[str, Any]] = deque()
         self._control_history: deque[dict[str, Any]] = deque(maxlen=CONTROL_HISTORY)
         self._control_ids = 0
+        self._vehicle_link: bool | None = None
+        """None outside live flight (``/readyz`` then has no vehicle check)."""
         self.registry = CollectorRegistry()
         self._m_frames = PromCounter("cade_frames", "Frames processed", registry=self.registry)
         self._m_overrides = PromCounter("cade_shield_overrides", "Shield overrides",
@@ -154,8 +157,8 @@ class RuntimeState:
                 raise RuntimeError("no vehicle under control: the runtime is not flying "
                                    f"(mode {self.mode})")
             self._control_ids += 1
-            req = {"id": self._control_ids, "command": command, "origin": origin,
-                   "t_wall": time.time(), "status": "pending"}
+            req = {"id": self._control_ids, "who": "operator", "command": command,
+                   "origin": origin, "t_wall": time.time(), "status": "pending"}
             self._control_pending.append(req)
             self._control_history.append(req)
             return dict(req)
@@ -170,6 +173,14 @@ class RuntimeState:
                 req["status"] = "taken"
                 out.append(dict(req))
             return out
+
+    def resolve_control(self, request_id: int, status: str, detail: str) -> None:
+        """The live loop's outcome of a taken request (``done``, ``ignored`` or ``refused``,
+        and why), shown in ``/status`` and ``GET /control``."""
+        with self._lock:
+            for req in self._control_history:
+                if req["id"] == request_id:
+                    req.update(status=status, detail=detail, t_done=time.time())
 
     def control_status(self) -> dict[str, Any]:
         with self._lock:
@@ -189,7 +200,21 @@ class RuntimeState:
         last = self._last_frame_mono
         return None if last is None else time.monotonic() - last
 
+    def note_frame(self) -> None:
+        """A fresh frame arrived although no decision was made (a live hold): ``/readyz``
+        judges the camera, not the policy."""
+        with self._lock:
+            self._last_frame_mono = time.monotonic()
+
+    def set_vehicle_link(self, connected: bool) -> None:
+        """Live flight: whether the vehicle link is up. The first call adds the
+        ``vehicle_link`` check to :meth:`ready` (open-loop runs never call it)."""
+        with self._lock:
+            self._vehicle_link = bool(connected)
+
     def ready(self) -> tuple[bool, dict[str, bool]]:
+        """``/readyz``: models loaded, a frame processed and fresh, and in live flight the
+        vehicle link up."""
         with self._lock:
             age = self._frame_age()
             checks = {
@@ -197,6 +222,8 @@ class RuntimeState:
                 "frame_processed": self.frames > 0,
                 "frames_fresh": age is not None and age <= self.fresh_frame_s,
             }
+            if self._vehicle_link is not None:
+                checks["vehicle_link"] = self._vehicle_link
         return all(checks.values()), checks
 
     def status(self) -> dict[str, Any]:

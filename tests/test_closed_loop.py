@@ -61,6 +61,8 @@ class RigOptions:
     watchdog: WatchdogConfig | None = None
     link: LinkConfig | None = None
     http: bool = False
+    control_token: str | None = None
+    """Serve ``/control/*`` with this bearer token (needs ``http``)."""
 
 
 class Rig:
@@ -104,7 +106,8 @@ class Rig:
         self.publisher = DecisionPublisher(self.rt_session, rt_settings)
         self.state = RuntimeState()
         self.state.set_bundle(bundle.info())
-        self.server = start_server(self.state, "127.0.0.1", 0) if opts.http else None
+        self.server = start_server(self.state, "127.0.0.1", 0,
+                                   control_token=opts.control_token) if opts.http else None
         self.recorder = DecisionRecorder(out / "decisions.jsonl")
         self.link = VehicleLink(f"udpin://127.0.0.1:{mav_port}", opts.link)
         live = opts.live or LiveConfig()

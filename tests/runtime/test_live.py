@@ -13,9 +13,12 @@ import subprocess
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 
+from runtime.state import RuntimeState
 from runtime.vehicle import LinkConfig, VehicleError
 from runtime.watchdog import (
     FRAME_STALE,
@@ -26,12 +29,15 @@ from runtime.watchdog import (
     NOMINAL,
     WatchdogConfig,
 )
+from server.app import create_app
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
 
 pytestmark = pytest.mark.timeout(180)
 SPEEDUP = 2.0
 FRAME_AGE_LIMIT_S = 0.5
+TOKEN = "operator-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture(scope="module")
@@ -118,20 +124,31 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
     assert rig.state.status()["faults"].get("watchdog:frame_stale", 0) >= 1
 
 
+def _readyz(rig: Rig) -> tuple[int, dict[str, bool]]:
+    assert rig.server is not None
+    r = httpx.get(f"{rig.server.url}/readyz", timeout=5)
+    return r.status_code, r.json()["checks"]
+
+
 def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundle: Path):
-    rig = _rig(tmp_path, forward_bundle)
+    rig = _rig(tmp_path, forward_bundle, http=True)
     try:
         rig.wait_flying()
         rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
+        assert _readyz(rig) == (200, {"models_loaded": True, "frame_processed": True,
+                                      "frames_fresh": True, "vehicle_link": True})
         rig.set_link(False)
         rig.wait_until(lambda: rig.runner.watchdog.state == HOLD, 10, "hold on link loss")
         rig.wait_until(lambda: LINK_LOST in rig.runner.watchdog.faults, 10, "link lost")
+        code, checks = _readyz(rig)  # the camera still streams: only the link fails
+        assert code == 503 and checks["vehicle_link"] is False and checks["frames_fresh"]
         rig.set_link(True)
         rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 20, "recovery")
         assert rig.runner.stats.offboard_restarts >= 1
         assert rig.link.telemetry.flight_mode == "OFFBOARD"
         wps = rig.runner.stats.waypoints
         rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "flying again")
+        assert _readyz(rig)[0] == 200
     finally:
         rig.close()
     faults = {f for t in rig.runner.watchdog.transitions for f in t.faults}
@@ -230,3 +247,92 @@ def test_cli_bad_input_is_one_line_and_non_zero(tmp_path: Path) -> None:
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert r.returncode == code, r.stderr
         assert text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_operator_hold_resume_and_land(tmp_path: Path, forward_bundle: Path):
+    """``POST /control/*`` in flight: hold here, resume (refused while a fault is active), land."""
+    rig = _rig(tmp_path, forward_bundle, http=True, control_token=TOKEN)
+    assert rig.server is not None
+    requests = rig.state.control_status
+
+    def done(n: int) -> bool:
+        reqs = requests()["requests"]
+        return len(reqs) >= n and reqs[n - 1]["status"] != "taken" and \
+            reqs[n - 1]["status"] != "pending"
+
+    try:
+        with httpx.Client(base_url=rig.server.url, timeout=5) as c:
+            assert c.post("/control/hold", headers=AUTH).status_code == 409  # not flying yet
+            rig.wait_flying()
+            rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
+            assert c.get("/mask.png").status_code == 200  # the dashboard sees the live view
+            assert c.post("/control/hold").status_code == 401
+            assert c.post("/control/hold", headers={"Authorization": "Bearer nope"}) \
+                .status_code == 401
+            with TestClient(create_app(rig.state)) as no_token:  # control not configured
+                assert no_token.post("/control/hold", headers=AUTH).status_code == 403
+            # hold: the vehicle holds where it is and the policy stops stepping
+            assert c.post("/control/hold", headers=AUTH).status_code == 202
+            rig.wait_until(lambda: done(1), 5, "the hold")
+            held = rig.link.commanded
+            wps = rig.runner.stats.waypoints
+            assert held is not None and c.get("/status").json()["mode"] == "live:HOLD"
+            time.sleep(1.0 / SPEEDUP)  # it brakes from cruise speed
+            here = rig.link.telemetry.pose
+            time.sleep(1.0 / SPEEDUP)  # then stays for 1 s (sim)
+            assert here is not None and _dist(here, held) < 0.6
+            assert _dist(rig.link.telemetry.pose, here) < 0.3
+            assert rig.runner.stats.waypoints == wps and _dist(rig.link.commanded, held) < 0.3
+            # resume is refused while the watchdog sees a fault (here: the camera stopped)
+            rig.pause("camera")
+            rig.wait_until(lambda: FRAME_STALE in rig.runner.watchdog.faults, 5, "stale feed")
+            assert c.post("/control/resume", headers=AUTH).status_code == 202
+            rig.wait_until(lambda: done(2), 5, "the refused resume")
+            assert requests()["requests"][1]["status"] == "refused"
+            assert "frame_stale" in requests()["requests"][1]["detail"]
+            rig.resume("camera")
+            rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery")
+            assert rig.runner.stats.waypoints == wps  # still the operator's hold
+            # resume: policy flight again
+            assert c.post("/control/resume", headers=AUTH).status_code == 202
+            rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "flight after resume")
+            assert requests()["requests"][2]["status"] == "done"
+            # land: final; the run ends when the vehicle disarms
+            assert c.post("/control/land", headers=AUTH).status_code == 202
+            rig.wait_until(rig.runtime_done, 40, "the landing")
+            r = c.post("/control/hold", headers=AUTH)
+            assert r.status_code == 409 and "not flying" in r.json()["detail"]
+            status = c.get("/status").json()
+    finally:
+        rig.close()
+    assert rig.runner.stop_reason == "landed by the operator", rig.runner.error
+    assert rig.runner.error is None and rig.runner.watchdog.state != LAND
+    assert status["mode"] == "live:LAND" and status["source"]["operator"]["land"]
+    reqs = status["control"]["requests"]
+    assert [(q["who"], q["command"], q["status"]) for q in reqs] == [
+        ("operator", "hold", "done"), ("operator", "resume", "refused"),
+        ("operator", "resume", "done"), ("operator", "land", "done")]
+    events = [r for r in rig.records() if r.get("event") == "operator"]
+    assert [(e["who"], e["command"], e["outcome"]) for e in events] == \
+        [(q["who"], q["command"], q["status"]) for q in reqs]
+    assert all(e["t_request"] <= e["t_wall"] for e in events)
+    last = json.loads((tmp_path / "vehicle.jsonl").read_text().splitlines()[-1])
+    assert last["altitude"] == 0.0 and not last["armed"]
+
+
+def test_readyz_checks_the_vehicle_link_only_in_live_flight() -> None:
+    state = RuntimeState()
+    state.set_bundle({"name": "test"})
+    state.record_decision({"latency_ms": {"total": 1.0}, "action": [1, 1, 1, 1],
+                           "shield": None, "faults": []})
+    with TestClient(create_app(state)) as c:
+        r = c.get("/readyz")  # open loop: no vehicle check
+        assert r.status_code == 200 and "vehicle_link" not in r.json()["checks"]
+        state.set_vehicle_link(False)  # live flight, link down
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json() == {"ready": False, "checks": {
+            "models_loaded": True, "frame_processed": True, "frames_fresh": True,
+            "vehicle_link": False}}
+        state.set_vehicle_link(True)
+        r = c.get("/readyz")
+        assert r.status_code == 200 and r.json()["checks"]["vehicle_link"] is True
