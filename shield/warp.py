@@ -22,7 +22,7 @@ the cost is the number of numpy calls, not arithmetic. The inverse map comes in 
 entry is one vectorised operation) rather than a batched 8x8 solve; the cell scaling and the
 padding shift are one constant 3x3 matrix; all source coordinates come from one 2-D matrix
 product and are divided, clamped and floored as one ``(B, 2, HW)`` array; the four neighbours
-are four 1-D gathers of contiguous ``(B, HW)`` index arrays (one gather of ``(B, HW, 4)`` and a
+are four 1-D ``take`` s of contiguous ``(B, HW)`` index arrays (one gather of ``(B, HW, 4)`` and a
 strided blend measured 3x slower). Coordinates stay float64 (float32 saved nothing measurable
 and would end the bit-identity with the previous implementation); values are float32.
 """
@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 PADDING_MODES = ("fill", "border")
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 
@@ -68,13 +69,12 @@ def _square_to_quad(quads: np.ndarray) -> np.ndarray:
 
 
 def _adjugate(m: np.ndarray) -> np.ndarray:
-    """Adjugate of ``(3, 3, B)`` matrices (the inverse up to scale, enough for a homography)."""
-    (a, b, c), (d, e, f), (g, h, i) = m
-    adj = np.empty_like(m)
-    adj[0, 0], adj[0, 1], adj[0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
-    adj[1, 0], adj[1, 1], adj[1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
-    adj[2, 0], adj[2, 1], adj[2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
-    return adj
+    """Adjugate of ``(3, 3, B)`` matrices (the inverse up to scale, enough for a homography):
+    its columns are the cross products of the rows ``r1 x r2``, ``r2 x r0``, ``r0 x r1``."""
+    u, v = m.take(_NEXT, axis=0), m.take(_PREV, axis=0)
+    rows = u.take(_NEXT, axis=1) * v.take(_PREV, axis=1)
+    rows -= u.take(_PREV, axis=1) * v.take(_NEXT, axis=1)
+    return rows.transpose(1, 0, 2)
 
 
 def homographies_from_offsets(offsets: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -142,19 +142,20 @@ class GridWarper:
             src[:, 1:-1, 1:-1] = g
         else:
             src = g
-        np.minimum(np.maximum(sxy, 0.0, out=sxy), self._high, out=sxy)
+        np.clip(sxy, 0.0, self._high, out=sxy)
         # sxy >= 0 here, so truncation is floor; the last row/column uses the cell before it
         cell = sxy.astype(np.intp)
         np.minimum(cell, self._high_cell, out=cell)
-        frac = (sxy - cell).astype(np.float32)
+        frac = np.empty(sxy.shape, np.float32)
+        np.subtract(sxy, cell, out=frac, casting="unsafe")
         fx, fy = frac[:, 0], frac[:, 1]
         i00 = cell[:, 1] * self._cols
         i00 += cell[:, 0]
         i00 += self._batch_base(b)
         flat = src.reshape(-1)
-        v00, v01 = flat[i00], flat[i00 + 1]
+        v00, v01 = flat.take(i00), flat.take(i00 + 1)
         i00 += self._cols
-        v10, v11 = flat[i00], flat[i00 + 1]
+        v10, v11 = flat.take(i00), flat.take(i00 + 1)
         top = v00 + (v01 - v00) * fx
         bottom = v10 + (v11 - v10) * fx
         out = top + (bottom - top) * fy
