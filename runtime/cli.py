@@ -82,6 +82,19 @@ def _positive_int(text: str) -> int:
     return int(text)
 
 
+def add_shield_arguments(p: argparse.ArgumentParser) -> None:
+    """The shield flags read by :func:`_build_shield` (open loop and live flight)."""
+    p.add_argument("--shield", choices=("on", "off"), default="on")
+    p.add_argument("--threshold", type=float, help="shield cost threshold (bundle default)")
+    p.add_argument("--horizon", type=_positive_int, help="shield horizon (bundle default)")
+    p.add_argument("--samples", type=_positive_int, help="shield samples N (bundle default)")
+    p.add_argument("--mode", choices=MODES, help="shield candidates (bundle default)")
+    p.add_argument("--revert-noop", action="store_true",
+                   help="public-code quirk: execute the policy action when the safest is no-op")
+    p.add_argument("--shield-deadline-ms", type=_positive_float,
+                   help="shield time budget per decision (default: none, evaluate fully)")
+
+
 def run_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Open-loop evaluation of a cade model bundle on recorded "
                 "frames (use `cade-runtime check BUNDLE` to verify a bundle).")
@@ -94,15 +107,7 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=_positive_float, help="resample the input to this frame rate")
     p.add_argument("--carry-gru", action="store_true",
                    help="carry the GRU state across frames (default: reset per frame)")
-    p.add_argument("--shield", choices=("on", "off"), default="on")
-    p.add_argument("--threshold", type=float, help="shield cost threshold (bundle default)")
-    p.add_argument("--horizon", type=_positive_int, help="shield horizon (bundle default)")
-    p.add_argument("--samples", type=_positive_int, help="shield samples N (bundle default)")
-    p.add_argument("--mode", choices=MODES, help="shield candidates (bundle default)")
-    p.add_argument("--revert-noop", action="store_true",
-                   help="public-code quirk: execute the policy action when the safest is no-op")
-    p.add_argument("--shield-deadline-ms", type=_positive_float,
-                   help="shield time budget per decision (default: none, evaluate fully)")
+    add_shield_arguments(p)
     p.add_argument("--sample-actions", action="store_true",
                    help="sample the policy's action per axis instead of the argmax")
     p.add_argument("--seed", type=int, default=0, help="seed of the shield's (and policy's) "
