@@ -507,7 +507,7 @@ class LiveRunner:
 
 
 def parser() -> argparse.ArgumentParser:
-    from runtime.cli import _Parser, _positive_float
+    from runtime.cli import _Parser, _positive_float, add_shield_arguments
     from runtime.zenoh_io import add_zenoh_arguments
     from server.control import add_control_arguments
     from server.dashboard import add_dashboard_arguments
@@ -536,7 +536,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--land-at-end", action="store_true", help="land at the end, not hold")
     p.add_argument("--gt-mask", action="store_true",
                    help="perceive from the simulator's ground-truth mask key (no segmenter)")
-    p.add_argument("--shield", choices=("on", "off"), default="on")
+    add_shield_arguments(p)
     p.add_argument("--http", metavar="HOST:PORT", help="serve the dashboard at / and /healthz "
                    "/readyz /status /metrics /control")
     add_dashboard_arguments(p)

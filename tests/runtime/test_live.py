@@ -207,7 +207,7 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
     out = tmp_path / "live"
     runtime = subprocess.Popen(
         [str(SIM.parent / "cade-runtime"), "--zenoh", "--mavsdk", f"udpin://127.0.0.1:{mav}",
-         "--bundle", str(forward_bundle), "--gt-mask", "--shield", "off", "--out", str(out),
+         "--bundle", str(forward_bundle), "--gt-mask", "--out", str(out),  # shield on
          "--time-scale", str(SPEEDUP), "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -242,6 +242,10 @@ def test_cli_bad_input_is_one_line_and_non_zero(tmp_path: Path) -> None:
          "expected a MAVSDK URL"),
         ([exe, "--zenoh", "--mavsdk", "udpin://127.0.0.1:9", "--bundle", str(tmp_path / "no"),
           "--listen", "tcp/127.0.0.1:0"], 3, "no such bundle"),
+        ([exe, "--zenoh", "--mavsdk", "udpin://127.0.0.1:9", "--control-token-file",
+          str(tmp_path / "token")], 2, "--control-token-file needs --http"),
+        ([exe, "--zenoh", "--mavsdk", "udpin://127.0.0.1:9", "--http", "127.0.0.1:0",
+          "--sim-world", "medium"], 2, "--sim-world needs DIFFICULTY:SEED"),
     ]
     for argv, code, text in cases:
         r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
