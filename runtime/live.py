@@ -3,7 +3,7 @@
     cade-runtime --zenoh [CONFIG] --mavsdk udpin://0.0.0.0:14540 [--bundle DIR] [--out DIR]
                  [--rate 20] [--altitude 5] [--duration S] [--time-scale K] [--gt-mask]
                  [--http 127.0.0.1:8080 [--control-token-file FILE] [--sim-world D:SEED]]
-                 [--land-at-end] [zenoh flags]
+                 [--land-at-end] [--start-yaw DEG] [shield flags] [zenoh flags]
 
 Every tick (``rate_hz``, simulation time) the loop takes the newest frame (never a queue),
 checks the watchdog inputs, and — while the watchdog is NOMINAL — runs one decision:
@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.contract import Pose
+from runtime.contract import Pose, wrap_deg
 from runtime.loop import Decision, DecisionLoop
 from runtime.record import DecisionRecorder
 from runtime.state import RuntimeState, percentiles
@@ -93,6 +93,9 @@ class LiveConfig:
     """Wall seconds to wait for the first camera frame before take-off."""
     land_at_end: bool = False
     """Land (instead of hold) at the end of ``duration_s`` or on SIGINT."""
+    start_yaw_deg: float | None = None
+    """Turn to this heading after the climb, before the policy flies (PX4 starts facing where
+    it was placed; the simulated river's start heading is the world's). None keeps the heading."""
 
     def __post_init__(self) -> None:
         if not (self.rate_hz > 0 and self.time_scale > 0 and self.waypoint_timeout_s > 0):
@@ -433,6 +436,8 @@ class LiveRunner:
             await v.connect()
         await self.wait_first_frame()
         start = await v.take_off(c.altitude_m, speedup=c.time_scale)
+        if c.start_yaw_deg is not None:
+            start = await self._turn_to(start, c.start_yaw_deg)
         self.loop.pose = start
         self._base = start
         self._wp_started = self.now()
@@ -473,6 +478,18 @@ class LiveRunner:
             self.watchdog.stop()
             await self._finish()
         return self.stats
+
+    async def _turn_to(self, start: Pose, yaw_deg: float) -> Pose:
+        target = Pose(start.north, start.east, start.altitude, wrap_deg(yaw_deg))
+        self.vehicle.command(target)
+        timeout = self.vehicle.config.climb_timeout_s
+        deadline = time.monotonic() + timeout / self.config.time_scale
+        while not self.vehicle.reached(target):
+            if time.monotonic() > deadline or self._stop.is_set():
+                raise VehicleError(f"turn to the start heading {target.yaw_deg:g} deg not done "
+                                   f"within {timeout:g} s (sim)")
+            await asyncio.sleep(0.02)
+        return target
 
     async def _finish(self) -> None:
         v = self.vehicle
@@ -534,6 +551,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-recover", action="store_true",
                    help="watchdog: stay in hold after a fault clears")
     p.add_argument("--land-at-end", action="store_true", help="land at the end, not hold")
+    p.add_argument("--start-yaw", type=float, metavar="DEG",
+                   help="turn to this heading after the climb (e.g. the river's start heading)")
     p.add_argument("--gt-mask", action="store_true",
                    help="perceive from the simulator's ground-truth mask key (no segmenter)")
     add_shield_arguments(p)
@@ -581,7 +600,7 @@ def main(argv: list[str]) -> int:
         vehicle = VehicleLink(args.mavsdk, LinkConfig())
         config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
                             time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
-                            land_at_end=args.land_at_end)
+                            land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw)
         wconfig = WatchdogConfig(frame_age_limit_s=args.frame_age_limit,
                                  land_after_s=args.land_after, recover=not args.no_recover)
     except (ValueError, OSError) as e:

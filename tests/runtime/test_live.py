@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from runtime.record import read_records
 from runtime.state import RuntimeState
 from runtime.vehicle import LinkConfig, VehicleError
 from runtime.watchdog import (
@@ -208,7 +209,8 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
     runtime = subprocess.Popen(
         [str(SIM.parent / "cade-runtime"), "--zenoh", "--mavsdk", f"udpin://127.0.0.1:{mav}",
          "--bundle", str(forward_bundle), "--gt-mask", "--out", str(out),  # shield on
-         "--time-scale", str(SPEEDUP), "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast"],
+         "--time-scale", str(SPEEDUP), "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast",
+         "--start-yaw", "45"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
@@ -228,6 +230,9 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
             p.wait(timeout=10)
     assert runtime.returncode == 0, stderr
     assert "stopped: signal SIGINT" in stdout
+    first = next(r for r in read_records(out / "decisions.jsonl") if "event" not in r)
+    assert first["pose"]["yaw_deg"] == 45.0  # turned to --start-yaw before the policy flew
+    assert abs(first["vehicle"]["pose"]["yaw_deg"] - 45.0) <= 5.0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stop_reason"] == "signal SIGINT" and summary["error"] is None
     last = json.loads(vehicle_log.read_text().splitlines()[-1])

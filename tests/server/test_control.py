@@ -134,3 +134,18 @@ def test_cli_rejects_a_bad_token_file_in_one_line(tmp_path: Path,
                      "--control-token-file", str(tmp_path / "short")])
     err = capsys.readouterr().err
     assert code == 2 and "shorter than 16" in err and len(err.strip().splitlines()) == 1
+
+
+def test_outcome_of_a_taken_request_is_shown_with_who_and_when() -> None:
+    state = RuntimeState()
+    state.accept_control(True)
+    with TestClient(create_app(state, control_token=TOKEN)) as c:
+        r = c.post("/control/resume", headers=_auth())
+        assert r.json()["who"] == "operator"
+        (taken,) = state.take_control_requests()
+        state.resolve_control(taken["id"], "refused", "watchdog fault active: frame_stale")
+        (req,) = c.get("/control").json()["requests"]
+        assert (req["who"], req["command"], req["status"]) == ("operator", "resume", "refused")
+        assert req["detail"] == "watchdog fault active: frame_stale"
+        assert req["t_wall"] <= req["t_done"]
+        assert c.get("/status").json()["control"]["requests"] == [req]
