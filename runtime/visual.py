@@ -156,8 +156,8 @@ class VideoWriterThread:
 
 class ContactSheet:
     """Keeps at most ``2 * rows`` evenly spaced decisions (halving when full) and annotates the
-    chosen ``rows`` only when saving: annotating on offer cost the decision loop ~4 ms per
-    frame on average (a 720x480 run annotated 47 rows to keep 8)."""
+    chosen ``rows`` only when saving: annotating on offer made the decision thread annotate
+    47 rows to keep 8 on a 225-frame run (2 ms each for 720x480 frames at the time)."""
 
     def __init__(self, rows: int = 8) -> None:
         self.rows = rows
