@@ -53,10 +53,18 @@ def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[flo
     return lat, cpu
 
 
-def pct(ms: list[float]) -> str:
+LATENCY_BUDGET_MS = 10.0
+"""Frame-to-waypoint p99 budget with the segmenter (DESIGN §7)."""
+THROUGHPUT_BUDGET_FPS = 100.0
+"""Open-loop video throughput budget at 720x480 (DESIGN §7)."""
+
+
+def pct(ms: list[float], budget: bool = False) -> str:
     a = np.asarray(ms[len(ms) // 20:])
-    return f"p50 {np.percentile(a, 50):6.3f}  p90 {np.percentile(a, 90):6.3f}  " \
-           f"p99 {np.percentile(a, 99):6.3f} ms"
+    p99 = np.percentile(a, 99)
+    text = f"p50 {np.percentile(a, 50):6.3f}  p90 {np.percentile(a, 90):6.3f}  p99 {p99:6.3f} ms"
+    return text + (f"  ({p99 / LATENCY_BUDGET_MS:.2f}x the {LATENCY_BUDGET_MS:g} ms budget)"
+                   if budget else "")
 
 
 def main() -> None:
@@ -87,8 +95,8 @@ def main() -> None:
     if bundle.has_segmenter:
         loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, steps)
         lat, cpu = timed(loop, frames)
-        print(f"with segmenter    total {pct([x['total'] for x in lat])}")
-        print(f"  cpu time   {pct(cpu)}")
+        print(f"with segmenter    total {pct([x['total'] for x in lat], budget=True)}")
+        print(f"  cpu time   {pct(cpu, budget=True)}")
         print(f"  perception {pct([x['perception'] for x in lat])}")
         print(f"  policy     {pct([x['policy'] for x in lat])}")
         print(f"  shield     {pct([x['shield'] for x in lat])}")
@@ -112,8 +120,13 @@ def main() -> None:
                   f"exit {code}  {s['frames']} frames  loop {s['throughput_fps']:.1f} frames/s  "
                   f"(process incl. load {s['frames'] / wall:.1f} frames/s)\n"
                   f"  cpu per frame: process {proc_ms / n:.2f} ms, main thread {main_ms / n:.2f} "
-                  f"ms -> main-thread bound {1e3 * n / main_ms:.0f} frames/s (budget >= 100)")
-    print("budgets: frame-to-waypoint p99 <= 10 ms with segmenter; >= 100 frames/s at 720x480")
+                  f"ms -> main-thread bound {1e3 * n / main_ms:.0f} frames/s; loop "
+                  f"{s['throughput_fps'] / THROUGHPUT_BUDGET_FPS:.2f}x, main-thread bound "
+                  f"{1e3 * n / main_ms / THROUGHPUT_BUDGET_FPS:.2f}x the "
+                  f"{THROUGHPUT_BUDGET_FPS:g} frames/s budget")
+    print(f"budgets (DESIGN §7): frame-to-waypoint p99 <= {LATENCY_BUDGET_MS:g} ms with the "
+          f"segmenter; >= {THROUGHPUT_BUDGET_FPS:g} frames/s at 720x480; load average now "
+          f"{os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

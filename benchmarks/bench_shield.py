@@ -35,6 +35,8 @@ from runtime.cli import default_bundle_path  # noqa: E402
 from runtime.models import Policy, shield_models  # noqa: E402
 from shield.shield import Shield  # noqa: E402
 
+BUDGET_MS = 2.0
+"""Shield decision p99 budget (DESIGN §7)."""
 _KEEP: list[tempfile.TemporaryDirectory] = []
 CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhaustive", 10, 1),
          ("exhaustive", 10, 3)]
@@ -89,7 +91,7 @@ def main() -> None:
     models = shield_models(bundle)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'mode':<11}{'N':>4}{'H':>4}{'rows':>6}{'wall p50':>10}{'p99':>8}"
-          f"{'cpu p50':>10}{'p99':>8}  (ms)")
+          f"{'cpu p50':>10}{'p99':>8}  (ms)  p99 / budget {BUDGET_MS} ms (wall, cpu)")
     for mode, n, h in CASES:
         shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=-1.0)  # never keeps
         wall, cpu = [], []
@@ -101,10 +103,14 @@ def main() -> None:
             wall.append(time.perf_counter() - t0)
         w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up
         c = np.array(cpu[len(cpu) // 20:]) * 1e3
+        w99, c99 = np.percentile(w, 99), np.percentile(c, 99)
+        ratio = (f"  {w99 / BUDGET_MS:5.2f}x {c99 / BUDGET_MS:5.2f}x" if mode == "sampled"
+                 else "  (not budgeted)")
         print(f"{mode:<11}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
-              f"{np.percentile(w, 50):>10.3f}{np.percentile(w, 99):>8.3f}"
-              f"{np.percentile(c, 50):>10.3f}{np.percentile(c, 99):>8.3f}")
-    print("budget: p99 <= 2 ms for sampled N=10 H=10")
+              f"{np.percentile(w, 50):>10.3f}{w99:>8.3f}"
+              f"{np.percentile(c, 50):>10.3f}{c99:>8.3f}{ratio}")
+    print(f"budget (DESIGN §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon up to 10; "
+          f"load average now {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
