@@ -103,11 +103,10 @@ class StepSizes:
 
     @classmethod
     def from_dict(cls, d: dict) -> StepSizes:
-        unknown = set(d) - set(cls.__dataclass_fields__)
+        valid = sorted(cls.__dataclass_fields__)
+        unknown = set(d) - set(valid)
         if unknown:
-            raise ValueError(
-                f"unknown step size keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}"
-            )
+            raise ValueError(f"unknown step size keys {sorted(unknown)}; valid: {valid}")
         return cls(**d)
 
 
@@ -115,10 +114,12 @@ def validate_action(action: np.ndarray | tuple[int, ...] | list[int]) -> np.ndar
     """Return the action as an int64 array of shape (4,), or raise ``ValueError``."""
     a = np.asarray(action)
     if a.shape != (4,):
-        raise ValueError(f"action must have 4 entries (vertical, yaw, longitudinal, lateral), got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.integer):
-        if not np.all(np.equal(np.mod(a, 1), 0)):
-            raise ValueError(f"action entries must be integers, got {a.tolist()}")
+        raise ValueError(
+            "action must have 4 entries (vertical, yaw, longitudinal, lateral), "
+            f"got shape {a.shape}"
+        )
+    if not np.issubdtype(a.dtype, np.integer) and not np.all(np.equal(np.mod(a, 1), 0)):
+        raise ValueError(f"action entries must be integers, got {a.tolist()}")
     a = a.astype(np.int64)
     if not all(0 <= v <= 2 for v in a.tolist()):  # plain Python: 4 entries, called per step
         raise ValueError(f"action entries must be in {{0, 1, 2}}, got {a.tolist()}")
