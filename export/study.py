@@ -37,6 +37,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from export.cade.worlds import DIFFICULTIES, world  # noqa: E402
 from export.common.config import read_config_file  # noqa: E402
@@ -209,6 +210,7 @@ def figures(
             ax.fill_between(grid, ys.min(0), ys.max(0), color=colors[i % len(colors)], alpha=0.2)
     titles = ("episode return (window 10)", "episode cost (window 10)")
     for ax, title in zip(axes, titles, strict=True):
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_xlabel("environment steps")
         ax.set_title(title)
         ax.grid(alpha=0.3)
