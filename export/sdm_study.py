@@ -25,6 +25,7 @@ import inspect
 import json
 import sys
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -339,7 +340,7 @@ def train_latent_gru(model: LatentGRU, z: torch.Tensor, train: RiverDataset,
 # --- the five predictors behind one interface --------------------------------------------------
 
 
-class Predictor:
+class Predictor(ABC):
     """A trained model seen by the evaluation: recursive prediction of patchified masks.
 
     ``start(ds, idx)`` builds the model's state at frames ``idx`` and ``step(state,
@@ -348,11 +349,13 @@ class Predictor:
 
     name: str = ""
 
+    @abstractmethod
     def start(self, ds: RiverDataset, idx: np.ndarray) -> Any:
-        raise NotImplementedError
+        """The model's state at frames ``idx`` of ``ds``."""
 
+    @abstractmethod
     def step(self, state: Any, action: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        raise NotImplementedError
+        """One recursive prediction: (binary next observation [B,256], next state)."""
 
     def parameters(self) -> int:
         """Trainable parameters of the dynamics model (the VAE is counted separately)."""

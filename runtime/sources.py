@@ -18,6 +18,7 @@ import math
 import queue
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -152,7 +153,7 @@ class VideoSource:
             self._cap = None
 
 
-class _FolderSource:
+class _FolderSource(ABC):
     kind = "images"
 
     def __init__(self, path: str | Path, fps: float | None = None) -> None:
@@ -168,9 +169,6 @@ class _FolderSource:
         self.fps = fps or DEFAULT_FPS
         self._last: Frame | None = None
 
-    def _read(self, p: Path) -> Frame:
-        raise NotImplementedError
-
     def __iter__(self) -> Iterator[Frame]:
         for i, p in enumerate(self.files):
             img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
@@ -180,8 +178,9 @@ class _FolderSource:
             self._last = frame
             yield frame
 
+    @abstractmethod
     def _make(self, i: int, p: Path, img: np.ndarray) -> Frame:
-        raise NotImplementedError
+        """The frame of image ``i`` (file ``p``, as OpenCV read it)."""
 
     def latest(self) -> Frame | None:
         return self._last
@@ -193,8 +192,8 @@ class _FolderSource:
         return {"kind": self.kind, "path": str(self.path), "files": len(self.files),
                 "fps_used": self.fps, "truncated": False}
 
-    def close(self) -> None:
-        pass
+    def close(self) -> None:  # noqa: B027 - nothing to release; subclasses need not override
+        return None
 
 
 class ImageFolderSource(_FolderSource):
