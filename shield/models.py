@@ -59,10 +59,14 @@ class OrtPolicy:
 
 
 class OrtSdm:
-    """``sdm.onnx`` as an :class:`SdmModel`: ORT predicts the corner offsets, numpy warps.
+    """``sdm.onnx`` as an :class:`SdmModel`.
 
-    Only ``offsets`` is requested; the warp is :class:`shield.warp.GridWarper` with the padding
-    recorded in the bundle.
+    When the graph outputs ``next_obs`` (the exporter's in-graph warp, held to torch
+    ``sdm_predict`` by the bundle's parity check), one ORT call returns the prediction: the
+    graph computes it anyway (onnxruntime runs every node whatever outputs are requested), so
+    warping its ``offsets`` again in numpy would pay for the warp twice. A graph with only
+    ``offsets`` is warped by :class:`shield.warp.GridWarper` with the padding recorded in the
+    bundle. :attr:`in_graph` says which path is used.
     """
 
     def __init__(
@@ -71,11 +75,14 @@ class OrtSdm:
     ) -> None:
         self.session = session
         self.warper = GridWarper(grid, grid, padding, fill_value)
+        self.in_graph = "next_obs" in {o.name for o in session.get_outputs()}
 
     def offsets(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         return self.session.run(["offsets"], {"obs": obs, "action": action})[0]
 
     def __call__(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        if self.in_graph:
+            return self.session.run(["next_obs"], {"obs": obs, "action": action})[0]
         return self.warper(obs, self.offsets(obs, action))
 
 

@@ -8,8 +8,10 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from runtime.bundle import make_session
+from runtime.bundle import CHECK_TOLERANCE, load_bundle, make_session
+from runtime.cli import default_bundle_path
 from runtime.contract import NOOP, one_hot
+from runtime.models import shield_models
 from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
 from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions, unique_index
 from shield.warp import GridWarper
@@ -281,3 +283,33 @@ def test_unique_index_matches_numpy_unique(rows: int) -> None:
         got_first, got_inverse = unique_index(key)
         np.testing.assert_array_equal(got_first, first)
         np.testing.assert_array_equal(got_inverse, inverse.reshape(-1))
+
+
+def test_ort_sdm_uses_the_graph_next_obs_when_the_graph_has_one(tmp_path) -> None:
+    # Same offsets (every corner 3 cells right for one-hot index 3), two graphs: one that also
+    # outputs next_obs (the factory's identity prediction), one with offsets only. The adapter
+    # returns the graph's next_obs when there is one, the numpy warp of the offsets otherwise.
+    w = np.zeros((12, 8))
+    w[3, 0::2] = 3.0
+    obs = np.random.default_rng(0).random((5, 256)).astype(np.float32)
+    act = one_hot(np.array([[1, 0, 1, 1]] * 5))  # one-hot index 3 set
+    with_next = OrtSdm(_session(tmp_path, "a.onnx", sdm_onnx(w, next_obs=True)))
+    offsets_only = OrtSdm(_session(tmp_path, "b.onnx", sdm_onnx(w, next_obs=False)))
+    assert with_next.in_graph and not offsets_only.in_graph
+    np.testing.assert_array_equal(with_next(obs, act), obs)
+    shifted = offsets_only(obs, act)
+    np.testing.assert_allclose(shifted, GridWarper(16, 16)(obs, offsets_only.offsets(obs, act)))
+    assert np.abs(shifted - obs).max() > 0.1
+
+
+def test_default_bundle_graph_next_obs_equals_numpy_warp_of_its_offsets() -> None:
+    # The shipped SDM's in-graph warp is what the shield now uses: it must agree with the
+    # numpy warp of the same call's offsets (the bundle's parity tolerance).
+    sdm = shield_models(load_bundle(default_bundle_path())).sdm
+    assert isinstance(sdm, OrtSdm) and sdm.in_graph
+    rng = np.random.default_rng(1)
+    obs = np.concatenate([(rng.random((10, 256)) < 0.5), rng.random((10, 256))]).astype(
+        np.float32)
+    act = one_hot(rng.integers(0, 3, (20, 4)))
+    np.testing.assert_allclose(sdm(obs, act), sdm.warper(obs, sdm.offsets(obs, act)),
+                               atol=CHECK_TOLERANCE, rtol=0)
