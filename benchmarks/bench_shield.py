@@ -4,8 +4,8 @@ network sizes when none is shipped.
     python benchmarks/bench_shield.py [--bundle DIR] [--offsets-only] [--decisions 2000]
 
 ``--offsets-only`` benchmarks a copy of the bundle whose ``sdm.onnx`` keeps only the
-``offsets`` output (the shield warps in numpy; a graph that also computes ``next_obs`` makes
-onnxruntime run the exported warp on every call, ~1 ms, for an output nobody reads).
+``offsets`` output, so the shield takes its numpy-warp path; with the shipped graph it reads the
+graph's own ``next_obs`` (onnxruntime computes every node of the graph on each call anyway).
 
 Budget (DESIGN §7): p99 <= 2 ms for N = 10, H = 10 on one core.
 
