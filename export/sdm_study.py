@@ -224,6 +224,33 @@ def _batches(n: int, batch: int, rng: np.random.Generator) -> list[np.ndarray]:
     return [order[i : i + batch] for i in range(0, n, batch)]
 
 
+def _fit(
+    params: Any,
+    n: int,
+    batch_size: int,
+    epochs: int,
+    lr: float,
+    seed: int,
+    loss_of: Callable[[np.ndarray], torch.Tensor],
+    desc: str,
+) -> list[float]:
+    """Adam over ``epochs`` shuffled passes of ``n`` samples; ``loss_of(batch_indices)`` gives
+    the batch's mean loss. Returns the mean loss per sample of every epoch."""
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(params, lr=lr)
+    history = []
+    for _ in tqdm(range(epochs), desc=desc, leave=False):
+        total = 0.0
+        for b in _batches(n, batch_size, rng):
+            loss = loss_of(b)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(b)
+        history.append(total / n)
+    return history
+
+
 def train_mask_model(
     predict: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     params: list[nn.Parameter],
@@ -235,23 +262,13 @@ def train_mask_model(
 
     Returns the mean training loss of every epoch.
     """
-    rng = np.random.default_rng(args.seed)
     idx = train.transition_starts()
     obs = torch.from_numpy(train.obs[idx])
     nxt = torch.from_numpy(train.obs[idx + 1])
     act = torch.from_numpy(one_hot(train.actions[idx]))
-    opt = torch.optim.Adam(params, lr=args.lr)
-    history = []
-    for _ in tqdm(range(args.epochs), desc=f"train {name}", leave=False):
-        total = 0.0
-        for b in _batches(len(idx), args.batch_size, rng):
-            loss = jaccard_loss(predict(obs[b], act[b]), nxt[b]).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(b)
-        history.append(total / len(idx))
-    return history
+    return _fit(params, len(idx), args.batch_size, args.epochs, args.lr, args.seed,
+                lambda b: jaccard_loss(predict(obs[b], act[b]), nxt[b]).mean(),
+                f"train {name}")
 
 
 def pretrain_vae(vae: VAE, train: RiverDataset, args: Args) -> list[float]:
@@ -259,24 +276,16 @@ def pretrain_vae(vae: VAE, train: RiverDataset, args: Args) -> list[float]:
 
     Returns the mean loss per frame of every epoch; leaves the VAE frozen in eval mode.
     """
-    rng = np.random.default_rng(args.seed)
-    opt = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
-    n = len(train.frames)
-    history = []
+    def loss_of(b: np.ndarray) -> torch.Tensor:
+        x = frames_tensor(train, b)
+        recon, mu, logvar = vae(x)
+        rec = (recon - x).pow(2).sum(dim=(1, 2, 3))
+        kl = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)
+        return (rec + args.vae_beta * kl).mean()
+
     vae.train()
-    for _ in tqdm(range(args.vae_epochs), desc="pre-train VAE", leave=False):
-        total = 0.0
-        for b in _batches(n, args.vae_batch_size, rng):
-            x = frames_tensor(train, b)
-            recon, mu, logvar = vae(x)
-            rec = (recon - x).pow(2).sum(dim=(1, 2, 3))
-            kl = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)
-            loss = (rec + args.vae_beta * kl).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(b)
-        history.append(total / n)
+    history = _fit(vae.parameters(), len(train.frames), args.vae_batch_size, args.vae_epochs,
+                   args.vae_lr, args.seed, loss_of, "pre-train VAE")
     vae.eval()
     for p in vae.parameters():
         p.requires_grad_(False)
@@ -294,47 +303,30 @@ def encode_frames(vae: VAE, ds: RiverDataset, batch: int = 64) -> torch.Tensor:
 def train_latent_mlp(model: LatentMLP, z: torch.Tensor, train: RiverDataset,
                      args: Args) -> list[float]:
     """One-step training of LDM-MLP: MSE between predicted and encoded next latents."""
-    rng = np.random.default_rng(args.seed)
     idx = train.transition_starts()
     act = torch.from_numpy(one_hot(train.actions[idx]))
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    history = []
-    for _ in tqdm(range(args.epochs), desc="train LDM-MLP", leave=False):
-        total = 0.0
-        for b in _batches(len(idx), args.batch_size, rng):
-            loss = (model(z[idx[b]], act[b]) - z[idx[b] + 1]).pow(2).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(b)
-        history.append(total / len(idx))
-    return history
+    return _fit(model.parameters(), len(idx), args.batch_size, args.epochs, args.lr, args.seed,
+                lambda b: (model(z[idx[b]], act[b]) - z[idx[b] + 1]).pow(2).mean(),
+                "train LDM-MLP")
 
 
 def train_latent_gru(model: LatentGRU, z: torch.Tensor, train: RiverDataset,
                      args: Args) -> list[float]:
     """LDM training: one-step latent MSE at every position of sliding windows of
     ``--ldm-window`` consecutive transitions (true latents in, hidden state from zero)."""
-    rng = np.random.default_rng(args.seed)
     window = args.ldm_window
     starts = train.sequence_starts(window)
     if len(starts) == 0:  # tiny datasets: fall back to one-step windows
         window, starts = 1, train.transition_starts()
     steps = starts[:, None] + np.arange(window)[None, :]
     act = torch.from_numpy(one_hot(train.actions[steps]))
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    history = []
-    for _ in tqdm(range(args.epochs), desc="train LDM", leave=False):
-        total = 0.0
-        for b in _batches(len(starts), args.batch_size, rng):
-            pred, _ = model(z[steps[b]], act[b])
-            loss = (pred - z[steps[b] + 1]).pow(2).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(b)
-        history.append(total / len(starts))
-    return history
+
+    def loss_of(b: np.ndarray) -> torch.Tensor:
+        pred, _ = model(z[steps[b]], act[b])
+        return (pred - z[steps[b] + 1]).pow(2).mean()
+
+    return _fit(model.parameters(), len(starts), args.batch_size, args.epochs, args.lr,
+                args.seed, loss_of, "train LDM")
 
 
 # --- the five predictors behind one interface --------------------------------------------------
