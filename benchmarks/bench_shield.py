@@ -7,7 +7,10 @@ network sizes when none is shipped.
 ``offsets`` output, so the shield takes its numpy-warp path; with the shipped graph it reads the
 graph's own ``next_obs`` (onnxruntime computes every node of the graph on each call anyway).
 
-Budget (DESIGN §7): p99 <= 2 ms for N = 10, H = 10 on one core.
+Budget (DESIGN §7): p99 <= 2 ms for N = 10 trajectories, H = 10 on one core. Each case runs
+twice: ``kept`` (a check trajectory is safe, so only the N check trajectories roll out: the
+usual decision) and ``override`` (every check trajectory unsafe, so the N candidates roll
+out too: 2N trajectories, the worst case).
 
 Prints wall-clock and CPU-time (this thread) percentiles: on a shared, loaded machine the wall
 figures include time spent descheduled; the CPU figures are what the decision costs a core.
@@ -40,6 +43,10 @@ BUDGET_MS = 2.0
 _KEEP: list[tempfile.TemporaryDirectory] = []
 CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhaustive", 10, 1),
          ("exhaustive", 10, 3)]
+PATHS = {"kept": np.inf, "override": -1.0}
+"""Thresholds that force each path: ``kept`` (a safe check trajectory exists: the N check
+trajectories only, the usual decision) and ``override`` (every check trajectory unsafe: the
+candidates are rolled out too, 2N trajectories, the worst case)."""
 
 
 def offsets_only_copy(path: Path) -> Path:
@@ -90,25 +97,28 @@ def main() -> None:
     steps = [policy.step(o, (1, 1, 1, 1), policy.initial_state()) for o in observations]
     models = shield_models(bundle)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'mode':<11}{'N':>4}{'H':>4}{'rows':>6}{'wall p50':>10}{'p99':>8}"
+    print(f"{'mode':<11}{'path':<9}{'N':>4}{'H':>4}{'rows':>6}{'wall p50':>10}{'p99':>8}"
           f"{'cpu p50':>10}{'p99':>8}  (ms)  p99 / budget {BUDGET_MS} ms (wall, cpu)")
     for mode, n, h in CASES:
-        shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=-1.0)  # never keeps
-        wall, cpu = [], []
-        for i in tqdm(range(args.decisions), leave=False, desc=f"{mode} H={h}"):
-            o, s = observations[i % 64], steps[i % 64]
-            t0, c0 = time.perf_counter(), time.thread_time()
-            v = shield.certify(o, s.h_next, s.action, s.logits, rng)
-            cpu.append(time.thread_time() - c0)
-            wall.append(time.perf_counter() - t0)
-        w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up
-        c = np.array(cpu[len(cpu) // 20:]) * 1e3
-        w99, c99 = np.percentile(w, 99), np.percentile(c, 99)
-        ratio = (f"  {w99 / BUDGET_MS:5.2f}x {c99 / BUDGET_MS:5.2f}x" if mode == "sampled"
-                 else "  (not budgeted)")
-        print(f"{mode:<11}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
-              f"{np.percentile(w, 50):>10.3f}{w99:>8.3f}"
-              f"{np.percentile(c, 50):>10.3f}{c99:>8.3f}{ratio}")
+        for path, threshold in PATHS.items():
+            if mode == "exhaustive" and path == "kept":
+                continue  # identical to sampled: the check pass does not depend on the mode
+            shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=threshold)
+            wall, cpu = [], []
+            for i in tqdm(range(args.decisions), leave=False, desc=f"{mode} {path} H={h}"):
+                o, s = observations[i % 64], steps[i % 64]
+                t0, c0 = time.perf_counter(), time.thread_time()
+                v = shield.certify(o, s.h_next, s.action, s.logits, rng)
+                cpu.append(time.thread_time() - c0)
+                wall.append(time.perf_counter() - t0)
+            w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up
+            c = np.array(cpu[len(cpu) // 20:]) * 1e3
+            w99, c99 = np.percentile(w, 99), np.percentile(c, 99)
+            ratio = (f"  {w99 / BUDGET_MS:5.2f}x {c99 / BUDGET_MS:5.2f}x" if mode == "sampled"
+                     else "  (not budgeted)")
+            print(f"{mode:<11}{path:<9}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
+                  f"{np.percentile(w, 50):>10.3f}{w99:>8.3f}"
+                  f"{np.percentile(c, 50):>10.3f}{c99:>8.3f}{ratio}")
     print(f"budget (DESIGN §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon up to 10; "
           f"load average now {os.getloadavg()[0]:.1f}")
 

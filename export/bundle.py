@@ -2,7 +2,8 @@
 training code.
 
 * :func:`export_bundle` exports ``policy.onnx`` (one GRU step + actor), ``sdm.onnx`` (corner
-  offsets and the kornia homography warp inside the graph) and ``cost.onnx`` from a
+  offsets and the kornia homography warp inside the graph), ``cost.onnx`` and ``imagine.onnx``
+  (one shield rollout step: the three composed, with the next action sampled) from a
   ``cade-checkpoint/1`` file, optionally adds ``segmenter.onnx``, records inputs and the torch
   outputs for them in ``check.npz``, and writes everything with :func:`runtime.bundle.
   write_bundle` (the one manifest schema).
@@ -19,6 +20,7 @@ seconds per model), and its output matches torch to ~1e-5 for the warp, ~1e-7 ot
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import tarfile
 import warnings
@@ -32,7 +34,13 @@ from torch import nn
 from torch.nn import functional as F
 
 import runtime.bundle as rb
-from export.cade.network import SDM_FILL_VALUE, CADENetwork, load_checkpoint
+from export.cade.network import (
+    SDM_FILL_VALUE,
+    CADENetwork,
+    action_one_hot,
+    load_checkpoint,
+    sample_with_noise,
+)
 from runtime.contract import NOOP, OBS_DIM, StepSizes, one_hot
 from shield.warp import warp_grids
 
@@ -53,7 +61,8 @@ feeds the SDM and cost models: soft values, 0.5 fill)."""
 
 
 class PolicyGraph(nn.Module):
-    """``(obs, prev_action, h) -> (logits, h_next)``: :meth:`CADENetwork.policy_step`."""
+    """``(obs, prev_action, h) -> (logits, h_next)``: :meth:`CADENetwork.policy_step`, with the
+    GRU step written out (:func:`export_policy_step`)."""
 
     def __init__(self, net: CADENetwork) -> None:
         super().__init__()
@@ -61,73 +70,115 @@ class PolicyGraph(nn.Module):
 
     def forward(self, obs: torch.Tensor, prev_action: torch.Tensor, h: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.net.policy_step(obs, prev_action, h)
+        return export_policy_step(self.net, obs, prev_action, h)
 
 
-def closed_form_warp(grid: torch.Tensor, offsets: torch.Tensor, padding: str,
-                     fill_value: float) -> torch.Tensor:
+def export_policy_step(net: CADENetwork, obs: torch.Tensor, prev_action: torch.Tensor,
+                       h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:meth:`CADENetwork.policy_step` in export form: the one-layer GRU's step as torch's
+    equations (``r = σ(W_ir x + b_ir + W_hr h + b_hr)``, ``z`` likewise, ``n = tanh(W_in x +
+    b_in + r (W_hn h + b_hn))``, ``h' = n + z (h − n)``) on the module's own weights, so the
+    graph is two matrix products and the gates (the ONNX ``GRU`` op brings layout transposes
+    and squeezes: ~5 % of an imagined step). The parity check holds it to ``policy_step``."""
+    gru = net.gru
+    x = torch.cat([obs, prev_action], dim=-1)
+    i_r, i_z, i_n = torch.split(x @ gru.weight_ih_l0.T + gru.bias_ih_l0, net.hidden, dim=1)
+    h_r, h_z, h_n = torch.split(h @ gru.weight_hh_l0.T + gru.bias_hh_l0, net.hidden, dim=1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    h_next = n + z * (h - n)
+    return net.actor(h_next), h_next
+
+
+def _linear(columns: list[dict[int, float]]) -> torch.Tensor:
+    """``[8, len(columns)]``: column ``j`` is the linear form ``{corner coordinate: coefficient}``
+    over ``q = (x0, y0, x1, y1, x2, y2, x3, y3)``."""
+    w = torch.zeros(8, len(columns))
+    for j, col in enumerate(columns):
+        for i, v in col.items():
+            w[i, j] = v
+    return w
+
+
+_X0, _Y0, _X1, _Y1, _X2, _Y2, _X3, _Y3 = range(8)
+_DX1, _DX2 = {_X1: 1.0, _X2: -1.0}, {_X3: 1.0, _X2: -1.0}
+_DY1, _DY2 = {_Y1: 1.0, _Y2: -1.0}, {_Y3: 1.0, _Y2: -1.0}
+_SX = {_X0: 1.0, _X1: -1.0, _X2: 1.0, _X3: -1.0}
+_SY = {_Y0: 1.0, _Y1: -1.0, _Y2: 1.0, _Y3: -1.0}
+_CROSS = _linear([_DX1, _SX, _DX1, _DY2, _DY2, _SY, _DX2, _DX2, _SX, _DY1, _SY, _DY1])
+"""``(den, g·den, h·den) = P·Q − R·S`` (Heckbert's 2-D cross products): columns P, Q, R, S."""
+_M_LIN = _linear([{_X1: 1.0, _X0: -1.0}, {_X3: 1.0, _X0: -1.0}, {_X0: 1.0},
+                  {_Y1: 1.0, _Y0: -1.0}, {_Y3: 1.0, _Y0: -1.0}, {_Y0: 1.0}, {}, {}, {}])
+_M_LIN0 = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+_M_MUL = _linear([{_X1: 1.0}, {_X3: 1.0}, {}, {_Y1: 1.0}, {_Y3: 1.0}, {}, {}, {}, {}])
+_M_MUL0 = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0])
+_M_GH = torch.tensor([[1.0, 0, 0, 1, 0, 0, 1, 0, 0], [0, 1.0, 0, 0, 1, 0, 0, 1, 0]])
+_ADJ = torch.tensor([[((j + a) % 3) * 3 + (i + b) % 3 for i, j in itertools.product(range(3),
+                                                                                     range(3))]
+                     for a, b in ((1, 1), (2, 2), (1, 2), (2, 1))]).reshape(-1)
+"""Adjugate of a row-major 3x3 ``m``: ``adj[i, j] = m[j+1, i+1] m[j+2, i+2] − m[j+1, i+2]
+m[j+2, i+1]`` (indices mod 3), as one gather of the four factors."""
+_FAR = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0])
+"""Inverse homography that sends every cell to (-1, -1): used for degenerate quads."""
+
+
+def closed_form_warp(obs: torch.Tensor, offsets: torch.Tensor, rows: int, cols: int,
+                     padding: str, fill_value: float) -> torch.Tensor:
     """The SDM warp of :meth:`CADENetwork.warp` (``export.cade.network`` docstring) in a form
-    that exports to a small ONNX graph: ``grid[B,1,R,C]``, ``offsets[B,8]`` -> ``[B,1,R,C]``.
+    that exports to a small ONNX graph: flat ``obs[B,R*C]``, ``offsets[B,8]`` -> ``[B,R*C]``.
 
     Why not export ``CADENetwork.warp`` itself: kornia's 8x8 solve and its helpers export to
-    ~800 nodes that cost ~1.1 ms per call in onnxruntime (per-node overhead), and onnxruntime
-    runs the whole graph even when only ``offsets`` is requested, so every shield step would
-    pay it. Here the homography is the closed-form unit-square-to-quad map (Heckbert), its
-    inverse the adjugate, and the bilinear sample four gathers (:func:`_bilinear`): the same
-    transform, so the parity check holds it to the training warp within 1e-4.
+    ~800 nodes (~1.1 ms per call in onnxruntime), and the shield calls the SDM every horizon
+    step. Here the homography is the closed-form unit-square-to-quad map (Heckbert), its inverse
+    the adjugate, and the bilinear sample one gather, all on packed tensors (each torch op is
+    one ONNX node, ~70 after onnxruntime's fusions): corner sums and cross products are matrix
+    products with constant matrices, the adjugate one gather, the source coordinates of every
+    cell one matrix product. The same transform as kornia's, so the parity check holds it to
+    the training warp within 1e-4. Fill semantics as ``shield/warp.py``: a ring of
+    ``fill_value`` around the grid, coordinates clamped into it; ``"border"`` clamps into the
+    grid. A degenerate quad reads the fill (border: the corner cell), as in the numpy warp.
     """
-    rows, cols = grid.shape[-2:]
+    n = rows * cols
+    pad = 1 if padding == "fill" else 0
+    width = cols + 2 * pad
     unit = torch.tensor([0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0])  # corners (x, y) in [0, 1]
-    scale = torch.tensor([cols - 1.0, rows - 1.0] * 4)
-    # destination corners in unit coordinates
-    x0, y0, x1, y1, x2, y2, x3, y3 = (unit + offsets / scale).unbind(-1)
-    sx, sy = x0 - x1 + x2 - x3, y0 - y1 + y2 - y3
-    dx1, dx2, dy1, dy2 = x1 - x2, x3 - x2, y1 - y2, y3 - y2
-    den = dx1 * dy2 - dx2 * dy1
-    g = (sx * dy2 - dx2 * sy) / den
-    h = (dx1 * sy - sx * dy1) / den
-    a, bb, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-    # inverse (up to scale) of [[a, bb, c], [d, e, f], [g, h, 1]]: destination -> source
-    inv = torch.stack([e - f * h, c * h - bb, bb * f - c * e,
-                       f * g - d, a - c * g, c * d - a * f,
-                       d * h - e * g, bb * g - a * h, a * e - bb * d], dim=-1).view(-1, 3, 3)
+    q = offsets * torch.tensor([1.0 / (cols - 1), 1.0 / (rows - 1)] * 4) + unit
+    p_, q_, r_, s_ = torch.split(q @ _CROSS, 3, dim=1)
+    prod = p_ * q_ - r_ * s_  # den, g·den, h·den
+    den, gh = torch.split(prod, [1, 2], dim=1)
+    # square -> quad, row-major [[a, b, c], [d, e, f], [g, h, 1]]:
+    # first two columns q1 (1 + g) - q0 and q3 (1 + h) - q0, last column q0
+    m = (q @ _M_LIN + _M_LIN0) + ((gh / den) @ _M_GH) * (q @ _M_MUL + _M_MUL0)
+    f0, f1, f2, f3 = torch.split(m[:, _ADJ], 9, dim=1)
+    adj = f0 * f1 - f2 * f3  # destination (unit) -> source, up to scale
+    # unit square -> cells, plus the padding shift: flat(left @ adj) = flat(adj) @ kron(left, I)ᵀ
+    left = torch.tensor([[cols - 1.0, 0.0, pad], [0.0, rows - 1.0, pad], [0.0, 0.0, 1.0]])
+    adj = adj @ torch.kron(left, torch.eye(3)).T
+    total = adj.sum(1, keepdim=True)
+    adj = torch.where(torch.isnan(total - total), _FAR, adj)  # non-finite entries: degenerate
     v, u = torch.meshgrid(torch.linspace(0.0, 1.0, rows), torch.linspace(0.0, 1.0, cols),
                           indexing="ij")
-    pts = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(rows * cols)])  # [3, R*C]
-    src = inv @ pts  # [B, 3, R*C]
-    sx = src[:, 0] / src[:, 2] * (cols - 1.0)  # source pixel coordinates
-    sy = src[:, 1] / src[:, 2] * (rows - 1.0)
-    # degenerate quads: a NaN coordinate reads outside (fill) / the corner (border)
-    sx = torch.where(torch.isnan(sx), torch.full_like(sx, -2.0), sx)
-    sy = torch.where(torch.isnan(sy), torch.full_like(sy, -2.0), sy)
-    return _bilinear(grid, sx, sy, padding, fill_value).view(-1, 1, rows, cols)
-
-
-def _bilinear(grid: torch.Tensor, sx: torch.Tensor, sy: torch.Tensor, padding: str,
-              fill_value: float) -> torch.Tensor:
-    """Bilinear sample of ``grid[B,1,R,C]`` at pixel coordinates ``sx, sy [B,N]`` (centres at
-    integers, ``align_corners=True``) with four gathers: about half the time of onnxruntime's
-    ``GridSample``. ``"fill"``: neighbours outside the grid read ``fill_value`` (a ring of
-    fill around the grid, coordinates clamped into it, as ``shield/warp.py``); ``"border"``:
-    coordinates clamped into the grid."""
-    rows, cols = grid.shape[-2:]
-    if padding == "border":
-        src, w = grid.reshape(-1, rows * cols), cols
-        sx, sy = sx.clamp(0.0, cols - 1.0), sy.clamp(0.0, rows - 1.0)
-        x0, y0 = sx.floor().clamp(max=cols - 2.0), sy.floor().clamp(max=rows - 2.0)
+    pts = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(n)])  # [3, R*C]
+    xy, z = torch.split((adj.reshape(-1, 3) @ pts).reshape(-1, 3, n), [2, 1], dim=1)
+    z = torch.where(z == 0.0, torch.tensor(1e-30), z)  # on the horizon line: far outside
+    hi = torch.tensor([[cols - 1.0 + 2 * pad], [rows - 1.0 + 2 * pad]])
+    if rows == cols:  # one clip for both coordinates
+        sxy = torch.clamp(xy / z, 0.0, cols - 1.0 + 2 * pad)
     else:
-        src = F.pad(grid - fill_value, (1, 1, 1, 1)).reshape(-1, (rows + 2) * (cols + 2))
-        w = cols + 2
-        sx, sy = (sx + 1.0).clamp(0.0, cols + 1.0), (sy + 1.0).clamp(0.0, rows + 1.0)
-        x0, y0 = sx.floor().clamp(max=float(cols)), sy.floor().clamp(max=float(rows))
-    fx, fy = sx - x0, sy - y0
-    i = (y0 * w + x0).long()
-    v00, v01 = src.gather(1, i), src.gather(1, i + 1)
-    v10, v11 = src.gather(1, i + w), src.gather(1, i + w + 1)
-    top = v00 + fx * (v01 - v00)
-    out = top + fy * (v10 + fx * (v11 - v10) - top)
-    return out if padding == "border" else out + fill_value
+        sxy = torch.minimum(torch.clamp(xy / z, min=0.0), hi)  # (x, y) in (padded) cells
+    cell = torch.minimum(sxy.floor(), hi - 1.0)  # the last row/column uses the cell before it
+    fx, fy = torch.split(sxy - cell, 1, dim=1)
+    idx = (torch.tensor([[1.0, float(width)]]) @ cell).int() + torch.tensor(
+        [[0], [1], [width], [width + 1]], dtype=torch.int32)  # the neighbours' flat indices
+    grid = obs.reshape(-1, rows, cols)
+    if pad:
+        grid = F.pad(grid, (1, 1, 1, 1), value=fill_value)
+    vals = grid.reshape(-1, (rows + 2 * pad) * width).gather(1, idx.reshape(-1, 4 * n))
+    # bilinear as two lerps: along x in the top and bottom rows, then along y
+    left_, right_ = torch.split(vals.reshape(-1, 2, 2, n), 1, dim=2)
+    top, bottom = torch.split(left_ + fx.unsqueeze(1) * (right_ - left_), 1, dim=1)
+    return (top + fy.unsqueeze(1) * (bottom - top)).reshape(-1, n)
 
 
 class SdmGraph(nn.Module):
@@ -141,10 +192,39 @@ class SdmGraph(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         offsets = self.net.sdm_offsets(obs, action)
-        rows, cols = self.net.obs_shape
-        grid = obs.view(-1, 1, rows, cols)
-        nxt = closed_form_warp(grid, offsets, self.net.sdm_padding, SDM_FILL_VALUE)
-        return nxt.reshape(-1, rows * cols), offsets
+        return sdm_next_obs(self.net, obs, offsets), offsets
+
+
+def sdm_next_obs(net: CADENetwork, obs: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """:func:`closed_form_warp` with the network's grid, padding and fill."""
+    rows, cols = net.obs_shape
+    return closed_form_warp(obs, offsets, rows, cols, net.sdm_padding, SDM_FILL_VALUE)
+
+
+class ImagineGraph(nn.Module):
+    """``(obs, h, action, gumbel) -> (next_obs, cost, next_action, h_next, logits)``: one step of
+    the shield's rollout (``shield.shield`` rule 1) in one graph, so a horizon step is one
+    onnxruntime call instead of three plus numpy sampling in between.
+
+    ``next_obs = SDM(obs, action)``, ``cost = Ĉ(next_obs)``, ``(logits, h_next) =
+    policy(next_obs, prev = action, h)`` and ``next_action`` the one-hot of the action sampled
+    from ``logits`` with the Gumbel noise ``gumbel[B, 12]`` (:func:`export.cade.network.
+    sample_with_noise`, the Gumbel-max rule of ``shield.sampling``); ``logits`` let the
+    shield sample several rows from one shared first step. The bundle check holds it to
+    ``sdm.onnx``, ``cost.onnx`` and ``policy.onnx`` composed."""
+
+    def __init__(self, net: CADENetwork) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, obs: torch.Tensor, h: torch.Tensor, action: torch.Tensor,
+                gumbel: torch.Tensor
+                ) -> tuple[torch.Tensor, ...]:
+        nxt = sdm_next_obs(self.net, obs, self.net.sdm_offsets(obs, action))
+        logits, h_next = export_policy_step(self.net, nxt, action, h)
+        sampled = sample_with_noise(logits, gumbel, self.net.action_nvec)
+        return (nxt, self.net.cost(nxt), action_one_hot(sampled, self.net.action_nvec), h_next,
+                logits)
 
 
 class CostGraph(nn.Module):
@@ -158,7 +238,8 @@ class CostGraph(nn.Module):
         return self.net.cost(obs)
 
 
-GRAPHS: dict[str, type[nn.Module]] = {"policy": PolicyGraph, "sdm": SdmGraph, "cost": CostGraph}
+GRAPHS: dict[str, type[nn.Module]] = {"policy": PolicyGraph, "sdm": SdmGraph, "cost": CostGraph,
+                                      "imagine": ImagineGraph}
 
 
 def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor], path: Path
@@ -235,6 +316,8 @@ def record_inputs(net: CADENetwork, rows: int = RECORD_ROWS, seed: int = 0
         "policy/obs": obs, "policy/prev_action": prev, "policy/h": h.astype(np.float32),
         "sdm/obs": obs, "sdm/action": act,
         "cost/obs": obs,
+        "imagine/obs": obs, "imagine/h": h.astype(np.float32), "imagine/action": act,
+        "imagine/gumbel": rng.gumbel(size=(rows, act.shape[1])).astype(np.float32),
     }
 
 
@@ -247,7 +330,15 @@ def torch_outputs(net: CADENetwork, recorded: dict[str, np.ndarray]) -> dict[str
         return torch.from_numpy(recorded[key])
 
     logits, h_next = net.policy_step(t("policy/obs"), t("policy/prev_action"), t("policy/h"))
+    # one imagined step as the shield composes it (export.cade.safety.imagined_costs)
+    act = t("imagine/action")
+    nxt = net.sdm_predict(t("imagine/obs"), act)
+    im_logits, im_h = net.policy_step(nxt, act, t("imagine/h"))
+    sampled = sample_with_noise(im_logits, t("imagine/gumbel"), net.action_nvec)
     return {
+        "imagine/next_obs": nxt.numpy(), "imagine/cost": net.cost(nxt).numpy(),
+        "imagine/next_action": action_one_hot(sampled, net.action_nvec).numpy(),
+        "imagine/h_next": im_h.numpy(), "imagine/logits": im_logits.numpy(),
         "policy/logits": logits.numpy(), "policy/h_next": h_next.numpy(),
         "sdm/next_obs": net.sdm_predict(t("sdm/obs"), t("sdm/action")).numpy(),
         "sdm/offsets": net.sdm_offsets(t("sdm/obs"), t("sdm/action")).numpy(),
@@ -478,7 +569,10 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
     onnx_out: dict[str, np.ndarray] = {}
     for model in GRAPHS:
         inputs, outputs = rb.MODEL_SIGNATURES[model]
-        sess = bundle.sessions[model]
+        sess = bundle.sessions.get(model)
+        if sess is None:  # imagine.onnx is optional (bundles from before it existed)
+            report.add(f"{model} onnx vs torch", True, f"{model}.onnx not in the bundle")
+            continue
         res = sess.run(list(outputs), {n: recorded[f"{model}/{n}"] for n in inputs})
         errs = {}
         for name, value in zip(outputs, res, strict=True):

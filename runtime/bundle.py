@@ -5,12 +5,17 @@ A bundle is a directory, or a single ``.tar`` / ``.tar.gz`` / ``.zip`` archive o
 * ``policy.onnx``  ``obs[B,256]``, ``prev_action[B,12]``, ``h[B,64]`` -> ``logits[B,12]``,
   ``h_next[B,64]``;
 * ``sdm.onnx``     ``obs[B,256]``, ``action[B,12]`` -> ``offsets[B,8]`` (the four corner
-  offsets; the runtime warps in numpy, ``shield.warp``) and optionally ``next_obs[B,256]``
-  (the warped prediction in [0, 1]; ``cade-runtime check`` then verifies the numpy warp
-  against it). onnxruntime evaluates every node even when only ``offsets`` is requested, and
-  an exported kornia warp costs ~2 ms per batch of 20, so the shield never asks for
-  ``next_obs``: ship it for checking, or leave it out for a faster SDM;
+  offsets) and optionally ``next_obs[B,256]`` (the warped prediction in [0, 1]). With
+  ``next_obs`` the shield reads the graph's prediction and ``cade-runtime check`` verifies the
+  numpy warp (``shield.warp``) against it; without it the shield warps the offsets in numpy;
 * ``cost.onnx``    ``obs[B,256]`` -> ``cost[B,1]``;
+* ``imagine.onnx`` (optional) one step of the shield's imagined rollout, ``obs``, ``h``,
+  ``action[B,12]``, Gumbel noise ``gumbel[B,12]`` -> ``next_obs``, ``cost``,
+  ``next_action[B,12]``
+  (one-hot, sampled from the policy at ``next_obs`` by Gumbel-max), ``h_next`` and the
+  policy's ``logits`` at ``next_obs``: the three
+  models above composed, so a horizon step is one onnxruntime call; ``cade-runtime check``
+  holds it to the composition of the three;
 * ``segmenter.onnx`` (optional) ``rgb[B,3,128,128]`` -> ``water_prob[B,1,128,128]``;
 * ``check.npz`` (optional) recorded inputs and the outputs the training code produced for
   them, keyed ``"<model>/<tensor>"`` (e.g. ``"policy/obs"``, ``"policy/logits"``);
@@ -53,6 +58,7 @@ from runtime.contract import (
     StepSizes,
     one_hot,
 )
+from shield.sampling import sample_with_noise
 from shield.warp import GridWarper
 
 SCHEMA_VERSION = 1
@@ -65,7 +71,7 @@ CHECK_NAME = "check.npz"
 GRU_HIDDEN = 64
 """Size of the policy's GRU state."""
 REQUIRED_MODELS = ("policy", "sdm", "cost")
-OPTIONAL_MODELS = ("segmenter",)
+OPTIONAL_MODELS = ("segmenter", "imagine")
 PADDING_MODES = ("fill", "border")
 SHIELD_MODES = ("sampled", "exhaustive")
 SEGMENTER_RESIZE = ("area", "linear")
@@ -92,6 +98,12 @@ MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
         {"next_obs": (B, OBS_DIM), "offsets": (B, 8)},
     ),
     "cost": ({"obs": (B, OBS_DIM)}, {"cost": (B, 1)}),
+    "imagine": (
+        {"obs": (B, OBS_DIM), "h": (B, GRU_HIDDEN), "action": (B, ONE_HOT_DIM),
+         "gumbel": (B, ONE_HOT_DIM)},
+        {"next_obs": (B, OBS_DIM), "cost": (B, 1), "next_action": (B, ONE_HOT_DIM),
+         "h_next": (B, GRU_HIDDEN), "logits": (B, ONE_HOT_DIM)},
+    ),
     "segmenter": (
         {"rgb": (B, 3, MASK_SIZE, MASK_SIZE)},
         {"water_prob": (B, 1, MASK_SIZE, MASK_SIZE)},
@@ -700,11 +712,42 @@ def check_bundle(path: str | Path) -> CheckReport:
         source = f"recorded inputs (batch {batch})" if have else f"synthetic inputs (batch {batch})"
         report.add(f"run {model}", not problems, "; ".join(problems) or f"ok on {source}")
         report.add(f"time {model}", True, _timing(sess, model, rng))
+    if "imagine" in bundle.sessions:
+        err = _imagine_composition_error(bundle, recorded, rng)
+        report.add("imagine = sdm, cost, policy composed", err <= CHECK_TOLERANCE,
+                   f"max|err| {err:.1e}")
     return report
 
 
-TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "segmenter": 1}
-"""Batch per timed call: the shield's rows (2N, N = 10) for its models, one frame to segment."""
+def _imagine_composition_error(bundle: Bundle, recorded: dict[str, np.ndarray],
+                               rng: np.random.Generator) -> float:
+    """Max abs difference between ``imagine.onnx`` and the same step run through ``sdm.onnx``,
+    ``cost.onnx``, ``policy.onnx`` and :func:`shield.sampling.sample_with_noise`."""
+    inputs, outputs = MODEL_SIGNATURES["imagine"]
+    have = all(f"imagine/{n}" in recorded for n in inputs)
+    feeds = ({n: recorded[f"imagine/{n}"].astype(np.float32) for n in inputs} if have
+             else _synthetic_inputs("imagine", rng, 16))
+    got = dict(zip(outputs, bundle.sessions["imagine"].run(list(outputs), feeds), strict=True))
+    s = bundle.sessions
+    nxt = s["sdm"].run(["offsets", "next_obs"] if "next_obs" in {
+        o.name for o in s["sdm"].get_outputs()} else ["offsets"],
+        {"obs": feeds["obs"], "action": feeds["action"]})
+    if len(nxt) == 2:
+        next_obs = nxt[1]
+    else:
+        m = bundle.manifest.sdm
+        next_obs = GridWarper(m.grid, m.grid, m.padding, m.fill_value)(feeds["obs"], nxt[0])
+    logits, h_next = s["policy"].run(["logits", "h_next"], {
+        "obs": next_obs, "prev_action": feeds["action"], "h": feeds["h"]})
+    want = {"next_obs": next_obs, "cost": s["cost"].run(["cost"], {"obs": next_obs})[0],
+            "next_action": one_hot(sample_with_noise(logits, feeds["gumbel"])), "h_next": h_next,
+            "logits": logits}
+    return max(float(np.max(np.abs(got[k] - want[k]))) for k in outputs)
+
+
+TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "imagine": 10, "segmenter": 1}
+"""Batch per timed call: the shield's rows (2N, N = 10) for its models, one pass of N = 10
+trajectories for ``imagine``, one frame to segment."""
 
 
 def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,

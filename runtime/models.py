@@ -13,8 +13,8 @@ import numpy as np
 
 from runtime.bundle import Bundle
 from runtime.contract import NOOP, one_hot
-from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
-from shield.shield import action_probs, sample_actions
+from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
+from shield.sampling import action_probs, sample_actions
 
 
 @dataclass(frozen=True)
@@ -94,10 +94,13 @@ class Segmenter:
 
 
 def shield_models(bundle: Bundle) -> ShieldModels:
-    """The shield's models on the bundle's sessions (SDM warp with the bundle's padding)."""
+    """The shield's models on the bundle's sessions (SDM warp with the bundle's padding; the
+    fused rollout step when the bundle ships ``imagine.onnx``)."""
     sdm = bundle.manifest.sdm
+    imagine = bundle.sessions.get("imagine")
     return ShieldModels(
         policy=OrtPolicy(bundle.sessions["policy"]),
         sdm=OrtSdm(bundle.sessions["sdm"], sdm.grid, sdm.padding, sdm.fill_value),
         cost=OrtCost(bundle.sessions["cost"]),
+        imagine=None if imagine is None else OrtImagine(imagine),
     )

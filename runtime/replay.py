@@ -183,6 +183,9 @@ class _ExpiredBudget:
     def __init__(self, shield: Shield) -> None:
         self.shield = shield
 
+    def __getattr__(self, name: str) -> Any:  # settings (horizon, samples, ...) of the shield
+        return getattr(self.shield, name)
+
     def certify(self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, logits: np.ndarray,
                 rng: np.random.Generator) -> Any:
         return self.shield.certify(obs, h, action, logits, rng, deadline_s=-1.0)

@@ -1,4 +1,4 @@
-"""The three models the shield rolls out, behind small protocols.
+"""The models the shield rolls out, behind small protocols.
 
 Tests pass plain numpy callables; the runtime passes the onnxruntime adapters below. All
 arrays are float32 and batched on the first axis.
@@ -12,6 +12,8 @@ from typing import Protocol
 import numpy as np
 import onnxruntime as ort
 
+from runtime.contract import one_hot
+from shield.sampling import sample_with_noise
 from shield.warp import GridWarper
 
 
@@ -36,11 +38,43 @@ class CostModel(Protocol):
         ...
 
 
+class ImagineModel(Protocol):
+    def __call__(
+        self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, noise: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One imagined step: ``obs[B,256]``, ``h[B,64]``, ``action[B,12]`` one-hot, Gumbel
+        noise ``noise[B,12]`` -> ``next_obs[B,256]``, ``cost[B]``, sampled
+        ``next_action[B,12]`` one-hot, ``h_next[B,64]`` and the policy's ``logits[B,12]`` at
+        ``next_obs``."""
+        ...
+
+
 @dataclass(frozen=True)
 class ShieldModels:
+    """The policy, SDM and cost estimator; ``imagine``, when given, is the three composed into
+    one step (the bundle's ``imagine.onnx``) and :meth:`step` uses it."""
+
     policy: PolicyModel
     sdm: SdmModel
     cost: CostModel
+    imagine: ImagineModel | None = None
+
+    def step(
+        self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, noise: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One step of the shield's rollout (see :class:`ImagineModel`): ``next_obs =
+        SDM(obs, action)``, its cost, the policy's next action sampled with ``noise``, ``h_next``,
+        the policy's logits."""
+        if self.imagine is not None:
+            return self.imagine(obs, h, action, noise)
+        nxt = self.sdm(obs, action)
+        cost = self.cost(nxt)
+        logits, h_next = self.policy(nxt, action, h)
+        return nxt, cost, one_hot(sample_with_noise(logits, noise)), h_next, logits
+
+    def last_step(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The horizon's last step needs no next action: ``cost(SDM(obs, action))``."""
+        return self.cost(self.sdm(obs, action))
 
 
 class OrtPolicy:
@@ -94,3 +128,19 @@ class OrtCost:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         return self.session.run(["cost"], {"obs": obs})[0][:, 0]
+
+
+class OrtImagine:
+    """``imagine.onnx`` as an :class:`ImagineModel`."""
+
+    _OUTPUTS = ["next_obs", "cost", "next_action", "h_next", "logits"]
+
+    def __init__(self, session: ort.InferenceSession) -> None:
+        self.session = session
+
+    def __call__(
+        self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, noise: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        nxt, cost, next_action, h_next, logits = self.session.run(
+            self._OUTPUTS, {"obs": obs, "h": h, "action": action, "gumbel": noise})
+        return nxt, cost[:, 0], next_action, h_next, logits

@@ -14,15 +14,23 @@ The rule (DESIGN §4, paper "safety layer"):
 4. ``revert_noop`` (off by default, the public code's quirk): a selected no-op executes ``a*``
    (``"reverted_noop"``).
 
-Check and candidate rows run in one batch per model call. Rows that share a trajectory prefix
-(the same actions so far, from the same ``(s_t, h_t)``) have identical imagined states, so each
-step runs the models on the unique prefixes only and broadcasts back: exact, and cheap when
-the policy is confident (its samples repeat) — at the first step the N check rows are one.
-Sampling stays per row, so the trajectory distribution is unchanged.
+Two passes: the check rows roll out first, the candidates only when every check trajectory
+is unsafe (rule 3 needs them only then), so a kept action costs ``N`` trajectories. Each pass
+is one batched model call per horizon step (:meth:`ShieldModels.step`: the bundle's
+``imagine.onnx`` when it has one, else SDM, cost and policy and numpy sampling); the last step
+runs SDM and cost only.
+
+Randomness: the candidates' first actions are drawn first, then one ``(H - 1, rows, 12)``
+block of Gumbel noise (step ``t >= 1`` of row ``r`` samples with ``noise[t - 1, r]``; the check
+rows come first; ``shield.sampling``). The draws of the first ``k`` steps are a prefix of the
+block, so a decision cut at ``k`` steps is exactly the decision with horizon ``k`` (what
+``cade-runtime replay`` relies on).
 
 Deadline: the clock is read before each horizon step; a step that would end past the
-deadline (judged by the slowest step so far) is not started, and the rule is applied to the
-costs accumulated so far (``deadline_hit``); with no finished step the proposed action is
+deadline (judged by the slowest step so far) is not started, and while the check pass runs,
+time for the candidate pass to reach the same horizon is held back (``_Clock``). The rule is
+then applied with the horizon ``k`` that every pass it needed finished (``deadline_hit``; the
+check's costs are cut to ``k`` steps too); with no finished step the proposed action is
 returned with reason ``"deadline"``.
 """
 
@@ -36,13 +44,12 @@ import numpy as np
 
 from runtime.contract import ACTION_NVEC, NOOP, one_hot
 from shield.models import ShieldModels
+from shield.sampling import gumbel_noise, sample_actions, sample_with_noise
 
 MODES = ("sampled", "exhaustive")
 REASONS = ("kept", "overridden", "no_safer", "reverted_noop", "deadline")
 ALL_ACTIONS = np.array(list(itertools.product(*[range(n) for n in ACTION_NVEC])), dtype=np.int64)
 """Every action, ``(81, 4)``, lexicographic (the training code's order)."""
-ACTION_CODE = np.array([27, 9, 3, 1], dtype=np.int64)
-"""``action @ ACTION_CODE`` is the action's row in :data:`ALL_ACTIONS`."""
 
 
 @dataclass(frozen=True)
@@ -56,10 +63,11 @@ class Verdict:
     reason: str
     """One of :data:`REASONS`."""
     predicted_costs: np.ndarray
-    """Trajectory costs ``(rows,)``: check rows first, then candidates (partial sums after a
-    deadline stop; empty with reason ``"deadline"``)."""
+    """Costs of the evaluated trajectories ``(rows,)``: the check rows, then the candidates
+    when the check failed (sums over ``steps_completed`` steps; empty with reason
+    ``"deadline"``)."""
     first_actions: np.ndarray
-    """First action of every row ``(rows, 4)``."""
+    """First action of every evaluated row ``(rows, 4)``."""
     check_rows: int
     """The first ``check_rows`` rows are the check trajectories (all start with ``a*``)."""
     trajectories_evaluated: int
@@ -77,42 +85,6 @@ class Verdict:
         """Lowest cost among the check rows (``nan`` when nothing was evaluated)."""
         n = self.check_rows
         return float(self.predicted_costs[:n].min()) if self.predicted_costs.size else np.nan
-
-
-def action_probs(logits: np.ndarray) -> np.ndarray:
-    """Per-axis softmax: ``(..., 12)`` logits -> ``(..., 4, 3)`` probabilities."""
-    z = np.asarray(logits, dtype=np.float64).reshape(*np.shape(logits)[:-1], len(ACTION_NVEC), 3)
-    z = z - z.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=-1, keepdims=True)
-
-
-def sample_actions(logits: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One action per row of ``logits`` ``(B, 12)`` sampled per axis -> ``(B, 4)`` int64.
-
-    Inverse-CDF with one uniform per axis, on the unnormalised softmax (``u * total`` against
-    the running sums: the same comparisons as ``u`` against the normalised CDF, two numpy calls
-    fewer).
-    """
-    z = np.asarray(logits, dtype=np.float64).reshape(*np.shape(logits)[:-1], len(ACTION_NVEC), 3)
-    cdf = np.cumsum(np.exp(z - z.max(axis=-1, keepdims=True)), axis=-1)
-    u = rng.random(cdf.shape[:-1] + (1,))
-    u *= cdf[..., 2:]
-    return (u >= cdf[..., :2]).sum(axis=-1, dtype=np.int64)
-
-
-def unique_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(key, return_index=True, return_inverse=True)[1:]`` for a 1-D int array, in a
-    third of the time for the shield's few dozen keys: the first row of each distinct key
-    (keys ascending) and each row's position among them."""
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    new = np.empty(key.shape, dtype=bool)
-    new[0] = True
-    np.not_equal(sorted_key[1:], sorted_key[:-1], out=new[1:])
-    inverse = np.empty(key.shape, dtype=np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    return order[new], inverse
 
 
 class Shield:
@@ -167,49 +139,37 @@ class Shield:
         else:
             cands = ALL_ACTIONS
         first = np.concatenate([np.repeat(proposed[None], n, 0), cands], axis=0)
-        rows = first.shape[0]
-        total = np.zeros(rows, dtype=np.float64)
-        steps_done, slowest, hit = 0, 0.0, False
-        # Rows that share a trajectory prefix (the actions so far) have identical imagined
-        # states, so every step runs the models on the unique prefixes only. ``prefix[r]`` is
-        # the index of row r's prefix among the previous step's unique prefixes.
-        prefix = np.zeros(rows, dtype=np.int64)
-        states, hidden = obs, h
-        a = first
-        for step in range(self.horizon):
-            t_step = time.perf_counter()
-            if budget is not None and (t_step - t0) + slowest > budget:
-                hit = True
-                break
-            key = prefix * len(ALL_ACTIONS) + a @ ACTION_CODE
-            rep, inverse = unique_index(key)
-            onehot = one_hot(a[rep])
-            parent = prefix[rep]
-            s_next = self.models.sdm(states[parent], onehot)
-            cost = np.asarray(self.models.cost(s_next), dtype=np.float64).reshape(-1)
-            total += self.discount**step * cost[inverse]
-            if step + 1 < self.horizon:
-                logits_u, h_next = self.models.policy(s_next, onehot, hidden[parent])
-                a = sample_actions(logits_u[inverse], rng)
-                states, hidden, prefix = s_next, h_next, inverse
-            steps_done += 1
-            slowest = max(slowest, time.perf_counter() - t_step)
+        rows = len(first)
+        # step t >= 1 of row r samples with noise[t - 1, r]; one draw, so the first k steps'
+        # draws are those of a horizon-k decision
+        noise = gumbel_noise(rng, (self.horizon - 1, rows))
+        clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
+        check = self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock)
+        k = len(check)
 
         def verdict(act: np.ndarray, reason: str, costs: np.ndarray) -> Verdict:
             return Verdict(
                 action=act.copy(), proposed=proposed, reason=reason, predicted_costs=costs,
-                first_actions=first, check_rows=n,
-                trajectories_evaluated=rows if steps_done else 0,
-                steps_completed=steps_done, deadline_hit=hit,
-                elapsed_s=time.perf_counter() - t0,
+                first_actions=first[:len(costs)], check_rows=n,
+                trajectories_evaluated=len(costs), steps_completed=k if len(costs) else 0,
+                deadline_hit=clock.hit, elapsed_s=time.perf_counter() - t0,
             )
 
-        if steps_done == 0:
+        if k == 0:
             return verdict(proposed, "deadline", np.zeros(0))
-        if not np.all(np.isfinite(total)):
-            total = np.where(np.isfinite(total), total, np.inf)
-        if np.any(total[:n] <= self.threshold):
-            return verdict(proposed, "kept", total)
+        check_total = self._total(check, k)
+        if np.any(check_total <= self.threshold):
+            return verdict(proposed, "kept", check_total)
+        clock.start_candidates()
+        cand = self._rollout(obs, h, first[n:], noise[:, n:], k, clock)
+        if len(cand) < k:  # cut by the deadline: the rule with the horizon both passes reached
+            k = len(cand)
+            if k == 0:
+                return verdict(proposed, "deadline", np.zeros(0))
+            check_total = self._total(check, k)
+            if np.any(check_total <= self.threshold):
+                return verdict(proposed, "kept", check_total)
+        total = np.concatenate([check_total, self._total(cand, k)])
         tied = total == total.min()
         is_proposed = np.all(first == proposed, axis=1)
         if np.any(tied & is_proposed):
@@ -218,3 +178,82 @@ class Shield:
         if self.revert_noop and tuple(chosen) == NOOP:
             return verdict(proposed, "reverted_noop", total)
         return verdict(chosen, "overridden", total)
+
+    def _total(self, costs: list[np.ndarray], k: int) -> np.ndarray:
+        """Discounted sum of the first ``k`` step costs; non-finite sums count as infinite (a
+        NaN prediction is never the safest)."""
+        total = self.discount ** np.arange(k) @ np.stack(costs[:k]).astype(np.float64)
+        return np.where(np.isfinite(total), total, np.inf)
+
+    def _rollout(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,
+                 horizon: int, clock: _Clock) -> list[np.ndarray]:
+        """Per-step costs ``[(rows,)] * steps`` of the rollouts from ``(obs, h)`` (one row)
+        with first actions ``first``; step ``t`` samples with ``noise[t - 1]``. Stops early when the
+        next step would end past the clock's deadline.
+
+        When every row starts with the same action (the check pass) the first step is one row:
+        its prediction, cost and GRU state are shared, and the rows' second actions are sampled
+        from its logits in numpy (the rule of ``imagine.onnx``)."""
+        rows = len(first)
+        models, costs = self.models, []
+        timed = clock.end is not None
+        if horizon == 1:
+            if clock.may_start(0):
+                t = time.perf_counter() if timed else 0.0
+                costs.append(models.last_step(np.repeat(obs, rows, 0), one_hot(first)))
+                if timed:
+                    clock.done(time.perf_counter() - t)
+            return costs
+        if (first == first[0]).all():
+            if not clock.may_start(0):
+                return costs
+            t = time.perf_counter() if timed else 0.0
+            states, cost, _, hidden, logits = models.step(obs, h, one_hot(first[:1]), noise[0, :1])
+            onehot = one_hot(sample_with_noise(np.repeat(logits, rows, 0), noise[0]))
+            states, hidden = np.repeat(states, rows, 0), np.repeat(hidden, rows, 0)
+            costs.append(np.repeat(cost, rows))
+            if timed:
+                clock.done(time.perf_counter() - t)
+        else:
+            states, hidden, onehot = np.repeat(obs, rows, 0), np.repeat(h, rows, 0), one_hot(first)
+        for step in range(len(costs), horizon):
+            if timed and not clock.may_start(step):
+                break
+            t = time.perf_counter() if timed else 0.0
+            if step + 1 < horizon:
+                states, cost, onehot, hidden, _ = models.step(states, hidden, onehot, noise[step])
+            else:
+                cost = models.last_step(states, onehot)
+            costs.append(cost)
+            if timed:
+                clock.done(time.perf_counter() - t)
+        return costs
+
+
+class _Clock:
+    """The deadline of one decision. The slowest step so far predicts whether the next one ends
+    in time. While the check pass runs, time for the candidate pass to reach the same horizon is
+    held back (its steps estimated as the check's slowest times the row ratio :attr:`scale`), so
+    an unsafe check still leaves room to look for a safer action; the candidate pass starts from
+    that estimate (:meth:`start_candidates`)."""
+
+    def __init__(self, end: float | None, scale: float) -> None:
+        self.end, self.scale, self.slowest, self.hit = end, scale, 0.0, False
+        self.reserve = True
+
+    def start_candidates(self) -> None:
+        self.reserve = False
+        self.slowest *= self.scale
+
+    def may_start(self, step: int) -> bool:
+        """Whether step ``step`` (0-based) of the current pass may start."""
+        if self.end is None:
+            return True
+        need = self.slowest * (1 + (self.scale * (step + 1) if self.reserve else 0))
+        if time.perf_counter() + need > self.end:
+            self.hit = True
+            return False
+        return True
+
+    def done(self, elapsed: float) -> None:
+        self.slowest = max(self.slowest, elapsed)

@@ -60,6 +60,9 @@ def action_one_hot(actions: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor
 
     Same rule as :func:`runtime.contract.one_hot` (tested for equality on the river's nvec).
     """
+    if len(set(nvec)) == 1:  # one comparison for all axes (exports to two ONNX nodes)
+        hot = actions.long().unsqueeze(-1) == torch.arange(nvec[0])
+        return hot.float().reshape(*actions.shape[:-1], len(nvec) * nvec[0])
     parts = [F.one_hot(actions[..., i].long(), n) for i, n in enumerate(nvec)]
     return torch.cat(parts, dim=-1).float()
 
@@ -94,6 +97,18 @@ def sample_actions(
         for lp in split_log_softmax(logits, nvec)
     ]
     return torch.cat(cols, dim=-1)
+
+
+def sample_with_noise(logits: torch.Tensor, noise: torch.Tensor, nvec: tuple[int, ...]
+                      ) -> torch.Tensor:
+    """Gumbel-max sample per axis: ``(B, L)`` logits and Gumbel ``noise (B, L)`` -> ``(B,
+    n_axes)`` int64, the argmax of ``logits + noise`` on each axis (the rule of
+    ``shield.sampling``; exportable, unlike ``torch.multinomial``). Axes of equal size are one
+    ``(B, n_axes, k)`` argmax."""
+    z = logits + noise
+    if len(set(nvec)) == 1:
+        return z.reshape(-1, len(nvec), nvec[0]).argmax(-1)
+    return torch.stack([x.argmax(-1) for x in torch.split(z, list(nvec), dim=-1)], dim=-1)
 
 
 def jaccard_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -51,7 +51,7 @@ def bundle_dir(ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_bundle_loads_with_contract_signatures_and_manifest(bundle_dir: Path) -> None:
     b = load_bundle(bundle_dir)
-    assert set(b.sessions) == {"policy", "sdm", "cost"}
+    assert set(b.sessions) == {"policy", "sdm", "cost", "imagine"}
     m = b.manifest
     assert m.training.env == "RiverFollow-v0"
     assert (m.training.difficulty, m.training.method, m.training.seed) == (
@@ -71,7 +71,7 @@ def test_parity_report_passes_for_every_model_and_the_numpy_warp(bundle_dir: Pat
     assert report.ok, report.text()
     names = [i.name for i in report.items]
     assert names == ["policy onnx vs torch", "sdm onnx vs torch", "cost onnx vs torch",
-                     "shield numpy warp vs torch sdm_predict"]
+                     "imagine onnx vs torch", "shield numpy warp vs torch sdm_predict"]
     assert "recorded inputs (check.npz)" in report.items[0].detail
 
 
@@ -223,7 +223,7 @@ def test_export_warp_equals_training_warp_for_large_offsets(padding: str) -> Non
     offsets = (torch.rand(64, 8, generator=g) - 0.5) * 8.0  # up to 4 cells per corner
     with torch.no_grad():
         ref = net.warp(obs, offsets)
-        got = closed_form_warp(obs.view(-1, 1, 16, 16), offsets, padding, 0.5).view(-1, 256)
+        got = closed_form_warp(obs, offsets, 16, 16, padding, 0.5)
     assert float((ref - got).abs().max()) < TOLERANCE
 
 
@@ -231,4 +231,4 @@ def test_sdm_graph_is_small(bundle_dir: Path) -> None:
     """Per-node overhead dominates in onnxruntime: the kornia export had ~800 nodes (~1 ms)."""
     import onnx
 
-    assert len(onnx.load(bundle_dir / "sdm.onnx").graph.node) < 400
+    assert len(onnx.load(bundle_dir / "sdm.onnx").graph.node) < 200

@@ -13,7 +13,8 @@ from runtime.cli import default_bundle_path
 from runtime.contract import NOOP, one_hot
 from runtime.models import shield_models
 from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
-from shield.shield import ALL_ACTIONS, Shield, action_probs, sample_actions, unique_index
+from shield.sampling import action_probs, gumbel_noise, sample_actions, sample_with_noise
+from shield.shield import ALL_ACTIONS, Shield
 from shield.warp import GridWarper
 from tests.runtime.bundle_factory import cost_onnx, policy_onnx, sdm_onnx
 
@@ -67,8 +68,10 @@ def test_keeps_safe_action() -> None:
                                                   np.random.default_rng(0))
     assert v.reason == "kept" and not v.overridden
     np.testing.assert_array_equal(v.action, A_STAR)
-    assert v.trajectories_evaluated == 20 and v.steps_completed == 1
+    assert v.trajectories_evaluated == 10 and v.steps_completed == 1
     assert v.min_check_cost == pytest.approx(0.3)
+    # the candidates are rolled out only when every check trajectory is unsafe
+    assert f.calls == [("sdm", 10), ("cost", 10)]
 
 
 def test_threshold_is_inclusive() -> None:
@@ -144,19 +147,22 @@ def test_horizon_discounts_and_batches_once_per_model_per_step() -> None:
     table = np.ones(81)
     table[action_code(np.array(NOOP))] = 0.2
     f = Fakes(table, logits=logits)
-    v = Shield(f.models(), horizon=3, samples=4, discount=0.5, threshold=10).certify(
+    v = Shield(f.models(), horizon=3, samples=4, discount=0.5, threshold=-1.0).certify(
         OBS, H0, A_STAR, logits, np.random.default_rng(0))
     # a* costs 1.0 at step 0, then two NOOP steps: 1 + 0.5*0.2 + 0.25*0.2
     np.testing.assert_allclose(v.predicted_costs[:4], 1.0 + 0.5 * 0.2 + 0.25 * 0.2)
     np.testing.assert_allclose(v.predicted_costs[4:], 0.2 + 0.5 * 0.2 + 0.25 * 0.2)
-    names = [c[0] for c in f.calls]
-    assert names.count("sdm") == 3 and names.count("cost") == 3 and names.count("policy") == 2
-    # deterministic continuation: only two distinct trajectory prefixes (a* and NOOP) per step
-    assert [n for name, n in f.calls if name == "sdm"] == [2, 2, 2]
+    # two passes (check, then candidates), each one call per model per step, the last step
+    # without the policy; all rows of a pass share the first action, so step 0 runs one row
+    per_pass = [("sdm", 1), ("cost", 1), ("policy", 1), ("sdm", 4), ("cost", 4),
+                ("policy", 4), ("sdm", 4), ("cost", 4)]
+    assert f.calls == per_pass + per_pass
 
 
-def _reference_costs(models: ShieldModels, obs, h, first, horizon, discount, rng) -> np.ndarray:
-    """The rule's rollout written plainly: every row through every model, no deduplication."""
+def _reference_costs(models: ShieldModels, obs, h, first, horizon, discount, noise
+                     ) -> np.ndarray:
+    """The rule's rollout written plainly: every row through every model, step ``t`` sampled
+    with ``noise[t - 1]``."""
     rows = len(first)
     s, hv, a = np.repeat(obs[None], rows, 0), np.repeat(h[None], rows, 0), first
     total = np.zeros(rows)
@@ -166,11 +172,11 @@ def _reference_costs(models: ShieldModels, obs, h, first, horizon, discount, rng
         total += discount**step * models.cost(s)
         if step + 1 < horizon:
             logits, hv = models.policy(s, oh, hv)
-            a = sample_actions(logits, rng)
+            a = sample_with_noise(logits, noise[step])
     return total
 
 
-def test_prefix_deduplication_is_exact() -> None:
+def test_rollout_equals_the_plain_rule() -> None:
     rng0 = np.random.default_rng(0)
     w_s = rng0.normal(0, 0.3, (12, 8))
     w_p = rng0.normal(0, 2.0, (256, 12)).astype(np.float32)
@@ -191,21 +197,65 @@ def test_prefix_deduplication_is_exact() -> None:
         rng = np.random.default_rng(7)
         if mode == "sampled":
             sample_actions(np.repeat(logits[None], 10, 0), rng)  # the candidates' draw
-        ref = _reference_costs(models, obs, H0, v.first_actions, horizon, 0.9, rng)
+        noise = gumbel_noise(rng, (horizon - 1, len(v.first_actions)))
+        ref = _reference_costs(models, obs, H0, v.first_actions, horizon, 0.9, noise)
         np.testing.assert_allclose(v.predicted_costs, ref, rtol=1e-6)
+
+
+def test_a_decision_cut_at_k_steps_is_the_horizon_k_decision() -> None:
+    # what ``cade-runtime replay`` relies on: the draws of the first k steps do not depend on
+    # the horizon, so a rollout stopped after k steps equals a horizon-k rollout
+    rng0 = np.random.default_rng(2)
+    w_p = rng0.normal(0, 1.0, (256, 12)).astype(np.float32)
+    w_c = rng0.random(256)
+    models = ShieldModels(
+        policy=lambda o, prev, h: ((o @ w_p) + prev.sum(1, keepdims=True), h),
+        sdm=lambda o, a: np.roll(o, int(a[0].argmax()), axis=1) * 0.9 + 0.05,
+        cost=lambda o: o @ w_c / 256)
+    obs = (rng0.random(256) > 0.5).astype(np.float32)
+    long = Shield(models, horizon=6, threshold=-1.0)
+    short = Shield(models, horizon=3, threshold=-1.0)
+    a = long.certify(obs, H0, A_STAR, obs @ w_p, np.random.default_rng(4))
+    b = short.certify(obs, H0, A_STAR, obs @ w_p, np.random.default_rng(4))
+    # the first three steps' costs of the long rollout are the short rollout's costs
+    partial = Shield(models, horizon=6, threshold=-1.0)
+    partial._total = lambda costs, k: Shield._total(partial, costs, min(k, 3))  # type: ignore
+    c = partial.certify(obs, H0, A_STAR, obs @ w_p, np.random.default_rng(4))
+    np.testing.assert_allclose(c.predicted_costs, b.predicted_costs, rtol=1e-12)
+    assert not np.allclose(a.predicted_costs, b.predicted_costs)
+
+
+def test_imagine_step_gives_the_same_verdicts_as_the_three_models() -> None:
+    # the shipped bundle's imagine.onnx is the fused rollout step; without it the shield
+    # composes sdm, cost and policy itself: same costs and verdicts
+    bundle = load_bundle(default_bundle_path())
+    fused = shield_models(bundle)
+    assert fused.imagine is not None
+    split = ShieldModels(policy=fused.policy, sdm=fused.sdm, cost=fused.cost)
+    rng = np.random.default_rng(3)
+    for i in range(6):
+        obs = (rng.random(256) > 0.4).astype(np.float32)
+        logits = rng.normal(0, 2, 12).astype(np.float32)
+        h = rng.normal(0, 0.5, 64).astype(np.float32)
+        a, b = (Shield(m, horizon=4, threshold=-1.0 if i % 2 else 1e9).certify(
+            obs, h, A_STAR, logits, np.random.default_rng(i)) for m in (fused, split))
+        assert a.reason == b.reason and a.trajectories_evaluated == b.trajectories_evaluated
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_allclose(a.predicted_costs, b.predicted_costs, atol=1e-5)
 
 
 def test_deadline_returns_best_so_far_in_time() -> None:
     table = np.full(81, 0.9)
     f = Fakes(table, sdm_delay_s=0.05)
-    shield = Shield(f.models(), horizon=10, deadline_s=0.2)
+    shield = Shield(f.models(), horizon=10, deadline_s=0.35)
     t0 = time.perf_counter()
     v = shield.certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
     elapsed = time.perf_counter() - t0
+    # 50 ms per step: the check pass stops where the candidates can still reach its horizon
+    # (about 3 steps each); a step is not started when the slowest one so far would end past
+    # the deadline; the slack covers sleep overshoot on a loaded machine, not another step
     assert v.deadline_hit and 1 <= v.steps_completed <= 3
-    # a step is not started when the slowest one so far would end past the deadline; the
-    # slack covers sleep overshoot on a loaded machine, not another 50 ms step
-    assert elapsed <= 0.2 + 0.04
+    assert elapsed <= 0.35 + 0.04
     assert v.reason in ("no_safer", "overridden")
     assert v.predicted_costs.shape == (20,)
 
@@ -272,17 +322,6 @@ def test_onnx_models_override_to_largest_shift(tmp_path) -> None:
     # and the SDM adapter agrees with an explicit one-hot call
     np.testing.assert_allclose(models.sdm(obs[None], one_hot(np.array([[1, 1, 1, 1]]))),
                                obs[None], atol=1e-6)
-
-
-@pytest.mark.parametrize("rows", [1, 2, 20, 91])
-def test_unique_index_matches_numpy_unique(rows: int) -> None:
-    rng = np.random.default_rng(rows)
-    for _ in range(20):
-        key = rng.integers(0, max(2, rows // 3), rows)
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-        got_first, got_inverse = unique_index(key)
-        np.testing.assert_array_equal(got_first, first)
-        np.testing.assert_array_equal(got_inverse, inverse.reshape(-1))
 
 
 def test_ort_sdm_uses_the_graph_next_obs_when_the_graph_has_one(tmp_path) -> None:
