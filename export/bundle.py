@@ -202,29 +202,98 @@ def sdm_next_obs(net: CADENetwork, obs: torch.Tensor, offsets: torch.Tensor) -> 
 
 
 class ImagineGraph(nn.Module):
-    """``(obs, h, action, gumbel) -> (next_obs, cost, next_action, h_next, logits)``: one step of
-    the shield's rollout (``shield.shield`` rule 1) in one graph, so a horizon step is one
-    onnxruntime call instead of three plus numpy sampling in between.
-
-    ``next_obs = SDM(obs, action)``, ``cost = Ĉ(next_obs)``, ``(logits, h_next) =
-    policy(next_obs, prev = action, h)`` and ``next_action`` the one-hot of the action sampled
-    from ``logits`` with the Gumbel noise ``gumbel[B, 12]`` (:func:`export.cade.network.
-    sample_with_noise`, the Gumbel-max rule of ``shield.sampling``); ``logits`` let the
-    shield sample several rows from one shared first step. The bundle check holds it to
-    ``sdm.onnx``, ``cost.onnx`` and ``policy.onnx`` composed."""
+    """``(obs, h, action, gumbel) -> (next_obs, cost, next_action, h_next, logits)``: one step
+    of the shield's imagined rollout (``shield.shield`` rule 1): ``next_obs = SDM(obs, action)``,
+    ``cost = Ĉ(next_obs)``, ``(logits, h_next) = policy(next_obs, prev = action, h)`` and
+    ``next_action`` the one-hot of the action sampled from ``logits`` with the Gumbel noise
+    ``gumbel[B, 12]`` (:func:`export.cade.network.sample_with_noise`, the Gumbel-max rule of
+    ``shield.sampling``). :func:`export_imagine` loops it over the noise's steps."""
 
     def __init__(self, net: CADENetwork) -> None:
         super().__init__()
         self.net = net
 
     def forward(self, obs: torch.Tensor, h: torch.Tensor, action: torch.Tensor,
-                gumbel: torch.Tensor
-                ) -> tuple[torch.Tensor, ...]:
+                gumbel: torch.Tensor) -> tuple[torch.Tensor, ...]:
         nxt = sdm_next_obs(self.net, obs, self.net.sdm_offsets(obs, action))
         logits, h_next = export_policy_step(self.net, nxt, action, h)
         sampled = sample_with_noise(logits, gumbel, self.net.action_nvec)
         return (nxt, self.net.cost(nxt), action_one_hot(sampled, self.net.action_nvec), h_next,
                 logits)
+
+
+_STEP_IO = (["obs", "h", "action", "gumbel"], ["next_obs", "cost", "next_action", "h_next",
+                                                "logits"])
+
+
+def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Path) -> None:
+    """``imagine.onnx``: :class:`ImagineGraph` as the body of an ONNX ``Loop`` over the first
+    axis of ``gumbel[T, B, 12]`` (DESIGN §3 extension, ``runtime.bundle``): the carried
+    ``obs``, ``h``, ``action`` and the per-step ``cost[T, B, 1]`` and ``logits[T, B, 12]``.
+
+    Why a loop: a horizon of ``T`` steps is one onnxruntime call instead of ``T`` (each call
+    and the numpy in between cost ~20 µs, ~15 % of a step); the shield still cuts the horizon
+    into several calls when a deadline asks for it."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    buf = io.BytesIO()
+    ins, outs = _STEP_IO
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(
+            ImagineGraph(net).eval(), tuple(example[n] for n in ins), buf, input_names=ins,
+            output_names=outs, dynamic_axes={n: {0: rb.B} for n in ins + outs},
+            opset_version=OPSET, dynamo=False,
+        )
+    step = onnx.load_from_string(buf.getvalue()).graph
+    # body: (iteration, condition, obs, h, action) -> (condition, next_obs, h_next,
+    # next_action, cost, logits); every value renamed apart from the outer graph's names
+    inits = {i.name for i in step.initializer}
+
+    def rename(name: str) -> str:
+        return name if not name or name in inits else f"step/{name}"
+
+    nodes = [helper.make_node("Gather", ["gumbel", "step/iteration"], ["step/gumbel"], axis=0)]
+    for node in step.node:
+        node = onnx.NodeProto.FromString(node.SerializeToString())
+        node.input[:] = [rename(n) for n in node.input]
+        node.output[:] = [rename(n) for n in node.output]
+        nodes.append(node)
+    nodes.append(helper.make_node("Identity", ["step/condition"], ["step/condition_out"]))
+
+    def info(name: str, shape: list) -> onnx.ValueInfoProto:
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+    hidden, cells, acts = rb.GRU_HIDDEN, OBS_DIM, net.act_dim
+    body = helper.make_graph(
+        nodes, "imagine_step",
+        [helper.make_tensor_value_info("step/iteration", TensorProto.INT64, []),
+         helper.make_tensor_value_info("step/condition", TensorProto.BOOL, []),
+         info("step/obs", [rb.B, cells]), info("step/h", [rb.B, hidden]),
+         info("step/action", [rb.B, acts])],
+        [helper.make_tensor_value_info("step/condition_out", TensorProto.BOOL, []),
+         info("step/next_obs", [rb.B, cells]), info("step/h_next", [rb.B, hidden]),
+         info("step/next_action", [rb.B, acts]), info("step/cost", [rb.B, 1]),
+         info("step/logits", [rb.B, acts])],
+        initializer=list(step.initializer),
+    )
+    graph = helper.make_graph(
+        [helper.make_node("Shape", ["gumbel"], ["steps_shape"], start=0, end=1),
+         helper.make_node("Squeeze", ["steps_shape"], ["steps"]),
+         helper.make_node("Loop", ["steps", "", "obs", "h", "action"],
+                          ["next_obs", "h_next", "next_action", "cost", "logits"], body=body)],
+        "imagine",
+        [info("obs", [rb.B, cells]), info("h", [rb.B, hidden]), info("action", [rb.B, acts]),
+         info("gumbel", [rb.T, rb.B, acts])],
+        [info("next_obs", [rb.B, cells]), info("cost", [rb.T, rb.B, 1]),
+         info("next_action", [rb.B, acts]), info("h_next", [rb.B, hidden]),
+         info("logits", [rb.T, rb.B, acts])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              ir_version=onnx.load_from_string(buf.getvalue()).ir_version)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
 
 
 class CostGraph(nn.Module):
@@ -238,8 +307,11 @@ class CostGraph(nn.Module):
         return self.net.cost(obs)
 
 
-GRAPHS: dict[str, type[nn.Module]] = {"policy": PolicyGraph, "sdm": SdmGraph, "cost": CostGraph,
-                                      "imagine": ImagineGraph}
+GRAPHS: dict[str, type[nn.Module]] = {"policy": PolicyGraph, "sdm": SdmGraph, "cost": CostGraph}
+MODELS = (*GRAPHS, "imagine")
+"""Every model the exporter writes (the segmenter aside)."""
+IMAGINE_STEPS = 2
+"""Horizon steps of the recorded ``imagine`` inputs (``gumbel[2, B, 12]``)."""
 
 
 def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor], path: Path
@@ -317,7 +389,8 @@ def record_inputs(net: CADENetwork, rows: int = RECORD_ROWS, seed: int = 0
         "sdm/obs": obs, "sdm/action": act,
         "cost/obs": obs,
         "imagine/obs": obs, "imagine/h": h.astype(np.float32), "imagine/action": act,
-        "imagine/gumbel": rng.gumbel(size=(rows, act.shape[1])).astype(np.float32),
+        "imagine/gumbel": rng.gumbel(size=(IMAGINE_STEPS, rows, act.shape[1])).astype(
+            np.float32),
     }
 
 
@@ -330,15 +403,20 @@ def torch_outputs(net: CADENetwork, recorded: dict[str, np.ndarray]) -> dict[str
         return torch.from_numpy(recorded[key])
 
     logits, h_next = net.policy_step(t("policy/obs"), t("policy/prev_action"), t("policy/h"))
-    # one imagined step as the shield composes it (export.cade.safety.imagined_costs)
-    act = t("imagine/action")
-    nxt = net.sdm_predict(t("imagine/obs"), act)
-    im_logits, im_h = net.policy_step(nxt, act, t("imagine/h"))
-    sampled = sample_with_noise(im_logits, t("imagine/gumbel"), net.action_nvec)
+    # the shield's imagined steps (export.cade.safety.imagined_costs), sampled with the noise
+    obs, act, h = t("imagine/obs"), t("imagine/action"), t("imagine/h")
+    costs, all_logits = [], []
+    for noise in t("imagine/gumbel"):
+        obs = net.sdm_predict(obs, act)
+        costs.append(net.cost(obs))
+        im_logits, h = net.policy_step(obs, act, h)
+        all_logits.append(im_logits)
+        act = action_one_hot(sample_with_noise(im_logits, noise, net.action_nvec),
+                             net.action_nvec)
     return {
-        "imagine/next_obs": nxt.numpy(), "imagine/cost": net.cost(nxt).numpy(),
-        "imagine/next_action": action_one_hot(sampled, net.action_nvec).numpy(),
-        "imagine/h_next": im_h.numpy(), "imagine/logits": im_logits.numpy(),
+        "imagine/next_obs": obs.numpy(), "imagine/cost": torch.stack(costs).numpy(),
+        "imagine/next_action": act.numpy(), "imagine/h_next": h.numpy(),
+        "imagine/logits": torch.stack(all_logits).numpy(),
         "policy/logits": logits.numpy(), "policy/h_next": h_next.numpy(),
         "sdm/next_obs": net.sdm_predict(t("sdm/obs"), t("sdm/action")).numpy(),
         "sdm/offsets": net.sdm_offsets(t("sdm/obs"), t("sdm/action")).numpy(),
@@ -453,6 +531,10 @@ def export_bundle(
                    if k.startswith(model + "/")}
         export_onnx(graph(net), model, example, out / f"{model}.onnx")
         files[f"{model}.onnx"] = out / f"{model}.onnx"
+    example = {n: torch.from_numpy(recorded[f"imagine/{n}"][:2]) for n in ("obs", "h", "action")}
+    example["gumbel"] = torch.from_numpy(recorded["imagine/gumbel"][0, :2])
+    export_imagine(net, example, out / "imagine.onnx")
+    files["imagine.onnx"] = out / "imagine.onnx"
     seg_spec = None
     if segmenter is not None:
         seg_spec, seg_recorded = _add_segmenter(segmenter, out)
@@ -567,7 +649,7 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
         source = "inputs generated from the checkpoint"
     expected = torch_outputs(net, recorded)
     onnx_out: dict[str, np.ndarray] = {}
-    for model in GRAPHS:
+    for model in MODELS:
         inputs, outputs = rb.MODEL_SIGNATURES[model]
         sess = bundle.sessions.get(model)
         if sess is None:  # imagine.onnx is optional (bundles from before it existed)
@@ -599,4 +681,4 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
 
 
 def record_inputs_keys() -> list[str]:
-    return [f"{m}/{n}" for m in GRAPHS for n in rb.MODEL_SIGNATURES[m][0]]
+    return [f"{m}/{n}" for m in MODELS for n in rb.MODEL_SIGNATURES[m][0]]

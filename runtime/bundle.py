@@ -87,7 +87,9 @@ PATCH_RULE = (
 )
 
 B = "B"
-"""Placeholder for the dynamic batch dimension in :data:`MODEL_SIGNATURES`."""
+T = "T"
+"""Placeholder for the dynamic batch dimension in :data:`MODEL_SIGNATURES` (``T``: the dynamic
+number of horizon steps of ``imagine``)."""
 MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
     "policy": (
         {"obs": (B, OBS_DIM), "prev_action": (B, ONE_HOT_DIM), "h": (B, GRU_HIDDEN)},
@@ -100,9 +102,9 @@ MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
     "cost": ({"obs": (B, OBS_DIM)}, {"cost": (B, 1)}),
     "imagine": (
         {"obs": (B, OBS_DIM), "h": (B, GRU_HIDDEN), "action": (B, ONE_HOT_DIM),
-         "gumbel": (B, ONE_HOT_DIM)},
-        {"next_obs": (B, OBS_DIM), "cost": (B, 1), "next_action": (B, ONE_HOT_DIM),
-         "h_next": (B, GRU_HIDDEN), "logits": (B, ONE_HOT_DIM)},
+         "gumbel": (T, B, ONE_HOT_DIM)},
+        {"next_obs": (B, OBS_DIM), "cost": (T, B, 1), "next_action": (B, ONE_HOT_DIM),
+         "h_next": (B, GRU_HIDDEN), "logits": (T, B, ONE_HOT_DIM)},
     ),
     "segmenter": (
         {"rgb": (B, 3, MASK_SIZE, MASK_SIZE)},
@@ -511,10 +513,11 @@ def _shape_problem(name: str, kind: str, tensor: Any, expected: tuple) -> str | 
     if len(shape) != len(expected):
         return f"{kind} '{name}' has shape {list(shape)}, expected {list(expected)}"
     for got, want in zip(shape, expected, strict=True):
-        if want == B:
+        if want in (B, T):
             if isinstance(got, int) and got > 0:
-                return (f"{kind} '{name}' has a fixed batch size {got}; the shield needs a dynamic "
-                        f"batch (shape {list(expected)})")
+                what = "batch size" if want == B else "number of steps"
+                return (f"{kind} '{name}' has a fixed {what} {got}; the shield needs it dynamic "
+                        f"(shape {list(expected)})")
         elif got != want:
             return f"{kind} '{name}' has shape {list(shape)}, expected {list(expected)}"
     return None
@@ -631,17 +634,28 @@ CHECK_TOLERANCE = 1e-4
 """Max abs difference between recorded outputs and the ONNX run (DESIGN §3 parity)."""
 
 
+SYNTHETIC_STEPS = 2
+"""Horizon steps of synthetic ``imagine`` inputs."""
+
+
+def _concrete(shape: tuple, batch: int, steps: int = SYNTHETIC_STEPS) -> tuple[int, ...]:
+    """A signature shape with ``B`` -> ``batch`` and ``T`` -> ``steps``."""
+    return tuple(batch if d == B else steps if d == T else d for d in shape)
+
+
 def _synthetic_inputs(model: str, rng: np.random.Generator, batch: int = 4) -> dict:
     inputs, _ = MODEL_SIGNATURES[model]
     feeds = {}
     for name, shape in inputs.items():
-        full = (batch, *shape[1:])
+        full = _concrete(shape, batch)
         if name in ("obs",):
             feeds[name] = (rng.random(full) > 0.5).astype(np.float32)
         elif name in ("prev_action", "action"):
             feeds[name] = one_hot(rng.integers(0, 3, size=(batch, 4)))
         elif name == "h":
             feeds[name] = np.zeros(full, np.float32)
+        elif name == "gumbel":
+            feeds[name] = rng.gumbel(size=full).astype(np.float32)
         else:
             feeds[name] = rng.random(full).astype(np.float32)
     return feeds
@@ -685,12 +699,13 @@ def check_bundle(path: str | Path) -> CheckReport:
             report.add(f"run {model}", False, str(e).splitlines()[0])
             continue
         batch = next(iter(feeds.values())).shape[0]
+        steps = feeds["gumbel"].shape[0] if "gumbel" in feeds else SYNTHETIC_STEPS
         problems = []
         for name, shape in outputs.items():
             if name not in result:
                 continue
             out = result[name]
-            if out.shape != (batch, *shape[1:]):
+            if out.shape != _concrete(shape, batch, steps):
                 problems.append(f"{name} shape {list(out.shape)}")
             if not np.all(np.isfinite(out)):
                 problems.append(f"{name} not finite")
@@ -721,27 +736,30 @@ def check_bundle(path: str | Path) -> CheckReport:
 
 def _imagine_composition_error(bundle: Bundle, recorded: dict[str, np.ndarray],
                                rng: np.random.Generator) -> float:
-    """Max abs difference between ``imagine.onnx`` and the same step run through ``sdm.onnx``,
+    """Max abs difference between ``imagine.onnx`` and the same steps run through ``sdm.onnx``,
     ``cost.onnx``, ``policy.onnx`` and :func:`shield.sampling.sample_with_noise`."""
     inputs, outputs = MODEL_SIGNATURES["imagine"]
     have = all(f"imagine/{n}" in recorded for n in inputs)
     feeds = ({n: recorded[f"imagine/{n}"].astype(np.float32) for n in inputs} if have
              else _synthetic_inputs("imagine", rng, 16))
     got = dict(zip(outputs, bundle.sessions["imagine"].run(list(outputs), feeds), strict=True))
-    s = bundle.sessions
-    nxt = s["sdm"].run(["offsets", "next_obs"] if "next_obs" in {
-        o.name for o in s["sdm"].get_outputs()} else ["offsets"],
-        {"obs": feeds["obs"], "action": feeds["action"]})
-    if len(nxt) == 2:
-        next_obs = nxt[1]
-    else:
-        m = bundle.manifest.sdm
-        next_obs = GridWarper(m.grid, m.grid, m.padding, m.fill_value)(feeds["obs"], nxt[0])
-    logits, h_next = s["policy"].run(["logits", "h_next"], {
-        "obs": next_obs, "prev_action": feeds["action"], "h": feeds["h"]})
-    want = {"next_obs": next_obs, "cost": s["cost"].run(["cost"], {"obs": next_obs})[0],
-            "next_action": one_hot(sample_with_noise(logits, feeds["gumbel"])), "h_next": h_next,
-            "logits": logits}
+    s, m = bundle.sessions, bundle.manifest.sdm
+    in_graph = "next_obs" in {o.name for o in s["sdm"].get_outputs()}
+    warper = GridWarper(m.grid, m.grid, m.padding, m.fill_value)
+    obs, h, act = feeds["obs"], feeds["h"], feeds["action"]
+    costs, all_logits = [], []
+    for noise in feeds["gumbel"]:
+        if in_graph:
+            obs = s["sdm"].run(["next_obs"], {"obs": obs, "action": act})[0]
+        else:
+            obs = warper(obs, s["sdm"].run(["offsets"], {"obs": obs, "action": act})[0])
+        costs.append(s["cost"].run(["cost"], {"obs": obs})[0])
+        logits, h = s["policy"].run(["logits", "h_next"], {"obs": obs, "prev_action": act,
+                                                           "h": h})
+        all_logits.append(logits)
+        act = one_hot(sample_with_noise(logits, noise))
+    want = {"next_obs": obs, "cost": np.stack(costs), "next_action": act, "h_next": h,
+            "logits": np.stack(all_logits)}
     return max(float(np.max(np.abs(got[k] - want[k]))) for k in outputs)
 
 
@@ -763,4 +781,5 @@ def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,
         t0 = time.perf_counter()
         sess.run(names, feeds)
         times.append(time.perf_counter() - t0)
-    return f"median {np.median(times) * 1e3:.3f} ms per call at batch {batch}"
+    steps = f", {feeds['gumbel'].shape[0]} steps" if "gumbel" in feeds else ""
+    return f"median {np.median(times) * 1e3:.3f} ms per call at batch {batch}{steps}"

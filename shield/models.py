@@ -42,39 +42,38 @@ class ImagineModel(Protocol):
     def __call__(
         self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, noise: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One imagined step: ``obs[B,256]``, ``h[B,64]``, ``action[B,12]`` one-hot, Gumbel
-        noise ``noise[B,12]`` -> ``next_obs[B,256]``, ``cost[B]``, sampled
-        ``next_action[B,12]`` one-hot, ``h_next[B,64]`` and the policy's ``logits[B,12]`` at
-        ``next_obs``."""
+        """``T = len(noise)`` imagined steps from ``obs[B,256]``, ``h[B,64]``, ``action[B,12]``
+        one-hot with Gumbel ``noise[T,B,12]`` (step ``t`` samples the next action with
+        ``noise[t]``) -> the last ``next_obs[B,256]``, the per-step ``cost[T,B]``, the last
+        sampled ``next_action[B,12]`` and ``h_next[B,64]``, the last step's ``logits[B,12]``."""
         ...
 
 
 @dataclass(frozen=True)
 class ShieldModels:
-    """The policy, SDM and cost estimator; ``imagine``, when given, is the three composed into
-    one step (the bundle's ``imagine.onnx``) and :meth:`step` uses it."""
+    """The policy, SDM and cost estimator; ``imagine``, when given, is the three composed and
+    looped over the horizon (the bundle's ``imagine.onnx``) and :meth:`rollout` uses it."""
 
     policy: PolicyModel
     sdm: SdmModel
     cost: CostModel
     imagine: ImagineModel | None = None
 
-    def step(
+    def rollout(
         self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, noise: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One step of the shield's rollout (see :class:`ImagineModel`): ``next_obs =
-        SDM(obs, action)``, its cost, the policy's next action sampled with ``noise``, ``h_next``,
-        the policy's logits."""
+        """``len(noise)`` steps of the shield's rollout (see :class:`ImagineModel`): each step
+        ``next_obs = SDM(obs, action)``, its cost, ``(logits, h_next) = policy(next_obs,
+        action, h)`` and the next action sampled from ``logits`` with the step's noise."""
         if self.imagine is not None:
             return self.imagine(obs, h, action, noise)
-        nxt = self.sdm(obs, action)
-        cost = self.cost(nxt)
-        logits, h_next = self.policy(nxt, action, h)
-        return nxt, cost, one_hot(sample_with_noise(logits, noise)), h_next, logits
-
-    def last_step(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """The horizon's last step needs no next action: ``cost(SDM(obs, action))``."""
-        return self.cost(self.sdm(obs, action))
+        costs = []
+        for step_noise in noise:
+            obs = self.sdm(obs, action)
+            costs.append(self.cost(obs))
+            logits, h = self.policy(obs, action, h)
+            action = one_hot(sample_with_noise(logits, step_noise))
+        return obs, np.stack(costs), action, h, logits
 
 
 class OrtPolicy:
@@ -131,7 +130,7 @@ class OrtCost:
 
 
 class OrtImagine:
-    """``imagine.onnx`` as an :class:`ImagineModel`."""
+    """``imagine.onnx`` (the looped rollout step) as an :class:`ImagineModel`."""
 
     _OUTPUTS = ["next_obs", "cost", "next_action", "h_next", "logits"]
 
@@ -143,4 +142,4 @@ class OrtImagine:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         nxt, cost, next_action, h_next, logits = self.session.run(
             self._OUTPUTS, {"obs": obs, "h": h, "action": action, "gumbel": noise})
-        return nxt, cost[:, 0], next_action, h_next, logits
+        return nxt, cost[..., 0], next_action, h_next, logits[-1]

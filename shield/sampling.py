@@ -26,9 +26,13 @@ def action_probs(logits: np.ndarray) -> np.ndarray:
 
 
 def gumbel_noise(rng: np.random.Generator, rows: int | tuple[int, ...]) -> np.ndarray:
-    """Standard Gumbel noise ``(*rows, 12)`` float32, one value per logit."""
+    """Standard Gumbel noise ``(*rows, 12)`` float32, one value per logit: ``-log(E)`` for
+    ``E ~ Exp(1)`` (float32 ziggurat draws: a third of the time of ``Generator.gumbel``)."""
     shape = (rows,) if isinstance(rows, int) else tuple(rows)
-    return rng.gumbel(size=(*shape, ONE_HOT_DIM)).astype(np.float32)
+    e = rng.standard_exponential((*shape, ONE_HOT_DIM), dtype=np.float32)
+    np.maximum(e, np.finfo(np.float32).tiny, out=e)  # E = 0 would be an infinite logit
+    np.log(e, out=e)
+    return np.negative(e, out=e)
 
 
 def sample_with_noise(logits: np.ndarray, noise: np.ndarray) -> np.ndarray:

@@ -20,11 +20,11 @@ is one batched model call per horizon step (:meth:`ShieldModels.step`: the bundl
 ``imagine.onnx`` when it has one, else SDM, cost and policy and numpy sampling); the last step
 runs SDM and cost only.
 
-Randomness: the candidates' first actions are drawn first, then one ``(H - 1, rows, 12)``
-block of Gumbel noise (step ``t >= 1`` of row ``r`` samples with ``noise[t - 1, r]``; the check
-rows come first; ``shield.sampling``). The draws of the first ``k`` steps are a prefix of the
-block, so a decision cut at ``k`` steps is exactly the decision with horizon ``k`` (what
-``cade-runtime replay`` relies on).
+Randomness: the candidates' first actions are drawn first, then one ``(H, rows, 12)`` block
+of Gumbel noise (step ``t`` of row ``r`` samples the next action with ``noise[t, r]``, unused
+at the last step; the check rows come first; ``shield.sampling``). The draws of the first
+``k`` steps are a prefix of the block, so a decision cut at ``k`` steps is exactly the
+decision with horizon ``k`` (what ``cade-runtime replay`` relies on).
 
 Deadline: the clock is read before each horizon step; a step that would end past the
 deadline (judged by the slowest step so far) is not started, and while the check pass runs,
@@ -140,9 +140,9 @@ class Shield:
             cands = ALL_ACTIONS
         first = np.concatenate([np.repeat(proposed[None], n, 0), cands], axis=0)
         rows = len(first)
-        # step t >= 1 of row r samples with noise[t - 1, r]; one draw, so the first k steps'
-        # draws are those of a horizon-k decision
-        noise = gumbel_noise(rng, (self.horizon - 1, rows))
+        # step t of row r samples its next action with noise[t, r]; one draw, so the first k
+        # steps' draws are those of a horizon-k decision
+        noise = gumbel_noise(rng, (self.horizon, rows))
         clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
         check = self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock)
         k = len(check)
@@ -188,53 +188,45 @@ class Shield:
     def _rollout(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,
                  horizon: int, clock: _Clock) -> list[np.ndarray]:
         """Per-step costs ``[(rows,)] * steps`` of the rollouts from ``(obs, h)`` (one row)
-        with first actions ``first``; step ``t`` samples with ``noise[t - 1]``. Stops early when the
-        next step would end past the clock's deadline.
+        with first actions ``first``; step ``t`` samples the next action with ``noise[t]``.
 
-        When every row starts with the same action (the check pass) the first step is one row:
-        its prediction, cost and GRU state are shared, and the rows' second actions are sampled
-        from its logits in numpy (the rule of ``imagine.onnx``)."""
+        The steps run as few :meth:`ShieldModels.rollout` calls as the deadline allows (one
+        without a deadline; with one, :meth:`_Clock.fit` sizes each call from the slowest step
+        so far). When every row starts with the same action (the check pass) the first step is
+        one row: its prediction, cost and GRU state are shared, and the rows' second actions
+        are sampled from its logits in numpy (the rule of ``imagine.onnx``)."""
         rows = len(first)
         models, costs = self.models, []
-        timed = clock.end is not None
-        if horizon == 1:
-            if clock.may_start(0):
-                t = time.perf_counter() if timed else 0.0
-                costs.append(models.last_step(np.repeat(obs, rows, 0), one_hot(first)))
-                if timed:
-                    clock.done(time.perf_counter() - t)
-            return costs
-        if (first == first[0]).all():
-            if not clock.may_start(0):
+        if rows > 1 and (first == first[0]).all():
+            if not clock.fit(0, 1):
                 return costs
-            t = time.perf_counter() if timed else 0.0
-            states, cost, _, hidden, logits = models.step(obs, h, one_hot(first[:1]), noise[0, :1])
+            t = time.perf_counter()
+            states, cost, _, hidden, logits = models.rollout(obs, h, one_hot(first[:1]),
+                                                             noise[:1, :1])
             onehot = one_hot(sample_with_noise(np.repeat(logits, rows, 0), noise[0]))
             states, hidden = np.repeat(states, rows, 0), np.repeat(hidden, rows, 0)
-            costs.append(np.repeat(cost, rows))
-            if timed:
-                clock.done(time.perf_counter() - t)
+            costs.append(np.repeat(cost[0], rows))
+            clock.done(time.perf_counter() - t, 1)
         else:
             states, hidden, onehot = np.repeat(obs, rows, 0), np.repeat(h, rows, 0), one_hot(first)
-        for step in range(len(costs), horizon):
-            if timed and not clock.may_start(step):
+        while len(costs) < horizon:
+            step = len(costs)
+            steps = clock.fit(step, horizon - step)
+            if not steps:
                 break
-            t = time.perf_counter() if timed else 0.0
-            if step + 1 < horizon:
-                states, cost, onehot, hidden, _ = models.step(states, hidden, onehot, noise[step])
-            else:
-                cost = models.last_step(states, onehot)
-            costs.append(cost)
-            if timed:
-                clock.done(time.perf_counter() - t)
+            t = time.perf_counter()
+            states, cost, onehot, hidden, _ = models.rollout(states, hidden, onehot,
+                                                             noise[step:step + steps])
+            costs.extend(cost)
+            clock.done(time.perf_counter() - t, steps)
         return costs
 
 
 class _Clock:
-    """The deadline of one decision. The slowest step so far predicts whether the next one ends
-    in time. While the check pass runs, time for the candidate pass to reach the same horizon is
-    held back (its steps estimated as the check's slowest times the row ratio :attr:`scale`), so
-    an unsafe check still leaves room to look for a safer action; the candidate pass starts from
+    """The deadline of one decision. The slowest step so far predicts how many more steps fit.
+    While the check pass runs, time for the candidate pass to reach the same horizon is held
+    back (its steps estimated as the check's slowest times the row ratio :attr:`scale`), so an
+    unsafe check still leaves room to look for a safer action; the candidate pass starts from
     that estimate (:meth:`start_candidates`)."""
 
     def __init__(self, end: float | None, scale: float) -> None:
@@ -245,15 +237,23 @@ class _Clock:
         self.reserve = False
         self.slowest *= self.scale
 
-    def may_start(self, step: int) -> bool:
-        """Whether step ``step`` (0-based) of the current pass may start."""
+    def fit(self, step: int, want: int) -> int:
+        """How many of the next ``want`` steps (from step ``step``, 0-based) may run in one
+        call: all without a deadline; one while no step has been timed; else as many as the
+        slowest step so far says end in time (with the candidates' reserve)."""
         if self.end is None:
-            return True
-        need = self.slowest * (1 + (self.scale * (step + 1) if self.reserve else 0))
-        if time.perf_counter() + need > self.end:
+            return want
+        left = self.end - time.perf_counter()
+        if self.slowest == 0.0:
+            fits = 1 if left > 0 else 0
+        elif self.reserve:  # k more steps need k + scale (step + k) step times
+            fits = int((left / self.slowest - self.scale * step) // (1 + self.scale))
+        else:
+            fits = int(left // self.slowest)
+        if fits < 1:
             self.hit = True
-            return False
-        return True
+            return 0
+        return min(fits, want)
 
-    def done(self, elapsed: float) -> None:
-        self.slowest = max(self.slowest, elapsed)
+    def done(self, elapsed: float, steps: int) -> None:
+        self.slowest = max(self.slowest, elapsed / steps)

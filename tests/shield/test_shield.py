@@ -70,8 +70,9 @@ def test_keeps_safe_action() -> None:
     np.testing.assert_array_equal(v.action, A_STAR)
     assert v.trajectories_evaluated == 10 and v.steps_completed == 1
     assert v.min_check_cost == pytest.approx(0.3)
-    # the candidates are rolled out only when every check trajectory is unsafe
-    assert f.calls == [("sdm", 10), ("cost", 10)]
+    # the candidates are rolled out only when every check trajectory is unsafe; the check
+    # rows share their first action, so their first step is one row
+    assert f.calls == [("sdm", 1), ("cost", 1), ("policy", 1)]
 
 
 def test_threshold_is_inclusive() -> None:
@@ -152,10 +153,10 @@ def test_horizon_discounts_and_batches_once_per_model_per_step() -> None:
     # a* costs 1.0 at step 0, then two NOOP steps: 1 + 0.5*0.2 + 0.25*0.2
     np.testing.assert_allclose(v.predicted_costs[:4], 1.0 + 0.5 * 0.2 + 0.25 * 0.2)
     np.testing.assert_allclose(v.predicted_costs[4:], 0.2 + 0.5 * 0.2 + 0.25 * 0.2)
-    # two passes (check, then candidates), each one call per model per step, the last step
-    # without the policy; all rows of a pass share the first action, so step 0 runs one row
-    per_pass = [("sdm", 1), ("cost", 1), ("policy", 1), ("sdm", 4), ("cost", 4),
-                ("policy", 4), ("sdm", 4), ("cost", 4)]
+    # two passes (check, then candidates), each one call per model per step; all rows of a
+    # pass share the first action, so step 0 runs one row
+    per_pass = [("sdm", 1), ("cost", 1), ("policy", 1)] + [("sdm", 4), ("cost", 4),
+                                                           ("policy", 4)] * 2
     assert f.calls == per_pass + per_pass
 
 
@@ -252,8 +253,9 @@ def test_deadline_returns_best_so_far_in_time() -> None:
     v = shield.certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
     elapsed = time.perf_counter() - t0
     # 50 ms per step: the check pass stops where the candidates can still reach its horizon
-    # (about 3 steps each); a step is not started when the slowest one so far would end past
-    # the deadline; the slack covers sleep overshoot on a loaded machine, not another step
+    # (3 steps each: 1, then the 2 that fit with the reserve); steps are not started when the
+    # slowest one so far says they would end past the deadline; the slack covers sleep
+    # overshoot on a loaded machine, not another step
     assert v.deadline_hit and 1 <= v.steps_completed <= 3
     assert elapsed <= 0.35 + 0.04
     assert v.reason in ("no_safer", "overridden")
