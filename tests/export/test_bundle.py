@@ -125,6 +125,47 @@ def test_sdm_onnx_next_obs_equals_numpy_warp_of_its_offsets(bundle_dir: Path) ->
     assert next_obs.min() >= 0.0 and next_obs.max() <= 1.0
 
 
+def test_imagine_loop_equals_the_three_models_step_by_step(bundle_dir: Path) -> None:
+    """imagine.onnx over T steps = sdm -> cost, policy, Gumbel-max sample, T times (any T)."""
+    from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
+    from shield.sampling import gumbel_noise
+
+    b = load_bundle(bundle_dir)
+    fused = OrtImagine(b.sessions["imagine"])
+    split = ShieldModels(OrtPolicy(b.sessions["policy"]), OrtSdm(b.sessions["sdm"]),
+                         OrtCost(b.sessions["cost"]))
+    rng = np.random.default_rng(5)
+    obs = (rng.random((7, 256)) > 0.5).astype(np.float32)
+    h = rng.normal(0, 0.5, (7, 64)).astype(np.float32)
+    act = one_hot(rng.integers(0, 3, (7, 4)))
+    for steps in (1, 4):
+        noise = gumbel_noise(rng, (steps, 7))
+        got, want = fused(obs, h, act, noise), split.rollout(obs, h, act, noise)
+        assert got[1].shape == (steps, 7)
+        for g, w in zip(got, want, strict=True):
+            assert np.max(np.abs(g - w)) < TOLERANCE
+
+
+def test_check_catches_an_imagine_graph_of_another_network(bundle_dir: Path,
+                                                             tmp_path: Path) -> None:
+    import shutil
+
+    from runtime.bundle import sha256_file
+
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, _random_net(1), RIVER_CONFIG)
+    other_bundle = export_bundle(other, tmp_path / "other")
+    copy = tmp_path / "copy"
+    shutil.copytree(bundle_dir, copy)
+    shutil.copy(other_bundle / "imagine.onnx", copy / "imagine.onnx")
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["files"]["imagine.onnx"] = sha256_file(copy / "imagine.onnx")
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    report = check_bundle(copy)
+    failed = {i.name for i in report.items if not i.ok}
+    assert {"run imagine", "imagine = sdm, cost, policy composed"} <= failed
+
+
 def test_border_padding_is_exported_and_checked(tmp_path: Path) -> None:
     path = tmp_path / "border.pt"
     save_checkpoint(path, _random_net(2, padding="border"), RIVER_CONFIG)
