@@ -21,7 +21,7 @@ DEFAULT = Path(__file__).resolve().parents[2] / "runtime" / "bundles" / "default
 
 def test_shipped_bundle_is_valid_small_and_marked() -> None:
     b = load_bundle(DEFAULT)
-    assert set(b.sessions) == {"policy", "sdm", "cost", "segmenter"}
+    assert set(b.sessions) == {"policy", "sdm", "cost", "imagine", "segmenter"}
     m = b.manifest
     assert m.training.env == "RiverFollow-v0"
     if m.interim.is_interim:
