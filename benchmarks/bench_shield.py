@@ -3,9 +3,10 @@ network sizes when none is shipped.
 
     python benchmarks/bench_shield.py [--bundle DIR] [--offsets-only] [--decisions 2000]
 
-``--offsets-only`` benchmarks a copy of the bundle whose ``sdm.onnx`` keeps only the
-``offsets`` output, so the shield takes its numpy-warp path; with the shipped graph it reads the
-graph's own ``next_obs`` (onnxruntime computes every node of the graph on each call anyway).
+``--offsets-only`` benchmarks a copy of the bundle without ``imagine.onnx`` and whose
+``sdm.onnx`` keeps only the ``offsets`` output, so the shield composes policy, SDM and cost
+itself and warps in numpy (the path for bundles without the fused rollout); with the shipped
+bundle it runs ``imagine.onnx``, one call per pass.
 
 Budget (DESIGN §7): p99 <= 2 ms for N = 10 trajectories, H = 10 on one core. Each case runs
 twice: ``kept`` (a check trajectory is safe, so only the N check trajectories roll out: the
@@ -50,8 +51,8 @@ candidates are rolled out too, 2N trajectories, the worst case)."""
 
 
 def offsets_only_copy(path: Path) -> Path:
-    """A temporary copy of the bundle directory ``path`` with ``sdm.onnx`` pruned to the
-    ``offsets`` output (manifest hashes updated)."""
+    """A temporary copy of the bundle directory ``path`` without ``imagine.onnx`` and with
+    ``sdm.onnx`` pruned to the ``offsets`` output (manifest updated)."""
     import onnx.utils
 
     tmp = tempfile.TemporaryDirectory(prefix="cade-bench-offsets-")
@@ -62,6 +63,8 @@ def offsets_only_copy(path: Path) -> Path:
                              ["offsets"])
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["files"]["sdm.onnx"] = sha256_file(out / "sdm.onnx")
+    if manifest["files"].pop("imagine.onnx", None):
+        (out / "imagine.onnx").unlink()
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return out
 
@@ -71,7 +74,7 @@ def open_bundle(path: Path | None, offsets_only: bool = False):
     path = path or default_bundle_path()
     if offsets_only and (path / "manifest.json").exists():
         pruned = offsets_only_copy(path)
-        return load_bundle(pruned), f"{path} (sdm.onnx pruned to offsets)"
+        return load_bundle(pruned), f"{path} (no imagine.onnx, sdm.onnx pruned to offsets)"
     if (path / "manifest.json").exists() or path.is_file():
         return load_bundle(path), str(path)
     from tests.runtime.bundle_factory import realistic_bundle
