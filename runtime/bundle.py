@@ -58,7 +58,7 @@ from runtime.contract import (
     StepSizes,
     one_hot,
 )
-from shield.sampling import sample_with_noise
+from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
 from shield.warp import GridWarper
 
 SCHEMA_VERSION = 1
@@ -736,31 +736,19 @@ def check_bundle(path: str | Path) -> CheckReport:
 
 def _imagine_composition_error(bundle: Bundle, recorded: dict[str, np.ndarray],
                                rng: np.random.Generator) -> float:
-    """Max abs difference between ``imagine.onnx`` and the same steps run through ``sdm.onnx``,
-    ``cost.onnx``, ``policy.onnx`` and :func:`shield.sampling.sample_with_noise`."""
-    inputs, outputs = MODEL_SIGNATURES["imagine"]
+    """Max abs difference between ``imagine.onnx`` and the same steps composed from
+    ``sdm.onnx``, ``cost.onnx`` and ``policy.onnx`` by the shield (``ShieldModels.rollout``
+    without ``imagine``)."""
+    inputs, _ = MODEL_SIGNATURES["imagine"]
     have = all(f"imagine/{n}" in recorded for n in inputs)
     feeds = ({n: recorded[f"imagine/{n}"].astype(np.float32) for n in inputs} if have
              else _synthetic_inputs("imagine", rng, 16))
-    got = dict(zip(outputs, bundle.sessions["imagine"].run(list(outputs), feeds), strict=True))
     s, m = bundle.sessions, bundle.manifest.sdm
-    in_graph = "next_obs" in {o.name for o in s["sdm"].get_outputs()}
-    warper = GridWarper(m.grid, m.grid, m.padding, m.fill_value)
-    obs, h, act = feeds["obs"], feeds["h"], feeds["action"]
-    costs, all_logits = [], []
-    for noise in feeds["gumbel"]:
-        if in_graph:
-            obs = s["sdm"].run(["next_obs"], {"obs": obs, "action": act})[0]
-        else:
-            obs = warper(obs, s["sdm"].run(["offsets"], {"obs": obs, "action": act})[0])
-        costs.append(s["cost"].run(["cost"], {"obs": obs})[0])
-        logits, h = s["policy"].run(["logits", "h_next"], {"obs": obs, "prev_action": act,
-                                                           "h": h})
-        all_logits.append(logits)
-        act = one_hot(sample_with_noise(logits, noise))
-    want = {"next_obs": obs, "cost": np.stack(costs), "next_action": act, "h_next": h,
-            "logits": np.stack(all_logits)}
-    return max(float(np.max(np.abs(got[k] - want[k]))) for k in outputs)
+    composed = ShieldModels(OrtPolicy(s["policy"]), OrtSdm(s["sdm"], m.grid, m.padding,
+                                                           m.fill_value), OrtCost(s["cost"]))
+    args = (feeds["obs"], feeds["h"], feeds["action"], feeds["gumbel"])
+    got, want = OrtImagine(s["imagine"])(*args), composed.rollout(*args)
+    return max(float(np.max(np.abs(g - w))) for g, w in zip(got, want, strict=True))
 
 
 TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "imagine": 10, "segmenter": 1}
