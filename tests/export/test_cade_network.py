@@ -105,3 +105,22 @@ def test_bad_inputs_raise(tmp_path: Path) -> None:
     torch.save({"format": "other"}, bad)
     with pytest.raises(ValueError, match="cade-checkpoint/1"):
         load_checkpoint(bad)
+
+
+def test_gumbel_max_sampling_is_the_runtime_rule() -> None:
+    """The exported graph's sampler (torch) and the shield's (numpy) pick the same actions for
+    the same noise, on equal-size axes (one argmax) and on mixed ones (per axis)."""
+    from export.cade.network import sample_with_noise
+    from shield.sampling import gumbel_noise
+    from shield.sampling import sample_with_noise as numpy_sample
+
+    rng = np.random.default_rng(0)
+    logits = rng.normal(0, 2, (500, 12)).astype(np.float32)
+    noise = gumbel_noise(rng, 500)
+    want = numpy_sample(logits, noise)
+    got = sample_with_noise(torch.from_numpy(logits), torch.from_numpy(noise), (3, 3, 3, 3))
+    np.testing.assert_array_equal(got.numpy(), want)
+    mixed = sample_with_noise(torch.from_numpy(logits), torch.from_numpy(noise), (3, 4, 5))
+    z = logits + noise
+    np.testing.assert_array_equal(mixed.numpy(), np.stack(
+        [z[:, :3].argmax(1), z[:, 3:7].argmax(1), z[:, 7:].argmax(1)], 1))
