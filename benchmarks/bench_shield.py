@@ -122,7 +122,8 @@ def main() -> None:
             print(f"{mode:<11}{path:<9}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
                   f"{np.percentile(w, 50):>10.3f}{w99:>8.3f}"
                   f"{np.percentile(c, 50):>10.3f}{c99:>8.3f}{ratio}")
-    print(f"budget (DESIGN §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon up to 10; "
+    print(f"budget (DESIGN §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon up to 10 "
+          f"(the 'kept' rows: 10 check trajectories; 'override' rolls out 10 more); "
           f"load average now {os.getloadavg()[0]:.1f}")
 
 
