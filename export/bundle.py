@@ -238,15 +238,9 @@ def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Pat
     from onnx import TensorProto, helper
 
     buf = io.BytesIO()
-    ins, outs = _STEP_IO
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-        torch.onnx.export(
-            ImagineGraph(net).eval(), tuple(example[n] for n in ins), buf, input_names=ins,
-            output_names=outs, dynamic_axes={n: {0: rb.B} for n in ins + outs},
-            opset_version=OPSET, dynamo=False,
-        )
-    step = onnx.load_from_string(buf.getvalue()).graph
+    export_onnx(ImagineGraph(net), "imagine", example, buf, _STEP_IO)
+    step_model = onnx.load_from_string(buf.getvalue())
+    step = step_model.graph
     # body: (iteration, condition, obs, h, action) -> (condition, next_obs, h_next,
     # next_action, cost, logits); every value renamed apart from the outer graph's names
     inits = {i.name for i in step.initializer}
@@ -291,7 +285,7 @@ def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Pat
          info("logits", [rb.T, rb.B, acts])],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              ir_version=onnx.load_from_string(buf.getvalue()).ir_version)
+                              ir_version=step_model.ir_version)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
 
@@ -314,18 +308,21 @@ IMAGINE_STEPS = 2
 """Horizon steps of the recorded ``imagine`` inputs (``gumbel[2, B, 12]``)."""
 
 
-def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor], path: Path
+def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
+                path: Path | io.BytesIO, io_names: tuple[list[str], list[str]] | None = None
                 ) -> None:
-    """Export ``module`` under the names of ``runtime.bundle.MODEL_SIGNATURES[model]``, every
-    tensor with a dynamic batch axis ``B``."""
-    inputs, outputs = rb.MODEL_SIGNATURES[model]
-    names = list(inputs) + list(outputs)
+    """Export ``module`` under the names of ``runtime.bundle.MODEL_SIGNATURES[model]`` (or
+    ``io_names``, input and output names), every tensor with a dynamic batch axis ``B``."""
+    inputs, outputs = io_names or (list(rb.MODEL_SIGNATURES[model][0]),
+                                   list(rb.MODEL_SIGNATURES[model][1]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
-            module.eval(), tuple(example[n] for n in inputs), str(path),
-            input_names=list(inputs), output_names=list(outputs),
-            dynamic_axes={n: {0: rb.B} for n in names}, opset_version=OPSET, dynamo=False,
+            module.eval(), tuple(example[n] for n in inputs),
+            path if isinstance(path, io.BytesIO) else str(path),
+            input_names=inputs, output_names=outputs,
+            dynamic_axes={n: {0: rb.B} for n in inputs + outputs}, opset_version=OPSET,
+            dynamo=False,
         )
 
 
