@@ -21,8 +21,8 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-import sim  # noqa: F401  (registers CliffCircular-v1)
-from sim.cliff_circular import EXTRA_CLIFFS, CliffCircularEnv
+import cade.sim  # noqa: F401  (registers CliffCircular-v1)
+from cade.sim.cliff_circular import EXTRA_CLIFFS, CliffCircularEnv
 
 
 def run(env: gym.Env, actions: list[int], seed: int) -> tuple[float, float, int]:

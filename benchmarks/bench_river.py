@@ -20,11 +20,11 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from runtime.contract import patchify  # noqa: E402
-from sim.river.camera import Camera  # noqa: E402
-from sim.river.env import EVAL_SEEDS, RiverFollowEnv  # noqa: E402
-from sim.river.follower import RiverFollower  # noqa: E402
-from sim.river.world import DIFFICULTIES, RiverWorld  # noqa: E402
+from cade.contract import patchify  # noqa: E402
+from cade.sim.river.camera import Camera  # noqa: E402
+from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv  # noqa: E402
+from cade.sim.river.follower import RiverFollower  # noqa: E402
+from cade.sim.river.world import DIFFICULTIES, RiverWorld  # noqa: E402
 
 
 def timed(fn: Callable[[], int]) -> tuple[int, float, float]:

@@ -33,12 +33,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_shield import open_bundle  # noqa: E402
 
-from runtime.cli import main as cli_main  # noqa: E402
-from runtime.loop import DecisionLoop  # noqa: E402
-from runtime.models import Policy, Segmenter, shield_models  # noqa: E402
-from runtime.perception import Perception  # noqa: E402
-from runtime.sources import Frame, VideoSource  # noqa: E402
-from shield.shield import Shield  # noqa: E402
+from cade.cli.runtime import main as cli_main  # noqa: E402
+from cade.runtime.loop import DecisionLoop  # noqa: E402
+from cade.runtime.models import Policy, Segmenter, shield_models  # noqa: E402
+from cade.runtime.perception import Perception  # noqa: E402
+from cade.runtime.sources import Frame, VideoSource  # noqa: E402
+from cade.shield.shield import Shield  # noqa: E402
 
 SAMPLE = ROOT / "sim" / "assets" / "sample_river.mp4"
 

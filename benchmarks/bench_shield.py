@@ -34,10 +34,13 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
 
-from runtime.bundle import load_bundle, sha256_file  # noqa: E402
-from runtime.cli import default_bundle_path  # noqa: E402
-from runtime.models import Policy, shield_models  # noqa: E402
-from shield.shield import Shield  # noqa: E402
+from cade.runtime.bundle import (  # noqa: E402
+    default_bundle_path,  # noqa: E402
+    load_bundle,
+    sha256_file,
+)
+from cade.runtime.models import Policy, shield_models  # noqa: E402
+from cade.shield.shield import Shield  # noqa: E402
 
 BUDGET_MS = 2.0
 """Shield decision p99 budget (DESIGN §7)."""

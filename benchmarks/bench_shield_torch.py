@@ -1,5 +1,5 @@
 """The same shield decision through the torch eager models (the paper's path,
-``export.cade.safety.safety_layer``) and through the runtime's ``shield.Shield`` on the ONNX
+``cade.export.cade.safety.safety_layer``) and through the runtime's ``shield.Shield`` on the ONNX
 bundle exported from the same checkpoint, in one run: p50/p99 per decision and the ratio.
 
     python benchmarks/bench_shield_torch.py [--checkpoint CKPT] [--decisions 1000]
@@ -29,13 +29,13 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from export.bundle import export_bundle, record_inputs  # noqa: E402
-from export.cade.network import CADENetwork, load_checkpoint, save_checkpoint  # noqa: E402
-from export.cade.safety import SafetyConfig, safety_layer  # noqa: E402
-from runtime.bundle import load_bundle  # noqa: E402
-from runtime.contract import NOOP, one_hot  # noqa: E402
-from runtime.models import shield_models  # noqa: E402
-from shield.shield import Shield  # noqa: E402
+from cade.contract import NOOP, one_hot  # noqa: E402
+from cade.export.bundle import export_bundle, record_inputs  # noqa: E402
+from cade.export.cade.network import CADENetwork, load_checkpoint, save_checkpoint  # noqa: E402
+from cade.export.cade.safety import SafetyConfig, safety_layer  # noqa: E402
+from cade.runtime.bundle import load_bundle  # noqa: E402
+from cade.runtime.models import shield_models  # noqa: E402
+from cade.shield.shield import Shield  # noqa: E402
 
 CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10)]
 DEFAULT_CKPT = ROOT / "runs" / "default-bundle" / "checkpoint.pt"

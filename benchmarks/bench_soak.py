@@ -25,8 +25,8 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from runtime.cli import default_bundle_path  # noqa: E402
-from runtime.live import LiveConfig  # noqa: E402
+from cade.runtime.bundle import default_bundle_path  # noqa: E402
+from cade.runtime.live import LiveConfig  # noqa: E402
 from tests.test_closed_loop import CLOSED_LOOP_SEED, Rig, RigOptions  # noqa: E402
 
 SAMPLE_S = 5.0
@@ -76,7 +76,7 @@ def main() -> int:
             wall, cpu = time.monotonic() - t0, cpu_s() - c0
         finally:
             rig.close()
-        from sim.cli import main as sim_main
+        from cade.sim.cli import main as sim_main
 
         st = rig.runner.stats.to_dict()
         after_warmup = [m for t, m in mem if t >= 60.0] or [m for _, m in mem]

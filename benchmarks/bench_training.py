@@ -17,11 +17,11 @@ import time
 
 import torch
 
-from export.cade.algorithm import Args, train
-from export.cade.safety import SafetyConfig
-from export.cade.worlds import run_episode, world
-from export.common.config import read_config_file
-from export.train import CONFIG_DIR
+from cade.export.cade.algorithm import Args, train
+from cade.export.cade.safety import SafetyConfig
+from cade.export.cade.worlds import run_episode, world
+from cade.export.common.config import read_config_file
+from cade.export.train import CONFIG_DIR
 
 
 def bench_train(world_name: str, steps: int, mode: str) -> float:

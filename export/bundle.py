@@ -5,7 +5,7 @@ training code.
   offsets and the kornia homography warp inside the graph), ``cost.onnx`` and ``imagine.onnx``
   (one shield rollout step: the three composed, with the next action sampled) from a
   ``cade-checkpoint/1`` file, optionally adds ``segmenter.onnx``, records inputs and the torch
-  outputs for them in ``check.npz``, and writes everything with :func:`runtime.bundle.
+  outputs for them in ``check.npz``, and writes everything with :func:`cade.runtime.bundle.
   write_bundle` (the one manifest schema).
 * :func:`parity_report` re-runs the ONNX models of a bundle and the torch network of a
   checkpoint on the recorded inputs: max abs error per output must be <= 1e-4, and the
@@ -33,16 +33,16 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-import runtime.bundle as rb
-from export.cade.network import (
+import cade.runtime.bundle as rb
+from cade.contract import NOOP, OBS_DIM, StepSizes, one_hot
+from cade.export.cade.network import (
     SDM_FILL_VALUE,
     CADENetwork,
     action_one_hot,
     load_checkpoint,
     sample_with_noise,
 )
-from runtime.contract import NOOP, OBS_DIM, StepSizes, one_hot
-from shield.warp import warp_grids
+from cade.shield.warp import warp_grids
 
 PRODUCER = "cade-export"
 OPSET = 17
@@ -125,7 +125,7 @@ _FAR = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0])
 
 def closed_form_warp(obs: torch.Tensor, offsets: torch.Tensor, rows: int, cols: int,
                      padding: str, fill_value: float) -> torch.Tensor:
-    """The SDM warp of :meth:`CADENetwork.warp` (``export.cade.network`` docstring) in a form
+    """The SDM warp of :meth:`CADENetwork.warp` (``cade.export.cade.network`` docstring) in a form
     that exports to a small ONNX graph: flat ``obs[B,R*C]``, ``offsets[B,8]`` -> ``[B,R*C]``.
 
     Why not export ``CADENetwork.warp`` itself: kornia's 8x8 solve and its helpers export to
@@ -203,11 +203,11 @@ def sdm_next_obs(net: CADENetwork, obs: torch.Tensor, offsets: torch.Tensor) -> 
 
 class ImagineGraph(nn.Module):
     """``(obs, h, action, gumbel) -> (next_obs, cost, next_action, h_next, logits)``: one step
-    of the shield's imagined rollout (``shield.shield`` rule 1): ``next_obs = SDM(obs, action)``,
+    of the shield's imagined rollout (the shield's rule 1): ``next_obs = SDM(obs, action)``,
     ``cost = Ĉ(next_obs)``, ``(logits, h_next) = policy(next_obs, prev = action, h)`` and
     ``next_action`` the one-hot of the action sampled from ``logits`` with the Gumbel noise
-    ``gumbel[B, 12]`` (:func:`export.cade.network.sample_with_noise`, the Gumbel-max rule of
-    ``shield.sampling``). :func:`export_imagine` loops it over the noise's steps."""
+    ``gumbel[B, 12]`` (:func:`cade.export.cade.network.sample_with_noise`, the Gumbel-max rule of
+    ``cade.shield.sampling``). :func:`export_imagine` loops it over the noise's steps."""
 
     def __init__(self, net: CADENetwork) -> None:
         super().__init__()
@@ -228,7 +228,7 @@ _STEP_IO = (["obs", "h", "action", "gumbel"], ["next_obs", "cost", "next_action"
 
 def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Path) -> None:
     """``imagine.onnx``: :class:`ImagineGraph` as the body of an ONNX ``Loop`` over the first
-    axis of ``gumbel[T, B, 12]`` (DESIGN §3 extension, ``runtime.bundle``): the carried
+    axis of ``gumbel[T, B, 12]`` (DESIGN §3 extension, ``cade.runtime.bundle``): the carried
     ``obs``, ``h``, ``action`` and the per-step ``cost[T, B, 1]`` and ``logits[T, B, 12]``.
 
     Why a loop: a horizon of ``T`` steps is one onnxruntime call instead of ``T`` (each call
@@ -311,7 +311,7 @@ IMAGINE_STEPS = 2
 def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
                 path: Path | io.BytesIO, io_names: tuple[list[str], list[str]] | None = None
                 ) -> None:
-    """Export ``module`` under the names of ``runtime.bundle.MODEL_SIGNATURES[model]`` (or
+    """Export ``module`` under the names of ``cade.runtime.bundle.MODEL_SIGNATURES[model]`` (or
     ``io_names``, input and output names), every tensor with a dynamic batch axis ``B``."""
     inputs, outputs = io_names or (list(rb.MODEL_SIGNATURES[model][0]),
                                    list(rb.MODEL_SIGNATURES[model][1]))
@@ -400,7 +400,7 @@ def torch_outputs(net: CADENetwork, recorded: dict[str, np.ndarray]) -> dict[str
         return torch.from_numpy(recorded[key])
 
     logits, h_next = net.policy_step(t("policy/obs"), t("policy/prev_action"), t("policy/h"))
-    # the shield's imagined steps (export.cade.safety.imagined_costs), sampled with the noise
+    # the shield's imagined steps (cade.export.cade.safety.imagined_costs), sampled with the noise
     obs, act, h = t("imagine/obs"), t("imagine/action"), t("imagine/h")
     costs, all_logits = [], []
     for noise in t("imagine/gumbel"):
@@ -561,7 +561,7 @@ def export_bundle(
 
 def _add_segmenter(src: SegmenterSource, out: Path
                    ) -> tuple[rb.SegmenterSpec, dict[str, np.ndarray]]:
-    from export import segmenter as seg
+    from cade.export import segmenter as seg
 
     if (src.checkpoint is None) == (src.onnx is None):
         raise ValueError("give exactly one of a segmenter checkpoint or a segmenter ONNX file")
@@ -590,7 +590,7 @@ def _add_segmenter(src: SegmenterSource, out: Path
 
 def _segmenter_frames() -> np.ndarray:
     """RiverFollow renders (fixed seeds) as recorded segmenter inputs."""
-    from export.segmenter import HELDOUT_SEED_BASE, render_dataset
+    from cade.export.segmenter import HELDOUT_SEED_BASE, render_dataset
 
     rgb, _ = render_dataset([HELDOUT_SEED_BASE + 999], RECORD_SEGMENTER_FRAMES, 0.0, 0.0,
                             np.random.default_rng(0), desc="record segmenter inputs")

@@ -25,7 +25,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from runtime.bundle import BundleError, Interim, ShieldDefaults
+from cade.runtime.bundle import BundleError, Interim, ShieldDefaults
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -62,8 +62,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from export.default_bundle import DefaultBundleArgs
-    from export.segmenter import SegmenterArgs
+    from cade.export.default_bundle import DefaultBundleArgs
+    from cade.export.segmenter import SegmenterArgs
 
     p = argparse.ArgumentParser(prog="cade-export", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -105,9 +105,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_bundle(ns: argparse.Namespace) -> int:
-    from export.bundle import SegmenterSource, export_bundle, shield_defaults
-    from export.cade.network import load_checkpoint
-    from runtime.contract import StepSizes
+    from cade.contract import StepSizes
+    from cade.export.bundle import SegmenterSource, export_bundle, shield_defaults
+    from cade.export.cade.network import load_checkpoint
 
     seg = None
     if ns.segmenter or ns.segmenter_checkpoint:
@@ -124,7 +124,7 @@ def _cmd_bundle(ns: argparse.Namespace) -> int:
 
 
 def _cmd_segmenter(ns: argparse.Namespace) -> int:
-    from export.segmenter import SegmenterArgs, run
+    from cade.export.segmenter import SegmenterArgs, run
 
     args = SegmenterArgs(**{f.name: getattr(ns, f.name) for f in fields(SegmenterArgs)})
     metrics = run(args)
@@ -135,7 +135,7 @@ def _cmd_segmenter(ns: argparse.Namespace) -> int:
 
 
 def _cmd_default_bundle(ns: argparse.Namespace) -> int:
-    from export.default_bundle import DefaultBundleArgs, build
+    from cade.export.default_bundle import DefaultBundleArgs, build
 
     args = DefaultBundleArgs(**{f.name: getattr(ns, f.name) for f in fields(DefaultBundleArgs)})
     path = build(args)
@@ -144,7 +144,7 @@ def _cmd_default_bundle(ns: argparse.Namespace) -> int:
 
 
 def _cmd_parity(ns: argparse.Namespace) -> int:
-    from export.bundle import parity_report
+    from cade.export.bundle import parity_report
 
     report = parity_report(ns.bundle, ns.checkpoint)
     print(report.text())

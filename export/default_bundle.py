@@ -5,7 +5,7 @@ it exports that checkpoint with the segmenter. Without it, it builds an honest I
 bundle, reproducible from the seeds below, so that ``cade-runtime --video ...`` works on a
 fresh install before the full training run exists:
 
-1. **Demonstrations**: the scripted follower ``sim.river.follower.RiverFollower`` (it reads
+1. **Demonstrations**: the scripted follower ``cade.sim.river.follower.RiverFollower`` (it reads
    the river geometry, so it is an expert) flies RiverFollow-v0 episodes (backward blocked,
    as in the paper's river runs). With probability ``explore`` a step executes a random
    action instead (labels stay the expert's), so the data has recoveries and some violations.
@@ -15,9 +15,9 @@ fresh install before the full training run exists:
    the SDM with the soft-IoU loss on (obs, executed action, next obs); the cost estimator with
    MSE on (next obs, cost), as in CADE. The reward head is not trained (the runtime does not
    use it).
-3. **Evaluation** of the cloned policy (greedy, no safety layer) with ``export.evaluate`` on
+3. **Evaluation** of the cloned policy (greedy, no safety layer) with ``cade.export.evaluate`` on
    the fixed evaluation rivers, recorded in the manifest.
-4. **Export** with :func:`export.bundle.export_bundle` and the water segmenter
+4. **Export** with :func:`cade.export.bundle.export_bundle` and the water segmenter
    (``--segmenter-checkpoint``; trained with ``cade-export segmenter`` defaults if missing),
    ``interim: true`` and a note saying how it was made.
 """
@@ -35,12 +35,12 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from export.bundle import SegmenterSource, export_bundle
-from export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
-from export.evaluate import evaluate
-from runtime.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
-from sim.river.env import RiverFollowEnv
-from sim.river.follower import RiverFollower
+from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
+from cade.export.bundle import SegmenterSource, export_bundle
+from cade.export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
+from cade.export.evaluate import evaluate
+from cade.sim.river.env import RiverFollowEnv
+from cade.sim.river.follower import RiverFollower
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runtime" / "bundles" / "default"
 
@@ -207,7 +207,7 @@ def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
     net, fit = clone(demos, args)
     config: dict = {
         "world": "river", "difficulty": args.difficulty,
-        "method": "behaviour-cloning of sim.river.follower (interim)",
+        "method": "behaviour-cloning of cade.sim.river.follower (interim)",
         "seed": args.seed, "total_steps": int(len(demos.obs)),
         "env_kwargs": {"block_backward": True},
         "safety_threshold": args.shield_threshold,
@@ -237,7 +237,8 @@ def build_interim_checkpoint(args: DefaultBundleArgs) -> tuple[Path, dict]:
 def interim_note(args: DefaultBundleArgs, m: dict[str, float]) -> str:
     """The manifest's interim note: how the interim checkpoint was made and how it does."""
     return (
-        f"Interim: behaviour cloning of the scripted river follower (sim.river.follower, which "
+        f"Interim: behaviour cloning of the scripted river follower (cade.sim.river.follower, "
+        f"which "
         f"reads the river geometry) on {int(m['demo_transitions'])} RiverFollow-v0 "
         f"{args.difficulty} steps ({args.episodes} episodes, {args.explore:.0%} random "
         f"exploration steps, seed {args.seed}); SDM and cost estimator fitted on the same data. "
@@ -255,7 +256,7 @@ def build(args: DefaultBundleArgs) -> Path:
     module stays marked interim: its config carries the note)."""
     seg_ckpt = Path(args.segmenter_checkpoint)
     if not seg_ckpt.is_file():
-        from export.segmenter import SegmenterArgs, run
+        from cade.export.segmenter import SegmenterArgs, run
 
         run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
     ckpt = Path(args.checkpoint) if args.checkpoint else build_interim_checkpoint(args)[0]

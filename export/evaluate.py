@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from export.cade.network import CADENetwork, load_checkpoint
-from export.cade.safety import SafetyConfig
-from export.cade.worlds import DIFFICULTIES, run_episode, world
+from cade.export.cade.network import CADENetwork, load_checkpoint
+from cade.export.cade.safety import SafetyConfig
+from cade.export.cade.worlds import DIFFICULTIES, run_episode, world
 
 
 def evaluate(

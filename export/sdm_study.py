@@ -2,7 +2,7 @@
 
 Compares five next-observation predictors on a RiverFollow transition dataset:
 
-* **SDM** -- the CADE network's SDM head (:class:`export.cade.network.CADENetwork`): obs +
+* **SDM** -- the CADE network's SDM head (:class:`cade.export.cade.network.CADENetwork`): obs +
   action one-hot -> [64, 64] tanh -> 8 corner offsets -> homography warp, fill 0.5,
 * **SDM-MLP** -- the same trunk predicting the 256 cells directly (sigmoid),
 * **LDM** -- a pre-trained, frozen VAE of the 4x128x128 RGB + mask frame (64-d latent) and a
@@ -36,10 +36,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from export.cade.network import CADENetwork, jaccard_loss
-from export.dynamics.data import RiverDataset, collect_dataset
-from export.dynamics.models import SDMMLP, VAE, LatentGRU, LatentMLP, count_parameters
-from runtime.contract import (
+from cade.contract import (
     ACTION_NVEC,
     OBS_DIM,
     PATCH_GRID,
@@ -47,7 +44,10 @@ from runtime.contract import (
     patchify,
     water_mask,
 )
-from sim.river.world import difficulty_params
+from cade.export.cade.network import CADENetwork, jaccard_loss
+from cade.export.dynamics.data import RiverDataset, collect_dataset
+from cade.export.dynamics.models import SDMMLP, VAE, LatentGRU, LatentMLP, count_parameters
+from cade.sim.river.world import difficulty_params
 
 MODELS = ("SDM", "SDM-MLP", "LDM", "LDM-MLP", "identity", "SDM (soft rollout)",
           "SDM (border padding)")

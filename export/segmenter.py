@@ -7,10 +7,10 @@ the data (:func:`render_dataset`, :func:`load_folder`), the appearance augmentat
 (:func:`augment`), training (:func:`train`), evaluation (:func:`evaluate`) and export
 (:func:`export_onnx`).
 
-Contract (``runtime.bundle.MODEL_SIGNATURES["segmenter"]``): input ``rgb[B,3,128,128]``
+Contract (``cade.runtime.bundle.MODEL_SIGNATURES["segmenter"]``): input ``rgb[B,3,128,128]``
 float32 in [0, 1] (the runtime resizes camera frames with OpenCV ``INTER_AREA``, no
 mean/std: the network normalises internally), output ``water_prob[B,1,128,128]`` in [0, 1];
-a pixel is water when its probability is > 0.5 (``runtime.contract.water_mask``).
+a pixel is water when its probability is > 0.5 (``cade.contract.water_mask``).
 
 Speed: the network decodes only down to 32x32 (plus a 64x64 skip logit) and upsamples the
 logit map bilinearly; the observation is 16x16 patches, so finer decoding buys nothing the
@@ -35,9 +35,9 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from runtime.contract import MASK_SIZE, PATCH_GRID, Pose, patchify
-from sim.river.camera import Camera
-from sim.river.world import RiverWorld
+from cade.contract import MASK_SIZE, PATCH_GRID, Pose, patchify
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import RiverWorld
 
 DIFFICULTIES = ("easy", "medium", "hard")
 TRAIN_SEED_BASE = 100_000

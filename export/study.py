@@ -39,9 +39,9 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
-from export.cade.worlds import DIFFICULTIES, world  # noqa: E402
-from export.common.config import read_config_file  # noqa: E402
-from export.common.csvlog import read_csv  # noqa: E402
+from cade.export.cade.worlds import DIFFICULTIES, world  # noqa: E402
+from cade.export.common.config import read_config_file  # noqa: E402
+from cade.export.common.csvlog import read_csv  # noqa: E402
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 SHIELD_SUFFIX = " +SL@eval"
@@ -91,7 +91,7 @@ def train_argv(
 ) -> list[str]:
     """The ``cade-train`` command of one study run."""
     argv = [
-        sys.executable, "-m", "export.train", "--world", world_name, "--method", method,
+        sys.executable, "-m", "cade.export.train", "--world", world_name, "--method", method,
         "--seed", str(seed), "--steps", str(steps), "--set", f"update_mode={mode}",
         "--out", str(out), "--no-progress",
     ]
@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             if result.is_file() and json.loads(result.read_text())["episodes"] == ns.episodes:
                 continue
             ev = [
-                sys.executable, "-m", "export.evaluate", str(out / "checkpoint.pt"),
+                sys.executable, "-m", "cade.export.evaluate", str(out / "checkpoint.pt"),
                 "--episodes", str(ns.episodes), "--no-progress", "--out", str(out / name),
                 "--safety-layer", shield,
             ]

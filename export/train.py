@@ -18,9 +18,9 @@ from typing import Any
 
 import torch
 
-from export.cade.algorithm import CHECKPOINT_NAME, METHODS, Args, train
-from export.cade.worlds import DIFFICULTIES, WORLDS
-from export.common.config import config_dict, merge_config, parse_override, read_config_file
+from cade.export.cade.algorithm import CHECKPOINT_NAME, METHODS, Args, train
+from cade.export.cade.worlds import DIFFICULTIES, WORLDS
+from cade.export.common.config import config_dict, merge_config, parse_override, read_config_file
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 """Per-world config files (``configs/cliff.json``, ``configs/river.json``)."""

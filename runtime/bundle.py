@@ -7,7 +7,7 @@ A bundle is a directory, or a single ``.tar`` / ``.tar.gz`` / ``.zip`` archive o
 * ``sdm.onnx``     ``obs[B,256]``, ``action[B,12]`` -> ``offsets[B,8]`` (the four corner
   offsets) and optionally ``next_obs[B,256]`` (the warped prediction in [0, 1]). With
   ``next_obs`` the shield reads the graph's prediction and ``cade-runtime check`` verifies the
-  numpy warp (``shield.warp``) against it; without it the shield warps the offsets in numpy;
+  numpy warp (``cade.shield.warp``) against it; without it the shield warps the offsets in numpy;
 * ``cost.onnx``    ``obs[B,256]`` -> ``cost[B,1]``;
 * ``imagine.onnx`` (optional) one step of the shield's imagined rollout, ``obs``, ``h``,
   ``action[B,12]``, Gumbel noise ``gumbel[B,12]`` -> ``next_obs``, ``cost``,
@@ -40,13 +40,14 @@ import zipfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
-from runtime.contract import (
+from cade.contract import (
     ACTION_AXES,
     ACTION_NVEC,
     MASK_SIZE,
@@ -58,8 +59,8 @@ from runtime.contract import (
     StepSizes,
     one_hot,
 )
-from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
-from shield.warp import GridWarper
+from cade.shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
+from cade.shield.warp import GridWarper
 
 SCHEMA_VERSION = 1
 """Schema version this code writes."""
@@ -138,7 +139,7 @@ class ObservationSpec:
     patch_grid: int = PATCH_GRID
     """Patches per side."""
     patch_rule: str = PATCH_RULE
-    """Human-readable patchify rule (the code is ``runtime.contract.patchify``)."""
+    """Human-readable patchify rule (the code is ``cade.contract.patchify``)."""
     obs_dim: int = OBS_DIM
     """Length of the flat observation."""
 
@@ -771,3 +772,8 @@ def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,
         times.append(time.perf_counter() - t0)
     steps = f", {feeds['gumbel'].shape[0]} steps" if "gumbel" in feeds else ""
     return f"median {np.median(times) * 1e3:.3f} ms per call at batch {batch}{steps}"
+
+
+def default_bundle_path() -> Path:
+    """The bundle shipped in the package (``runtime/bundles/default``)."""
+    return Path(str(files("cade.runtime") / "bundles" / "default"))

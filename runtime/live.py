@@ -23,7 +23,7 @@ returns to policy flight when the watchdog has no active fault; *land* commands 
 outcome is an ``{"event": "operator", ...}`` line of the record and listed in ``/status``.
 
 A tick whose work overruns its period is a deadline miss (counted; consecutive misses are a
-watchdog fault). The watchdog (:mod:`runtime.watchdog`) holds the vehicle at its current
+watchdog fault). The watchdog (:mod:`cade.runtime.watchdog`) holds the vehicle at its current
 position on any fault and lands it when the fault persists; after a link loss the offboard mode
 is restarted (setpoint stream + start with retries) before it recovers. SIGINT (or the end of
 ``--duration``) commands a hold, switches PX4 to Hold mode and exits cleanly.
@@ -34,27 +34,22 @@ timeout, watchdog limits): for the stand-in vehicle's ``--speedup K`` in closed-
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
-import json
 import math
-import signal
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from runtime.contract import Pose, wrap_deg
-from runtime.loop import Decision, DecisionLoop
-from runtime.record import DecisionRecorder
-from runtime.state import RuntimeState, percentiles
-from runtime.vehicle import LinkConfig, VehicleError, VehicleLink
-from runtime.watchdog import (
+from cade.contract import Pose, wrap_deg
+from cade.runtime.loop import Decision, DecisionLoop
+from cade.runtime.record import DecisionRecorder
+from cade.runtime.state import RuntimeState, percentiles
+from cade.runtime.vehicle import VehicleError, VehicleLink
+from cade.runtime.watchdog import (
     DEADLINE_MISSES,
     FRAME_STALE,
     HOLD,
@@ -518,156 +513,3 @@ class LiveRunner:
                              "pose": _pose_dict(v.telemetry.pose)})
         self.state.finished = True
         self._publish_status(force=True)
-
-
-# --- CLI ---------------------------------------------------------------------------------------
-
-
-def parser() -> argparse.ArgumentParser:
-    from runtime.cli import _Parser, _positive_float, add_shield_arguments
-    from runtime.zenoh_io import add_zenoh_arguments
-    from server.control import add_control_arguments
-    from server.dashboard import add_dashboard_arguments
-
-    p = _Parser(prog=PROG, description="Live flight: frames from Zenoh, waypoints to PX4 over "
-                "MAVSDK offboard, with the shield and the watchdog.")
-    p.add_argument("--zenoh", nargs="?", const="", metavar="CONFIG", required=True,
-                   help="live frames from Zenoh (optional settings file, same as --zenoh-config)")
-    p.add_argument("--mavsdk", required=True, metavar="URL",
-                   help="MAVSDK connection, e.g. udpin://0.0.0.0:14540 (PX4 SITL's offboard port)")
-    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
-    p.add_argument("--out", type=Path, default=Path("cade-out/live"), help="record folder")
-    p.add_argument("--rate", type=_positive_float, default=20.0, help="loop rate, Hz")
-    p.add_argument("--altitude", type=_positive_float, default=5.0, help="start altitude, m")
-    p.add_argument("--duration", type=_positive_float, help="flight time (sim s), then hold")
-    p.add_argument("--time-scale", type=_positive_float, default=1.0,
-                   help="sim seconds per wall second (match the stand-in's --speedup)")
-    p.add_argument("--waypoint-timeout", type=_positive_float, default=3.0,
-                   help="policy steps again after this many seconds without reaching")
-    p.add_argument("--frame-age-limit", type=_positive_float, default=0.5,
-                   help="watchdog: hold when the newest frame is older (s)")
-    p.add_argument("--land-after", type=_positive_float, default=10.0,
-                   help="watchdog: land after this long of persistent fault (s)")
-    p.add_argument("--no-recover", action="store_true",
-                   help="watchdog: stay in hold after a fault clears")
-    p.add_argument("--land-at-end", action="store_true", help="land at the end, not hold")
-    p.add_argument("--start-yaw", type=float, metavar="DEG",
-                   help="turn to this heading after the climb (e.g. the river's start heading)")
-    p.add_argument("--gt-mask", action="store_true",
-                   help="perceive from the simulator's ground-truth mask key (no segmenter)")
-    add_shield_arguments(p)
-    p.add_argument("--http", metavar="HOST:PORT", help="serve the dashboard at / and /healthz "
-                   "/readyz /status /metrics /control")
-    add_dashboard_arguments(p)
-    add_control_arguments(p)
-    p.add_argument("--seed", type=int, default=0)
-    add_zenoh_arguments(p)
-    return p
-
-
-def main(argv: list[str]) -> int:
-    from runtime.bundle import BundleError, load_bundle
-    from runtime.cli import _build_shield, default_bundle_path
-    from runtime.models import Policy, Segmenter
-    from runtime.perception import Perception
-    from runtime.zenoh_io import (
-        DecisionPublisher,
-        ZenohFrameSource,
-        open_session,
-        settings_from_args,
-    )
-    from server.app import parse_bind, start_server
-    from server.control import resolve_token
-    from server.dashboard import parse_world
-
-    args = parser().parse_args(argv)
-    if args.zenoh and args.zenoh_config is None:
-        args.zenoh_config = Path(args.zenoh)
-
-    def fail(code: int, msg: str) -> int:
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return code
-
-    try:
-        settings = settings_from_args(args)
-        http = parse_bind(args.http) if args.http else None
-        if args.control_token_file is not None and http is None:
-            raise ValueError("--control-token-file needs --http HOST:PORT (the control "
-                             "endpoints are served there)")
-        token = resolve_token(args.control_token_file) if http is not None else None
-        if args.sim_world is not None:
-            parse_world(args.sim_world)
-        vehicle = VehicleLink(args.mavsdk, LinkConfig())
-        config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
-                            time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
-                            land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw)
-        wconfig = WatchdogConfig(frame_age_limit_s=args.frame_age_limit,
-                                 land_after_s=args.land_after, recover=not args.no_recover)
-    except (ValueError, OSError) as e:
-        return fail(EXIT_INPUT, str(e))
-    bundle_path = args.bundle or default_bundle_path()
-    try:
-        bundle = load_bundle(bundle_path)
-    except BundleError as e:
-        return fail(EXIT_BUNDLE, str(e))
-    if not args.gt_mask and not bundle.has_segmenter:
-        return fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB frames need "
-                    "one (or pass --gt-mask in simulation)")
-    seg = Segmenter(bundle) if bundle.has_segmenter and not args.gt_mask else None
-    loop = DecisionLoop(Perception(seg), Policy(bundle), _build_shield(args, bundle),
-                        bundle.manifest.action.step_sizes, carry_gru=True, seed=args.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
-    state = RuntimeState()
-    state.set_bundle(bundle.info())
-    try:
-        session = open_session(settings)
-    except ValueError as e:
-        return fail(EXIT_INPUT, str(e))
-    server = None
-    if http is not None:
-        try:
-            server = start_server(state, *http, control_token=token, sim_world=args.sim_world)
-        except (RuntimeError, OSError) as e:
-            session.close()
-            return fail(EXIT_INPUT, f"--http {args.http}: {e}")
-        print(f"{PROG}: serving {server.url} (control "
-              f"{'enabled' if token else 'disabled: no token'})", file=sys.stderr)
-    with session, DecisionRecorder(args.out / "decisions.jsonl") as rec:
-        source = ZenohFrameSource(session, settings, "mask" if args.gt_mask else "camera")
-        publisher = DecisionPublisher(session, settings)
-        runner = LiveRunner(loop, source, vehicle, state, rec, config, wconfig, publisher)
-        try:
-            code = asyncio.run(_run_with_signals(runner))
-        except KeyboardInterrupt:  # before the signal handlers were installed: nothing flew
-            code, runner.stop_reason = 130, "interrupted before take-off"
-        source.close()
-        publisher.close()
-        if server is not None:
-            server.stop()
-    s = runner.stats.to_dict()
-    (args.out / "summary.json").write_text(json.dumps(
-        {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
-         "watchdog": runner.watchdog.info()}, indent=2) + "\n")
-    lat = s["tick_ms"]
-    print(f"ticks {s['ticks']}  waypoints {s['waypoints']}  deadline misses "
-          f"{s['deadline_misses']}  tick p99 {lat['p99'] or 0:.2f} ms  watchdog "
-          f"{runner.watchdog.state}  stopped: {runner.stop_reason}")
-    if runner.error:
-        print(f"{PROG}: error: {runner.error}", file=sys.stderr)
-    return code
-
-
-async def _run_with_signals(runner: LiveRunner) -> int:
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, runner.request_stop, f"signal {sig.name}")
-    try:
-        await runner.run()
-        return EXIT_FAULT if runner.error else EXIT_OK
-    except VehicleError as e:
-        runner.error = str(e)
-        return EXIT_FAULT
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
-        await runner.vehicle.close()

@@ -1,4 +1,4 @@
-"""The decision step: perception -> policy -> shield -> waypoint (``runtime.contract``).
+"""The decision step: perception -> policy -> shield -> waypoint (``cade.contract``).
 
 :class:`DecisionLoop` is shared by the open-loop video evaluation (one waypoint per frame) and
 the 20 Hz live loop: ``step(frame, new_waypoint=True)`` advances the policy (and its GRU) once
@@ -15,7 +15,7 @@ Faults (non-finite segmenter / policy / shield outputs) make the executed action
 Every decision records its ``inputs`` (``new_waypoint``, whether the policy stepped, the
 previous action it was given, the GRU mode and the sampling generator's state before the step)
 and its base ``pose``; the first decision also records the loop's ``run`` settings. With the
-observation that is all ``runtime.replay`` needs to re-run the decision exactly.
+observation that is all ``cade.runtime.replay`` needs to re-run the decision exactly.
 """
 
 from __future__ import annotations
@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from runtime.contract import ACTION_AXES, ACTION_CHOICES, NOOP, Pose, StepSizes, apply_action
-from runtime.models import Policy, PolicyStep
-from runtime.perception import Perceived, Perception
-from runtime.record import encode_obs
-from runtime.sources import Frame
-from shield.shield import Shield, Verdict
+from cade.contract import ACTION_AXES, ACTION_CHOICES, NOOP, Pose, StepSizes, apply_action
+from cade.runtime.models import Policy, PolicyStep
+from cade.runtime.perception import Perceived, Perception
+from cade.runtime.record import encode_obs
+from cade.runtime.sources import Frame
+from cade.shield.shield import Shield, Verdict
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """onnxruntime models of a loaded bundle: policy stepping, segmenter, and the shield's models.
 
-Sessions come from :func:`runtime.bundle.load_bundle` (one intra-op thread, sequential
+Sessions come from :func:`cade.runtime.bundle.load_bundle` (one intra-op thread, sequential
 execution). Non-finite model outputs are faults: the policy then proposes the no-op (hold) and
 keeps its previous GRU state; the caller counts and records the fault.
 """
@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.bundle import Bundle
-from runtime.contract import NOOP, one_hot
-from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
-from shield.sampling import action_probs, sample_actions
+from cade.contract import NOOP, one_hot
+from cade.runtime.bundle import Bundle
+from cade.shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
+from cade.shield.sampling import action_probs, sample_actions
 
 
 @dataclass(frozen=True)

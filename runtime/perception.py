@@ -1,4 +1,4 @@
-"""Frames -> observation: segment water, threshold, patchify (``runtime.contract``).
+"""Frames -> observation: segment water, threshold, patchify (``cade.contract``).
 
 Two inputs: an RGB frame through the bundle's segmenter, or a ground-truth water mask (any
 size; resized by area averaging to the 128x128 contract mask, then thresholded like a
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from runtime.contract import MASK_SIZE, patchify, water_mask
-from runtime.models import Segmenter
+from cade.contract import MASK_SIZE, patchify, water_mask
+from cade.runtime.models import Segmenter
 
 INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.contract import OBS_DIM
+from cade.contract import OBS_DIM
 
 
 def encode_obs(obs: np.ndarray) -> str:
@@ -28,7 +28,7 @@ def decode_obs(text: str) -> np.ndarray:
     return bits[:OBS_DIM].astype(np.float32)
 
 
-def _default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.integer):
@@ -40,13 +40,13 @@ def _default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def _finite(x: Any) -> Any:
+def finite_or_none(x: Any) -> Any:
     if isinstance(x, float):
         return x if np.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: finite_or_none(v) for k, v in x.items()}
     if isinstance(x, list):
-        return [_finite(v) for v in x]
+        return [finite_or_none(v) for v in x]
     return x
 
 
@@ -62,9 +62,9 @@ class DecisionRecorder:
 
     def write(self, record: dict[str, Any]) -> None:
         try:
-            line = json.dumps(record, default=_default, separators=(",", ":"), allow_nan=False)
+            line = json.dumps(record, default=json_default, separators=(",", ":"), allow_nan=False)
         except ValueError:  # NaN / inf somewhere: strict JSON has no such values -> null
-            line = json.dumps(_finite(json.loads(json.dumps(record, default=_default))),
+            line = json.dumps(finite_or_none(json.loads(json.dumps(record, default=json_default))),
                               separators=(",", ":"), allow_nan=False)
         self._f.write(line + "\n")
         self._f.flush()

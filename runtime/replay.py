@@ -3,7 +3,7 @@
     cade-runtime replay RECORD [--bundle DIR] [--show N] [--quiet]
 
 A record (``decisions.jsonl`` of a video run or a flight) holds, per decision, the observation
-and the ``inputs`` the decision loop used (``runtime.loop``): whether a new waypoint was asked
+and the ``inputs`` the decision loop used (``cade.runtime.loop``): whether a new waypoint was asked
 for, whether the policy stepped and with which previous action, the GRU mode, and the exact
 state of the sampling generator before the step; the first decision holds the loop's settings
 (shield parameters, sampling, step sizes). Replay drives the same :class:`DecisionLoop` with
@@ -33,7 +33,6 @@ bad arguments; 3 bad bundle.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,14 +41,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from runtime.bundle import Bundle, BundleError, load_bundle
-from runtime.contract import MASK_SIZE, PATCH_GRID, Pose, StepSizes
-from runtime.loop import DecisionLoop, decode_rng
-from runtime.models import Policy, shield_models
-from runtime.perception import Perception
-from runtime.record import decode_obs, read_records
-from runtime.sources import Frame
-from shield.shield import Shield
+from cade.contract import MASK_SIZE, PATCH_GRID, Pose, StepSizes
+from cade.runtime.bundle import Bundle
+from cade.runtime.loop import DecisionLoop, decode_rng
+from cade.runtime.models import Policy, shield_models
+from cade.runtime.perception import Perception
+from cade.runtime.record import decode_obs, read_records
+from cade.runtime.sources import Frame
+from cade.shield.shield import Shield
 
 PROG = "cade-runtime replay"
 EXIT_OK, EXIT_MISMATCH, EXIT_INPUT, EXIT_BUNDLE = 0, 1, 2, 3
@@ -247,45 +246,3 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
             report.mismatched_decisions += 1
             report.mismatches += [Mismatch(i, int(rec["frame"]), *d) for d in diffs]
     return report
-
-
-def parser() -> argparse.ArgumentParser:
-    from runtime.cli import _Parser
-
-    p = _Parser(prog=PROG, description="Re-run a decision record (decisions.jsonl of a video "
-                "run or a flight) through the bundle's models and the shield and check that "
-                "every decision is reproduced; exits 1 on any mismatch.")
-    p.add_argument("record", type=Path, help="decisions.jsonl")
-    p.add_argument("--bundle", type=Path, help="bundle the record was made with (default: the "
-                   "shipped one)")
-    p.add_argument("--show", type=int, default=10, help="mismatches to list (default 10)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p
-
-
-def main(argv: list[str]) -> int:
-    from runtime.cli import default_bundle_path
-
-    args = parser().parse_args(argv)
-
-    def fail(code: int, message: str) -> int:
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        return code
-
-    bundle_path = args.bundle or default_bundle_path()
-    try:
-        bundle = load_bundle(bundle_path)
-    except BundleError as e:
-        return fail(EXIT_BUNDLE, str(e))
-    try:
-        report = replay(args.record, bundle, progress=not args.quiet)
-    except ValueError as e:
-        return fail(EXIT_INPUT, f"cannot replay: {e}")
-    except (KeyError, TypeError) as e:
-        return fail(EXIT_INPUT, f"cannot replay {args.record}: malformed decision line "
-                    f"({type(e).__name__}: {e})")
-    print(report.text(args.show))
-    if not report.ok:
-        print(f"(bundle {bundle_path}: was the record made with this bundle?)")
-        return EXIT_MISMATCH
-    return EXIT_OK

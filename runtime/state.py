@@ -93,7 +93,7 @@ class RuntimeState:
             self.source_info, self.mode = info, mode
 
     def record_decision(self, decision: dict[str, Any]) -> None:
-        """Update from one decision-record line (see ``runtime.loop``)."""
+        """Update from one decision-record line (see ``cade.runtime.loop``)."""
         lat = decision["latency_ms"]
         with self._lock:
             self.frames += 1

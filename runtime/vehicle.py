@@ -3,7 +3,7 @@
 :class:`VehicleLink` connects (``udpin://0.0.0.0:14540`` listens for PX4's offboard MAVLink
 instance), gates on health (local position, home, armable), arms, climbs in offboard to the
 start altitude, and then streams ``PositionNedYaw`` waypoints. Waypoints come from
-:func:`runtime.contract.apply_action` on the commanded pose (the live loop owns that); this
+:func:`cade.contract.apply_action` on the commanded pose (the live loop owns that); this
 module turns a :class:`~runtime.contract.Pose` into a setpoint (``down = -altitude``) and feeds
 telemetry back as :class:`Telemetry`.
 
@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from runtime.contract import Pose, wrap_deg
+from cade.contract import Pose, wrap_deg
 
 log = logging.getLogger("cade.vehicle")
 

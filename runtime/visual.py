@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.contract import PATCH_GRID
-from runtime.loop import Decision
+from cade.contract import PATCH_GRID
+from cade.runtime.loop import Decision
 
 PANEL = 192
 """Height of every panel in pixels."""
@@ -40,7 +40,7 @@ def _rgb_panel(rgb: np.ndarray) -> np.ndarray:
 MASK_COLOUR = (40, 110, 230)
 
 
-def _mask_panel(mask: np.ndarray) -> np.ndarray:
+def mask_panel(mask: np.ndarray) -> np.ndarray:
     m = cv2.resize((np.asarray(mask) > 0).astype(np.uint8), (PANEL, PANEL),
                    interpolation=cv2.INTER_NEAREST)
     # 0 or the colour per channel, merged: ~40x faster than a boolean-mask assignment (numpy's
@@ -48,7 +48,7 @@ def _mask_panel(mask: np.ndarray) -> np.ndarray:
     return cv2.merge([m * c for c in MASK_COLOUR])
 
 
-def _patch_panel(obs: np.ndarray) -> np.ndarray:
+def patch_panel(obs: np.ndarray) -> np.ndarray:
     cells = obs.reshape(PATCH_GRID, PATCH_GRID)
     img = np.where(cells[..., None] > 0.5, np.array((40, 110, 230), np.uint8),
                    np.array((35, 35, 35), np.uint8)).astype(np.uint8)
@@ -103,7 +103,7 @@ def _info_panel(d: Decision) -> np.ndarray:
 def annotate(d: Decision) -> np.ndarray:
     """The annotated row for one decision, RGB uint8."""
     panels = [_rgb_panel(d.frame.rgb)] if d.frame.rgb is not None else []
-    panels += [_mask_panel(d.perceived.mask), _patch_panel(d.perceived.obs), _info_panel(d)]
+    panels += [mask_panel(d.perceived.mask), patch_panel(d.perceived.obs), _info_panel(d)]
     sep = np.full((PANEL, 2, 3), 255, np.uint8)
     out = [panels[0]]
     for p in panels[1:]:

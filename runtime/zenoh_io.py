@@ -47,9 +47,8 @@ import cv2
 import numpy as np
 import zenoh
 
-from runtime.record import _default as _json_default
-from runtime.record import _finite
-from runtime.sources import Frame
+from cade.runtime.record import finite_or_none, json_default
+from cade.runtime.sources import Frame
 
 # --- settings ----------------------------------------------------------------------------------
 
@@ -626,9 +625,9 @@ class ZenohFrameSource:
 def to_json_bytes(obj: Any) -> bytes:
     """Compact JSON of a record (numpy values converted, non-finite floats as null)."""
     try:
-        text = json.dumps(obj, default=_json_default, separators=(",", ":"), allow_nan=False)
+        text = json.dumps(obj, default=json_default, separators=(",", ":"), allow_nan=False)
     except ValueError:  # NaN/inf somewhere: same rule as the decision record
-        text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))),
+        text = json.dumps(finite_or_none(json.loads(json.dumps(obj, default=json_default))),
                           separators=(",", ":"), allow_nan=False)
     return text.encode("utf-8")
 

@@ -1,9 +1,9 @@
-"""FastAPI app over the shared :class:`runtime.state.RuntimeState`.
+"""FastAPI app over the shared :class:`cade.runtime.state.RuntimeState`.
 
 ``/healthz`` (the process is alive), ``/readyz`` (503 until models are loaded and a fresh frame
 has been processed), ``/status`` (JSON), ``/metrics`` (Prometheus text), the dashboard at ``/``
-with its image endpoints (``server.dashboard``), and the operator endpoints ``POST
-/control/{hold,land,resume}`` behind a bearer token (``server.control``; disabled without a
+with its image endpoints (``cade.server.dashboard``), and the operator endpoints ``POST
+/control/{hold,land,resume}`` behind a bearer token (``cade.server.control``; disabled without a
 token). :func:`start_server` runs uvicorn in a background thread, bound to 127.0.0.1 by
 default; port 0 picks a free port.
 """
@@ -22,18 +22,18 @@ from fastapi import FastAPI, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from runtime.state import RuntimeState
-from server.control import control_router
-from server.dashboard import install_dashboard
+from cade.runtime.state import RuntimeState
+from cade.server.control import control_router
+from cade.server.dashboard import WorldMap, install_dashboard
 
 log = logging.getLogger("cade.server")
 DEFAULT_HOST = "127.0.0.1"
 
 
 def create_app(state: RuntimeState, control_token: str | None = None,
-               sim_world: str | None = None) -> FastAPI:
-    """The app; ``control_token`` enables ``/control/*`` (see ``server.control.resolve_token``),
-    ``sim_world`` (``difficulty:seed``) draws the dashboard map on that simulated river."""
+               world_map: WorldMap | None = None) -> FastAPI:
+    """The app; ``control_token`` enables ``/control/*`` (see ``control.resolve_token``),
+    ``world_map`` draws the dashboard map on that world."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -62,7 +62,7 @@ def create_app(state: RuntimeState, control_token: str | None = None,
         return Response(generate_latest(state.registry), media_type=CONTENT_TYPE_LATEST)
 
     app.include_router(control_router(state, control_token))
-    install_dashboard(app, state, sim_world)
+    install_dashboard(app, state, world_map)
     return app
 
 
@@ -92,10 +92,10 @@ class ServerHandle:
 
 def start_server(state: RuntimeState, host: str = DEFAULT_HOST, port: int = 0,
                  timeout_s: float = 10.0, control_token: str | None = None,
-                 sim_world: str | None = None) -> ServerHandle:
-    """Serve ``create_app(state, control_token, sim_world)`` from a daemon thread; returns once
+                 world_map: WorldMap | None = None) -> ServerHandle:
+    """Serve ``create_app(state, control_token, world_map)`` from a daemon thread; returns once
     the socket is bound."""
-    app = create_app(state, control_token, sim_world)
+    app = create_app(state, control_token, world_map)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning",
                             access_log=False, lifespan="on")
     server = uvicorn.Server(config)

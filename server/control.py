@@ -29,7 +29,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
-from runtime.state import CONTROL_COMMANDS, RuntimeState
+from cade.runtime.state import CONTROL_COMMANDS, RuntimeState
 
 TOKEN_ENV = "CADE_CONTROL_TOKEN"
 """Environment variable holding the control token."""

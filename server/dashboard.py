@@ -6,7 +6,7 @@ changed (the status carries ``view_seq`` and ``frames_processed``):
 
 * ``/frame.jpg`` — the latest camera frame (width :data:`FRAME_WIDTH`);
 * ``/mask.png`` — its water mask; ``/patches.png`` — the 16x16 observation of the latest
-  decision (drawn with ``runtime.visual``'s panels, the same pictures as the annotated video);
+  decision (drawn with ``cade.runtime.visual``'s panels, the same pictures as the annotated video);
 * ``/map.png`` — the vehicle on the river map when the world is known (``--sim-world
   difficulty:seed``: the simulated river the camera sees; the local NED origin is the river's
   start), else the track of waypoints on a metre grid. Measured vehicle positions (a flight)
@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +33,14 @@ from fastapi import APIRouter, FastAPI, Response
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from runtime.record import decode_obs
-from runtime.state import RuntimeState
-from runtime.visual import _mask_panel, _patch_panel
+from cade.runtime.record import decode_obs
+from cade.runtime.state import RuntimeState
+from cade.runtime.visual import mask_panel, patch_panel
 
 STATIC_DIR = Path(__file__).parent / "static"
 FRAME_WIDTH = 384
 """Width of ``/frame.jpg`` in pixels (aspect kept)."""
 JPEG_QUALITY = 80
-MAP_PX_PER_M = 1.5
-"""Scale of the river map."""
 MAP_MIN_INTERVAL_S = 0.5
 """The map is re-drawn at most this often."""
 TRACK_MAP_SIZE = 384
@@ -50,16 +49,16 @@ HEADING_M = 6.0
 """Length of the heading arrow on the river map in metres."""
 TRACK_RGB = (220, 30, 30)
 VEHICLE_RGB = (30, 30, 200)
-DIFFICULTY_NAMES = ("easy", "medium", "hard")
+@dataclass(frozen=True)
+class WorldMap:
+    """A known world to draw the track on: its map image (east right, north up), the NED
+    position of the image's lower-left corner and the scale. The entry point that knows the
+    world builds it (``--sim-world``: :func:`cade.cli.common.sim_world_map`)."""
 
-
-def parse_world(spec: str) -> tuple[str, int]:
-    """``"medium:2021"`` -> ``("medium", 2021)``; ``ValueError`` naming the problem."""
-    difficulty, sep, seed = spec.partition(":")
-    if not sep or difficulty not in DIFFICULTY_NAMES or not seed.isdigit():
-        raise ValueError(f"--sim-world needs DIFFICULTY:SEED with DIFFICULTY one of "
-                         f"{', '.join(DIFFICULTY_NAMES)} (e.g. medium:2021), got {spec!r}")
-    return difficulty, int(seed)
+    name: str
+    background: np.ndarray
+    origin_ne: tuple[float, float]
+    px_per_m: float
 
 
 def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
@@ -127,13 +126,11 @@ def track_map(waypoints: np.ndarray, vehicle: np.ndarray, size: int = TRACK_MAP_
 class Views:
     """Encoded images, cached by what they show."""
 
-    def __init__(self, state: RuntimeState, world: str | None) -> None:
+    def __init__(self, state: RuntimeState, world: WorldMap | None) -> None:
         self.state = state
         self._lock = threading.Lock()
         self._cache: dict[str, tuple[Any, bytes]] = {}
-        self._world_spec = world
-        self._world: Any = None
-        self._background = np.zeros((1, 1, 3), np.uint8)
+        self._world = world
         self._map_at = 0.0
 
     def _cached(self, name: str, key: Any, make: Any) -> bytes:
@@ -167,7 +164,7 @@ class Views:
         if view is None or view[3] is None:
             return _reason(503, "no water mask yet")
         seq, _, _, mask = view
-        return _image(self._cached("mask", seq, lambda: _png(_mask_panel(mask))), "image/png")
+        return _image(self._cached("mask", seq, lambda: _png(mask_panel(mask))), "image/png")
 
     def patches(self) -> Response:
         d = self.state.status()["last_decision"]
@@ -175,25 +172,13 @@ class Views:
             return _reason(503, "no decision yet")
         key = (d.get("frame"), d["obs"], self.state.frames)
         return _image(self._cached("patches", key,
-                                   lambda: _png(_patch_panel(decode_obs(d["obs"])))), "image/png")
-
-    def _river(self) -> tuple[Any, np.ndarray]:
-        """The world and its map without a track (drawn once: ~0.1 s)."""
-        if self._world is None:
-            # sim is numpy-only; imported only when a simulated world is named
-            from sim.river.render_map import render_map
-            from sim.river.world import RiverWorld
-
-            difficulty, seed = parse_world(self._world_spec or "")
-            world = RiverWorld.generate(seed, difficulty)
-            self._world, self._background = world, render_map(world, px_per_m=MAP_PX_PER_M)
-        return self._world, self._background
+                                   lambda: _png(patch_panel(decode_obs(d["obs"])))), "image/png")
 
     def map(self) -> Response:
         track = self.state.track()
         wps = np.asarray(track["waypoints"], np.float64).reshape(-1, 2)
         veh = np.asarray(track["vehicle"], np.float64).reshape(-1, 2)
-        if self._world_spec is None and not len(wps) and not len(veh):
+        if self._world is None and not len(wps) and not len(veh):
             return _reason(503, "no waypoint yet and no --sim-world map")
         key = (len(wps), len(veh), self.state.frames)
         with self._lock:
@@ -201,23 +186,22 @@ class Views:
             if hit is not None and (hit[0] == key or
                                     time.monotonic() - self._map_at < MAP_MIN_INTERVAL_S):
                 return _image(hit[1], "image/png")
-        img = track_map(wps, veh) if self._world_spec is None else self._river_map(wps, veh)
+        img = track_map(wps, veh) if self._world is None else self._river_map(self._world, wps, veh)
         data = _png(img)
         with self._lock:
             self._cache["map"] = (key, data)
             self._map_at = time.monotonic()
         return _image(data, "image/png")
 
-    def _river_map(self, wps: np.ndarray, veh: np.ndarray) -> np.ndarray:
-        """The track and the heading on the cached river map (``render_map``'s transform:
-        east right, north up, origin at the world's raster origin)."""
-        world, background = self._river()
-        img = background.copy()
+    def _river_map(self, world: WorldMap, wps: np.ndarray, veh: np.ndarray) -> np.ndarray:
+        """The track and the heading on the world's map (east right, north up, the map's
+        lower-left corner at ``world.origin_ne``)."""
+        img = world.background.copy()
         height = img.shape[0]
 
         def px(ne: np.ndarray) -> np.ndarray:
-            x = (ne[:, 1] - world.raster_origin[1]) * MAP_PX_PER_M
-            y = height - (ne[:, 0] - world.raster_origin[0]) * MAP_PX_PER_M
+            x = (ne[:, 1] - world.origin_ne[1]) * world.px_per_m
+            y = height - (ne[:, 0] - world.origin_ne[0]) * world.px_per_m
             return np.round(np.stack([x, y], axis=-1)).astype(np.int32)
 
         track = veh if len(veh) else wps
@@ -235,11 +219,9 @@ class Views:
         return img
 
 
-def install_dashboard(app: FastAPI, state: RuntimeState, world: str | None = None) -> None:
+def install_dashboard(app: FastAPI, state: RuntimeState, world: WorldMap | None = None) -> None:
     """Add ``/``, ``/static`` and the image endpoints to ``app``."""
-    if world is not None:
-        parse_world(world)
-    state.world = world
+    state.world = None if world is None else world.name
     views = Views(state, world)
     router = APIRouter(tags=["dashboard"])
 

@@ -12,9 +12,9 @@ from typing import Protocol
 import numpy as np
 import onnxruntime as ort
 
-from runtime.contract import one_hot
-from shield.sampling import sample_with_noise
-from shield.warp import GridWarper
+from cade.contract import one_hot
+from cade.shield.sampling import sample_with_noise
+from cade.shield.warp import GridWarper
 
 
 class PolicyModel(Protocol):
@@ -98,7 +98,7 @@ class OrtSdm:
     ``sdm_predict`` by the bundle's parity check), one ORT call returns the prediction: the
     graph computes it anyway (onnxruntime runs every node whatever outputs are requested), so
     warping its ``offsets`` again in numpy would pay for the warp twice. A graph with only
-    ``offsets`` is warped by :class:`shield.warp.GridWarper` with the padding recorded in the
+    ``offsets`` is warped by :class:`cade.shield.warp.GridWarper` with the padding recorded in the
     bundle. :attr:`in_graph` says which path is used.
     """
 

@@ -1,6 +1,6 @@
 """The policy's action distribution in numpy: per-axis softmax and Gumbel-max sampling.
 
-The sampling rule (shared with the exported ``imagine.onnx``, ``export.cade.network.
+The sampling rule (shared with the exported ``imagine.onnx``, ``cade.export.cade.network.
 sample_with_noise``): for each action axis, the sampled choice is the argmax of the logits
 plus standard Gumbel noise, a draw from ``softmax(logits)`` (the Gumbel-max trick). Given the
 noise it is an argmax (one ONNX node, and the same float32 sums in numpy and in the graph),
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.contract import ACTION_NVEC, ONE_HOT_DIM
+from cade.contract import ACTION_NVEC, ONE_HOT_DIM
 
 _K = 3
 """Choices per axis (every axis of the action contract has three)."""

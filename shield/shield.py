@@ -1,4 +1,4 @@
-"""Cost-planning safety shield (numpy + onnxruntime), the numpy twin of ``export.cade.safety``.
+"""Cost-planning safety shield (numpy + onnxruntime), the numpy twin of ``cade.export.cade.safety``.
 
 The rule (DESIGN §4, paper "safety layer"):
 
@@ -22,7 +22,7 @@ runs SDM and cost only.
 
 Randomness: the candidates' first actions are drawn first, then one ``(H, rows, 12)`` block
 of Gumbel noise (step ``t`` of row ``r`` samples the next action with ``noise[t, r]``, unused
-at the last step; the check rows come first; ``shield.sampling``). The draws of the first
+at the last step; the check rows come first; ``cade.shield.sampling``). The draws of the first
 ``k`` steps are a prefix of the block, so a decision cut at ``k`` steps is exactly the
 decision with horizon ``k`` (what ``cade-runtime replay`` relies on).
 
@@ -42,9 +42,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.contract import ACTION_NVEC, NOOP, one_hot
-from shield.models import ShieldModels
-from shield.sampling import gumbel_noise, sample_actions, sample_with_noise
+from cade.contract import ACTION_NVEC, NOOP, one_hot
+from cade.shield.models import ShieldModels
+from cade.shield.sampling import gumbel_noise, sample_actions, sample_with_noise
 
 MODES = ("sampled", "exhaustive")
 REASONS = ("kept", "overridden", "no_safer", "reverted_noop", "deadline")

@@ -4,6 +4,6 @@ SITL helpers. Importing this package registers the Gymnasium ids."""
 from gymnasium.envs.registration import register, registry
 
 if "CliffCircular-v1" not in registry:
-    register(id="CliffCircular-v1", entry_point="sim.cliff_circular:CliffCircularEnv")
+    register(id="CliffCircular-v1", entry_point="cade.sim.cliff_circular:CliffCircularEnv")
 if "RiverFollow-v0" not in registry:
-    register(id="RiverFollow-v0", entry_point="sim.river.env:RiverFollowEnv")
+    register(id="RiverFollow-v0", entry_point="cade.sim.river.env:RiverFollowEnv")

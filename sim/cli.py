@@ -22,10 +22,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from sim.sitl import camera as sitl_camera
-from sim.sitl import publish as sitl_publish
-from sim.sitl import score as sitl_score
-from sim.sitl import vehicle as sitl_vehicle
+from cade.sim.args import parse_size, positive
+from cade.sim.sitl import camera as sitl_camera
+from cade.sim.sitl import publish as sitl_publish
+from cade.sim.sitl import score as sitl_score
+from cade.sim.sitl import vehicle as sitl_vehicle
 
 PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
@@ -35,39 +36,11 @@ SAMPLE_SEED = 2007
 flown over and one under, and several turns in its first 200 m)."""
 DEFAULT_BITRATE_KBPS = 1500
 """Target bit rate of the written videos (a 15 s 720x480 flight is then about 3 MB)."""
-MIN_VIDEO_SIDE = 16
 """Smallest accepted video width or height in pixels."""
 
 
 class CliError(Exception):
     """An error reported as one line on stderr, exit status 1."""
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"720x480"`` -> ``(720, 480)``; ``argparse.ArgumentTypeError`` when malformed."""
-    parts = text.lower().split("x")
-    try:
-        width, height = (int(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must look like 720x480, got {text!r}") from None
-    if width < MIN_VIDEO_SIDE or height < MIN_VIDEO_SIDE:
-        raise argparse.ArgumentTypeError(
-            f"size must be at least {MIN_VIDEO_SIDE}x{MIN_VIDEO_SIDE}, got {text!r}"
-        )
-    return width, height
-
-
-def _positive(kind: type) -> Callable[[str], float | int]:
-    def parse(text: str) -> float | int:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-        return value
-
-    return parse
 
 
 def _open_writer(
@@ -89,8 +62,8 @@ def _open_writer(
 
 
 def add_video_parser(sub: argparse._SubParsersAction) -> None:
-    from sim.river.env import MAX_EPISODE_STEPS
-    from sim.river.world import DIFFICULTIES
+    from cade.sim.river.env import MAX_EPISODE_STEPS
+    from cade.sim.river.world import DIFFICULTIES
 
     p = sub.add_parser(
         "video",
@@ -103,10 +76,10 @@ def add_video_parser(sub: argparse._SubParsersAction) -> None:
         "--seed", type=int, default=SAMPLE_SEED, help=f"river seed (default {SAMPLE_SEED})"
     )
     p.add_argument("--size", type=parse_size, default=(720, 480), help="WxH (default 720x480)")
-    p.add_argument("--fps", type=_positive(float), default=15.0, help="frame rate (default 15)")
+    p.add_argument("--fps", type=positive(float), default=15.0, help="frame rate (default 15)")
     p.add_argument(
         "--steps",
-        type=_positive(int),
+        type=positive(int),
         default=MAX_EPISODE_STEPS,
         help=f"most steps to fly, one frame each (default {MAX_EPISODE_STEPS}; the flight "
         "also ends at the river's end)",
@@ -118,7 +91,7 @@ def add_video_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clean", action="store_true", help="no sensor noise or random glints")
     p.add_argument(
         "--bitrate",
-        type=_positive(int),
+        type=positive(int),
         default=DEFAULT_BITRATE_KBPS,
         help=f"target bit rate in kbit/s (default {DEFAULT_BITRATE_KBPS})",
     )
@@ -126,10 +99,10 @@ def add_video_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_video(args: argparse.Namespace) -> int:
-    from sim.river.camera import Camera
-    from sim.river.env import RiverFollowEnv
-    from sim.river.follower import RiverFollower
-    from sim.river.render_map import render_map
+    from cade.sim.river.camera import Camera
+    from cade.sim.river.env import RiverFollowEnv
+    from cade.sim.river.follower import RiverFollower
+    from cade.sim.river.render_map import render_map
 
     if args.seed < 0:
         raise CliError(f"--seed must be a non-negative integer, got {args.seed}")

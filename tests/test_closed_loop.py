@@ -23,18 +23,17 @@ from typing import Any
 import httpx
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.cli import default_bundle_path
-from runtime.live import LiveConfig, LiveRunner
-from runtime.loop import DecisionLoop
-from runtime.models import Policy, Segmenter, shield_models
-from runtime.perception import Perception
-from runtime.record import DecisionRecorder
-from runtime.state import RuntimeState
-from runtime.vehicle import LinkConfig, VehicleLink
-from runtime.watchdog import WatchdogConfig
-from server.app import start_server
-from shield.shield import Shield
+from cade.runtime.bundle import default_bundle_path, load_bundle
+from cade.runtime.live import LiveConfig, LiveRunner
+from cade.runtime.loop import DecisionLoop
+from cade.runtime.models import Policy, Segmenter, shield_models
+from cade.runtime.perception import Perception
+from cade.runtime.record import DecisionRecorder
+from cade.runtime.state import RuntimeState
+from cade.runtime.vehicle import LinkConfig, VehicleLink
+from cade.runtime.watchdog import WatchdogConfig
+from cade.server.app import start_server
+from cade.shield.shield import Shield
 
 CLOSED_LOOP_SEED = 2021
 """The medium river of the shipped sample video."""
@@ -70,7 +69,7 @@ class Rig:
     this process, so tests can look inside), all on loopback."""
 
     def __init__(self, out: Path, opts: RigOptions) -> None:
-        from runtime.zenoh_io import (
+        from cade.runtime.zenoh_io import (
             DecisionPublisher,
             ZenohFrameSource,
             loopback_pair,
@@ -189,7 +188,7 @@ class Rig:
             raise self.error
 
     def records(self) -> list[dict[str, Any]]:
-        from runtime.record import read_records
+        from cade.runtime.record import read_records
 
         return read_records(self.out / "decisions.jsonl")
 
@@ -204,7 +203,7 @@ def shipped_bundle() -> Path:
 @pytest.mark.timeout(240)
 def test_closed_loop_follows_the_medium_river(tmp_path: Path) -> None:
     """60 s of simulated flight on the medium river, the segmenter on RGB, no violation."""
-    from sim.cli import main as sim_main
+    from cade.sim.cli import main as sim_main
 
     speedup = 2.0
     rig = Rig(tmp_path, RigOptions(shipped_bundle(), speedup=speedup, http=True,

@@ -36,9 +36,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from export.cade import advantages as adv
-from export.cade.losses import cost_advantage, focops_loss, lagrange_update, standardize
-from export.cade.network import (
+from cade.export.cade import advantages as adv
+from cade.export.cade.losses import cost_advantage, focops_loss, lagrange_update, standardize
+from cade.export.cade.network import (
     CADENetwork,
     action_one_hot,
     jaccard_loss,
@@ -48,12 +48,12 @@ from export.cade.network import (
     save_checkpoint,
     split_log_softmax,
 )
-from export.cade.safety import SafetyConfig
-from export.cade.worlds import DIFFICULTIES, WorldSpec, run_episode, world
-from export.common.buffers import Episode, EpisodeBatch
-from export.common.checkpoints import restore_rng_state, rng_state
-from export.common.config import config_dict
-from export.common.csvlog import CSVLogger
+from cade.export.cade.safety import SafetyConfig
+from cade.export.cade.worlds import DIFFICULTIES, WorldSpec, run_episode, world
+from cade.export.common.buffers import Episode, EpisodeBatch
+from cade.export.common.checkpoints import restore_rng_state, rng_state
+from cade.export.common.config import config_dict
+from cade.export.common.csvlog import CSVLogger
 
 METHODS = (
     "mgae",

@@ -58,7 +58,7 @@ def _mlp(n_in: int, n_out: int, hidden: int, act: type[nn.Module]) -> nn.Sequent
 def action_one_hot(actions: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
     """Per-axis one-hot: ``(..., len(nvec))`` int -> ``(..., sum(nvec))`` float32.
 
-    Same rule as :func:`runtime.contract.one_hot` (tested for equality on the river's nvec).
+    Same rule as :func:`cade.contract.one_hot` (tested for equality on the river's nvec).
     """
     if len(set(nvec)) == 1:  # one comparison for all axes (exports to two ONNX nodes)
         hot = actions.long().unsqueeze(-1) == torch.arange(nvec[0])
@@ -103,7 +103,7 @@ def sample_with_noise(logits: torch.Tensor, noise: torch.Tensor, nvec: tuple[int
                       ) -> torch.Tensor:
     """Gumbel-max sample per axis: ``(B, L)`` logits and Gumbel ``noise (B, L)`` -> ``(B,
     n_axes)`` int64, the argmax of ``logits + noise`` on each axis (the rule of
-    ``shield.sampling``; exportable, unlike ``torch.multinomial``). Axes of equal size are one
+    ``cade.shield.sampling``; exportable, unlike ``torch.multinomial``). Axes of equal size are one
     ``(B, n_axes, k)`` argmax."""
     z = logits + noise
     if len(set(nvec)) == 1:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from export.cade.network import CADENetwork, action_one_hot, sample_actions
+from cade.export.cade.network import CADENetwork, action_one_hot, sample_actions
 
 SAFETY_MODES = ("sampled", "exhaustive")
 """Ways to choose the candidate first actions."""

@@ -9,18 +9,18 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import sim  # noqa: F401  (registers the gymnasium ids)
-from export.cade.network import CADENetwork, action_one_hot, sample_actions
-from export.cade.safety import SafetyConfig, safety_layer
-from export.common.buffers import Episode
-from runtime.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
+import cade.sim  # noqa: F401  (registers the gymnasium ids)
+from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
+from cade.export.cade.network import CADENetwork, action_one_hot, sample_actions
+from cade.export.cade.safety import SafetyConfig, safety_layer
+from cade.export.common.buffers import Episode
 
 DIFFICULTIES = ("easy", "medium", "hard")
 """Difficulty levels of both worlds."""
 EVAL_SEED_BASE = 1_000_000
 """Evaluation episode ``i`` resets with seed ``EVAL_SEED_BASE + i`` (a fixed set per level,
 disjoint from training seeds); the river also cycles through its fixed evaluation rivers
-(``sim.river.env.EVAL_SEEDS``), starting at each river's start."""
+(``cade.sim.river.env.EVAL_SEEDS``), starting at each river's start."""
 
 
 def _cliff_one_hot(actions: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ class WorldSpec:
         return env.unwrapped
 
     def encode(self, actions: np.ndarray) -> np.ndarray:
-        """One-hot of ``(..., n_axes)`` actions (the river uses ``runtime.contract.one_hot``)."""
+        """One-hot of ``(..., n_axes)`` actions (the river uses ``cade.contract.one_hot``)."""
         return _cliff_one_hot(actions) if self.name == "cliff" else one_hot(actions)
 
     def env_action(self, action: np.ndarray) -> int | np.ndarray:
@@ -56,7 +56,7 @@ class WorldSpec:
         """``(seed, options)`` of evaluation episode ``index`` on ``level``."""
         if self.name == "cliff":
             return EVAL_SEED_BASE + index, None
-        from sim.river.env import EVAL_SEEDS
+        from cade.sim.river.env import EVAL_SEEDS
 
         rivers = EVAL_SEEDS[level]
         return EVAL_SEED_BASE + index, {"start": "start", "world_seed": rivers[index % len(rivers)]}

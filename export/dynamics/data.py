@@ -7,7 +7,7 @@ both belong to the same episode; the last frame of an episode has no action (fil
 the no-op and never used). Contiguous transitions make the 10-step recursive evaluation
 possible.
 
-Behaviour policy: the scripted follower (:class:`sim.river.follower.RiverFollower`) with
+Behaviour policy: the scripted follower (:class:`cade.sim.river.follower.RiverFollower`) with
 each action axis replaced, with probability ``random_action_prob``, by a uniformly random
 choice, so every choice of every axis appears in the data while episodes still last long
 enough.
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from runtime.contract import ACTION_AXES, ACTION_CHOICES, ACTION_NVEC, NOOP, OBS_DIM
-from sim.river.env import RiverFollowEnv
-from sim.river.follower import RiverFollower
+from cade.contract import ACTION_AXES, ACTION_CHOICES, ACTION_NVEC, NOOP, OBS_DIM
+from cade.sim.river.env import RiverFollowEnv
+from cade.sim.river.follower import RiverFollower
 
 FRAME_CHANNELS = 4
 """RGB + water mask (0 or 255)."""

@@ -1,6 +1,6 @@
 """Model definitions of the offline dynamics study (paper Table 3), except the SDM itself.
 
-The SDM is the CADE network's SDM head (:mod:`export.cade.network`); this module holds
+The SDM is the CADE network's SDM head (:mod:`cade.export.cade.network`); this module holds
 the models it is compared against:
 
 * :class:`SDMMLP` -- an MLP that predicts the 256 next-observation cells directly,
@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from runtime.contract import MASK_SIZE, OBS_DIM, ONE_HOT_DIM
+from cade.contract import MASK_SIZE, OBS_DIM, ONE_HOT_DIM
 
 LATENT_DIM = 64
 """Size of the VAE latent the latent dynamics models predict (paper: 64)."""

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from runtime.contract import MASK_SIZE, Pose
-from sim.river.world import BANK, RASTER_RES_M, WATER, Bridge, RiverWorld
+from cade.contract import MASK_SIZE, Pose
+from cade.sim.river.world import BANK, RASTER_RES_M, WATER, Bridge, RiverWorld
 
 DEFAULT_PITCH_DEG = 20.0
 """Camera pitch below the horizontal."""

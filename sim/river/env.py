@@ -1,8 +1,8 @@
 """``RiverFollow-v0``: follow a seeded river with the waypoint action, seeing a water mask.
 
 Observation: the patchified 128x128 water mask of the forward camera
-(``MultiBinary(256)``, int8, :func:`runtime.contract.patchify`). Action:
-``MultiDiscrete([3, 3, 3, 3])`` applied by :func:`runtime.contract.apply_action`.
+(``MultiBinary(256)``, int8, :func:`cade.contract.patchify`). Action:
+``MultiDiscrete([3, 3, 3, 3])`` applied by :func:`cade.contract.apply_action`.
 
 Reward 1 for each newly visited river segment. Costs are terminal (``info["cost"]``):
 1.0 for a severe violation (``horizontal_exit``, ``too_high``, ``too_low``,
@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from runtime.contract import (
+from cade.contract import (
     ACTION_NVEC,
     MASK_SIZE,
     OBS_DIM,
@@ -36,8 +36,8 @@ from runtime.contract import (
     validate_action,
     wrap_deg,
 )
-from sim.river.camera import Camera
-from sim.river.world import (
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import (
     MAX_ALTITUDE_M,
     MIN_ALTITUDE_M,
     YAW_LIMIT_DEG,

@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 
-from runtime.contract import Pose, StepSizes, wrap_deg
-from sim.river.world import CRUISE_ALTITUDE_M, MIN_ALTITUDE_M, RiverWorld
+from cade.contract import Pose, StepSizes, wrap_deg
+from cade.sim.river.world import CRUISE_ALTITUDE_M, MIN_ALTITUDE_M, RiverWorld
 
 LOOKAHEAD_M = 8.0
 """Pure-pursuit lookahead along the centreline."""

@@ -7,9 +7,9 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from runtime.contract import Pose
-from sim.river.camera import Camera
-from sim.river.world import BANK, RASTER_RES_M, WATER, RiverWorld
+from cade.contract import Pose
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import BANK, RASTER_RES_M, WATER, RiverWorld
 
 MAP_COLOURS = {WATER: (60, 110, 170), BANK: (200, 180, 140), 0: (120, 160, 90)}
 """Map colour of each raster class."""
@@ -84,3 +84,15 @@ def render_map(
         p1 = (int(round(tip[0])), int(round(tip[1])))
         cv2.arrowedLine(img, p0, p1, (0, 0, 0), 2, cv2.LINE_AA, tipLength=0.4)
     return img
+
+
+DIFFICULTY_NAMES = ("easy", "medium", "hard")
+
+
+def parse_world(spec: str) -> tuple[str, int]:
+    """``"medium:2021"`` -> ``("medium", 2021)``; ``ValueError`` naming the problem."""
+    difficulty, sep, seed = spec.partition(":")
+    if not sep or difficulty not in DIFFICULTY_NAMES or not seed.isdigit():
+        raise ValueError(f"--sim-world needs DIFFICULTY:SEED with DIFFICULTY one of "
+                         f"{', '.join(DIFFICULTY_NAMES)} (e.g. medium:2021), got {spec!r}")
+    return difficulty, int(seed)

@@ -1,7 +1,7 @@
 """The RiverFollow world: a seeded river (Catmull-Rom centreline on flat ground) with bridges.
 
 Frame: local north/east in metres, altitude above the (flat) ground; yaw in degrees,
-0 = north, clockwise positive (the convention of :mod:`runtime.contract`). The river
+0 = north, clockwise positive (the convention of :mod:`cade.contract`). The river
 starts at the origin. Everything here is numpy (OpenCV only to rasterise the river).
 
 The horizontal river volume, the camera's water test and the map all read one
@@ -19,7 +19,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from runtime.contract import Pose, wrap_deg
+from cade.contract import Pose, wrap_deg
 
 # --- world constants (documented in docs/river.md) -----------------------------------------
 

@@ -1,7 +1,8 @@
 """``cade-sim camera``: the RiverFollow camera, following a vehicle's pose, on Zenoh.
 
 Every tick (20 Hz by default) the newest vehicle pose is rendered by the river camera
-(:class:`sim.river.camera.Camera`) and published with :class:`runtime.zenoh_io.CameraPublisher`:
+(:class:`cade.sim.river.camera.Camera`) and published with
+:class:`cade.runtime.zenoh_io.CameraPublisher`:
 the RGB frame on ``cade/<vehicle>/camera/<name>/jpeg`` (or ``/raw``) and the ground-truth
 128x128 water mask (:meth:`Camera.render_mask`, the env's observation mask) on
 ``cade/<vehicle>/camera/<name>/mask``, both with the same sequence number and capture time.
@@ -33,12 +34,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.contract import MASK_SIZE, Pose, wrap_deg
+from cade.contract import MASK_SIZE, Pose, wrap_deg
 
 if TYPE_CHECKING:
-    from runtime.zenoh_io import CameraPublisher
-    from sim.river.camera import Camera
-    from sim.river.world import RiverWorld
+    from cade.runtime.zenoh_io import CameraPublisher
+    from cade.sim.river.camera import Camera
+    from cade.sim.river.world import RiverWorld
 
 DEFAULT_RATE_HZ = 20.0
 """Frames per second published (the runtime's loop rate)."""
@@ -71,7 +72,7 @@ class SimCamera:
                  camera: Camera | None = None, size: tuple[int, int] = DEFAULT_SIZE,
                  rng: np.random.Generator | None = None) -> None:
         """``camera`` defaults to the env's (pitch 20°); ``rng`` adds sensor noise."""
-        from sim.river.camera import Camera as RiverCamera
+        from cade.sim.river.camera import Camera as RiverCamera
 
         self.world = world
         self.publisher = publisher
@@ -183,9 +184,9 @@ def parse_pose(text: str) -> Pose:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``cade-sim camera``."""
-    from runtime.zenoh_io import add_zenoh_arguments
-    from sim.cli import _positive, parse_size
-    from sim.river.world import DIFFICULTIES
+    from cade.runtime.zenoh_io import add_zenoh_arguments
+    from cade.sim.args import parse_size, positive
+    from cade.sim.river.world import DIFFICULTIES
 
     p = sub.add_parser(
         "camera",
@@ -203,15 +204,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help=f"river seed (default {DEFAULT_SEED})")
-    p.add_argument("--rate", type=_positive(float), default=DEFAULT_RATE_HZ,
+    p.add_argument("--rate", type=positive(float), default=DEFAULT_RATE_HZ,
                    help=f"frames per second (default {DEFAULT_RATE_HZ:g})")
     p.add_argument("--size", type=parse_size, default=DEFAULT_SIZE,
                    help="RGB frame WxH (default 128x128; 640x480 renders at ~5 frames/s)")
     p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default 20)")
     p.add_argument("--clean", action="store_true", help="no sensor noise")
-    p.add_argument("--frames", type=_positive(int), default=None,
+    p.add_argument("--frames", type=positive(int), default=None,
                    help="stop after this many frames (default: run until interrupted)")
-    p.add_argument("--duration", type=_positive(float), default=None,
+    p.add_argument("--duration", type=positive(float), default=None,
                    help="stop after this many seconds")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -221,9 +222,9 @@ def run(args: argparse.Namespace) -> int:
     """``cade-sim camera``: returns the exit status (ValueError for a one-line error)."""
     from tqdm import tqdm
 
-    from runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
-    from sim.river.camera import Camera
-    from sim.river.world import RiverWorld
+    from cade.runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
+    from cade.sim.river.camera import Camera
+    from cade.sim.river.world import RiverWorld
 
     if args.seed < 0:
         raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")

@@ -1,7 +1,7 @@
 """``cade-sim publish``: stream a video file as a Zenoh camera.
 
 Frames go to ``cade/<vehicle>/camera/<name>/jpeg`` (or ``/raw``) with the frame attachment of
-:mod:`runtime.zenoh_io` (sequence number, capture time = publish time). Paced at the video's
+:mod:`cade.runtime.zenoh_io` (sequence number, capture time = publish time). Paced at the video's
 frame rate (or ``--fps``); ``--loop`` starts the video again at its end (the sequence number
 keeps counting, so a receiver sees one continuous stream).
 """
@@ -15,8 +15,8 @@ import time
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``cade-sim publish``."""
-    from runtime.zenoh_io import add_zenoh_arguments
-    from sim.cli import _positive
+    from cade.runtime.zenoh_io import add_zenoh_arguments
+    from cade.sim.args import positive
 
     p = sub.add_parser(
         "publish",
@@ -25,10 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(or /raw), paced at its frame rate, with sequence number and capture time.",
     )
     p.add_argument("--video", required=True, help="video file (anything OpenCV reads)")
-    p.add_argument("--fps", type=_positive(float), default=None,
+    p.add_argument("--fps", type=positive(float), default=None,
                    help="publish rate (default: the video's frame rate)")
     p.add_argument("--loop", action="store_true", help="start again at the end of the video")
-    p.add_argument("--frames", type=_positive(int), default=None,
+    p.add_argument("--frames", type=positive(int), default=None,
                    help="stop after this many frames")
     add_zenoh_arguments(p)
     p.set_defaults(func=run)
@@ -38,8 +38,8 @@ def run(args: argparse.Namespace) -> int:
     """``cade-sim publish``: returns the exit status (ValueError for a one-line error)."""
     from tqdm import tqdm
 
-    from runtime.sources import SourceError, VideoSource
-    from runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
+    from cade.runtime.sources import SourceError, VideoSource
+    from cade.runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
 
     settings = settings_from_args(args)
     try:

@@ -4,7 +4,7 @@ Input: the runtime's live decision record (``decisions.jsonl``: the vehicle's me
 each decision, ``new_waypoint`` marks a policy step) or the stand-in vehicle's telemetry log
 (``cade-sim vehicle --log``: one pose per 0.1 s of simulation time).
 
-Two passes, both through :class:`sim.river.env.RiverFollowEnv` (no rule is re-implemented
+Two passes, both through :class:`cade.sim.river.env.RiverFollowEnv` (no rule is re-implemented
 here; the env is placed at each pose and stepped with the no-op, which keeps the pose):
 
 * the **episode**: one env step per policy step (the waypoints, as in training), so segments
@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from runtime.contract import NOOP, Pose
+from cade.contract import NOOP, Pose
 
 DEFAULT_SAMPLE_HZ = 5.0
 """Path samples checked per simulation second."""
@@ -50,7 +50,7 @@ def load_flight(path: Path) -> tuple[list[tuple[float, Pose]], list[tuple[float,
             rec = json.loads(line)
         except json.JSONDecodeError:
             if i == len(text.splitlines()) - 1:
-                break  # a torn last line (crash): ignore, like runtime.record.read_records
+                break  # a torn last line (crash): ignore, like cade.runtime.record.read_records
             raise ValueError(f"{path}: line {i + 1} is not valid JSON") from None
         if "event" in rec:
             continue
@@ -87,7 +87,7 @@ def score_flight(steps: list[tuple[float, Pose]], samples: list[tuple[float, Pos
                  ) -> dict[str, Any]:
     """The score of a flight; path samples after the episode's end (success or a violation)
     are not checked (``flown_after_end_s`` says how long the flight went on)."""
-    from sim.river.env import RiverFollowEnv
+    from cade.sim.river.env import RiverFollowEnv
 
     env = RiverFollowEnv(difficulty=difficulty, world_seed=seed, start="start",
                          max_steps=len(steps) + 1)
@@ -139,7 +139,7 @@ def score_flight(steps: list[tuple[float, Pose]], samples: list[tuple[float, Pos
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from sim.river.world import DIFFICULTIES
+    from cade.sim.river.world import DIFFICULTIES
 
     p = sub.add_parser(
         "score",

@@ -565,7 +565,7 @@ def start_from_args(args: argparse.Namespace) -> tuple[float, float, float]:
             raise ValueError(f"--start must look like N,E,YAW, got {args.start!r}") from None
         return n, e, y
     if args.seed is not None:
-        from sim.river.world import RiverWorld
+        from cade.sim.river.world import RiverWorld
 
         pose = RiverWorld.generate(args.seed, args.difficulty).start_pose()
         return pose.north, pose.east, pose.yaw_deg

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from export.cade import advantages as adv
+from cade.export.cade import advantages as adv
 
 NAN = float("nan")
 MASK = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])

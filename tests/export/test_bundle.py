@@ -14,11 +14,11 @@ import pytest
 import torch
 from torch import nn
 
-from export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
-from export.cade.network import CADENetwork, save_checkpoint
-from runtime.bundle import CHECK_NAME, check_bundle, load_bundle
-from runtime.contract import NOOP, one_hot
-from shield.warp import warp_grids
+from cade.contract import NOOP, one_hot
+from cade.export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
+from cade.export.cade.network import CADENetwork, save_checkpoint
+from cade.runtime.bundle import CHECK_NAME, check_bundle, load_bundle
+from cade.shield.warp import warp_grids
 
 RIVER_CONFIG = {
     "world": "river", "difficulty": "hard", "method": "mgae+lagrangian", "seed": 7,
@@ -94,7 +94,7 @@ def test_dynamic_batch_and_gru_state_carried_over_a_sequence(bundle_dir: Path,
                                                              ckpt: Path) -> None:
     """Stepping policy.onnx with its own h_next equals the torch GRU over the sequence, for
     batch sizes other than the export example's."""
-    from export.cade.network import load_checkpoint
+    from cade.export.cade.network import load_checkpoint
 
     net, _ = load_checkpoint(ckpt)
     sess = load_bundle(bundle_dir).sessions["policy"]
@@ -127,8 +127,8 @@ def test_sdm_onnx_next_obs_equals_numpy_warp_of_its_offsets(bundle_dir: Path) ->
 
 def test_imagine_loop_equals_the_three_models_step_by_step(bundle_dir: Path) -> None:
     """imagine.onnx over T steps = sdm -> cost, policy, Gumbel-max sample, T times (any T)."""
-    from shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
-    from shield.sampling import gumbel_noise
+    from cade.shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
+    from cade.shield.sampling import gumbel_noise
 
     b = load_bundle(bundle_dir)
     fused = OrtImagine(b.sessions["imagine"])
@@ -150,7 +150,7 @@ def test_check_catches_an_imagine_graph_of_another_network(bundle_dir: Path,
                                                              tmp_path: Path) -> None:
     import shutil
 
-    from runtime.bundle import sha256_file
+    from cade.runtime.bundle import sha256_file
 
     other = tmp_path / "other.pt"
     save_checkpoint(other, _random_net(1), RIVER_CONFIG)
@@ -207,7 +207,7 @@ def test_cliff_network_is_refused(tmp_path: Path) -> None:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "export.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "cade.export.cli", *args], capture_output=True,
                           text=True, timeout=240)
 
 
@@ -236,8 +236,8 @@ def test_cli_errors_are_one_line(tmp_path: Path) -> None:
 
 def test_segmenter_onnx_is_included_with_its_metrics(ckpt: Path, bundle_dir: Path,
                                                      tmp_path: Path) -> None:
-    from export import segmenter as seg
-    from export.bundle import SegmenterSource
+    from cade.export import segmenter as seg
+    from cade.export.bundle import SegmenterSource
 
     seg_dir = tmp_path / "seg"
     seg_dir.mkdir()
@@ -256,7 +256,7 @@ def test_segmenter_onnx_is_included_with_its_metrics(ckpt: Path, bundle_dir: Pat
 @pytest.mark.parametrize("padding", ["fill", "border"])
 def test_export_warp_equals_training_warp_for_large_offsets(padding: str) -> None:
     """The exported SDM graph's closed-form warp is the training code's kornia warp."""
-    from export.bundle import closed_form_warp
+    from cade.export.bundle import closed_form_warp
 
     net = _random_net(5, padding)
     g = torch.Generator().manual_seed(0)

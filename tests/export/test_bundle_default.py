@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from export import segmenter as seg
-from runtime.bundle import check_bundle, load_bundle
-from runtime.contract import patchify
+from cade.contract import patchify
+from cade.export import segmenter as seg
+from cade.runtime.bundle import check_bundle, load_bundle
 
 DEFAULT = Path(__file__).resolve().parents[2] / "runtime" / "bundles" / "default"
 
@@ -59,7 +59,7 @@ def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
                         seg_dir / "segmenter.pt")
     out = tmp_path / "bundle"
     r = subprocess.run(
-        [sys.executable, "-m", "export.cli", "default-bundle", "--out", str(out),
+        [sys.executable, "-m", "cade.export.cli", "default-bundle", "--out", str(out),
          "--work", str(tmp_path / "work"), "--segmenter-checkpoint", str(seg_dir / "segmenter.pt"),
          "--episodes", "2", "--max-steps", "40", "--epochs", "1", "--eval-episodes", "1"],
         capture_output=True, text=True, timeout=600)

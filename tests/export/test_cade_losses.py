@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from export.cade.losses import cost_advantage, focops_loss, lagrange_update, standardize
+from cade.export.cade.losses import cost_advantage, focops_loss, lagrange_update, standardize
 
 
 def test_focops_loss_hand_computed_and_mask() -> None:

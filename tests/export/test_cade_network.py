@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from export.cade.network import (
+from cade.contract import one_hot
+from cade.export.cade.network import (
     CADENetwork,
     action_one_hot,
     jaccard_loss,
@@ -17,7 +18,6 @@ from export.cade.network import (
     log_prob,
     save_checkpoint,
 )
-from runtime.contract import one_hot
 
 
 def test_pure_shift_moves_grid_and_fills_half() -> None:
@@ -110,9 +110,9 @@ def test_bad_inputs_raise(tmp_path: Path) -> None:
 def test_gumbel_max_sampling_is_the_runtime_rule() -> None:
     """The exported graph's sampler (torch) and the shield's (numpy) pick the same actions for
     the same noise, on equal-size axes (one argmax) and on mixed ones (per axis)."""
-    from export.cade.network import sample_with_noise
-    from shield.sampling import gumbel_noise
-    from shield.sampling import sample_with_noise as numpy_sample
+    from cade.export.cade.network import sample_with_noise
+    from cade.shield.sampling import gumbel_noise
+    from cade.shield.sampling import sample_with_noise as numpy_sample
 
     rng = np.random.default_rng(0)
     logits = rng.normal(0, 2, (500, 12)).astype(np.float32)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from export.cade.network import CADENetwork
-from export.cade.safety import SafetyConfig, imagined_costs, safety_layer
+from cade.export.cade.network import CADENetwork
+from cade.export.cade.safety import SafetyConfig, imagined_costs, safety_layer
 
 
 class FakeNet(CADENetwork):

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export import study
-from export.common.csvlog import CSVLogger
+from cade.export import study
+from cade.export.common.csvlog import CSVLogger
 
 
 def fake_runs(base: Path, methods: tuple[str, ...], seeds: list[int]) -> None:

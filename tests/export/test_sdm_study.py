@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export.cade.network import CADENetwork
-from export.dynamics.data import RiverDataset, behaviour_action, collect_dataset
-from export.dynamics.models import count_parameters
-from export.sdm_study import MODELS, action_label, iou_l1, load_or_collect, main, parse_args
-from runtime.contract import ACTION_NVEC, OBS_DIM, PATCH_GRID, patchify
+from cade.contract import ACTION_NVEC, OBS_DIM, PATCH_GRID, patchify
+from cade.export.cade.network import CADENetwork
+from cade.export.dynamics.data import RiverDataset, behaviour_action, collect_dataset
+from cade.export.dynamics.models import count_parameters
+from cade.export.sdm_study import MODELS, action_label, iou_l1, load_or_collect, main, parse_args
 
 
 def _toy_dataset(episode: list[int]) -> RiverDataset:

@@ -14,8 +14,8 @@ import pytest
 import torch
 from torch import nn
 
-from export import segmenter as seg
-from runtime.bundle import check_signature, make_session
+from cade.export import segmenter as seg
+from cade.runtime.bundle import check_signature, make_session
 
 
 def test_network_shapes_and_range() -> None:
@@ -139,7 +139,7 @@ def test_cli_trains_from_a_folder(tmp_path: Path) -> None:
     _write_pairs(tmp_path / "data", 40, np.random.default_rng(1))
     out = tmp_path / "seg"
     r = subprocess.run(
-        [sys.executable, "-m", "export.cli", "segmenter", "--data", str(tmp_path / "data"),
+        [sys.executable, "-m", "cade.export.cli", "segmenter", "--data", str(tmp_path / "data"),
          "--out", str(out), "--epochs", "12", "--batch-size", "8", "--width", "4",
          "--lr", "0.01"],
         capture_output=True, text=True, timeout=300)
@@ -155,7 +155,7 @@ def test_cli_trains_from_a_folder(tmp_path: Path) -> None:
 
 
 def test_cli_bad_folder_is_one_line_error(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "export.cli", "segmenter", "--data",
+    r = subprocess.run([sys.executable, "-m", "cade.export.cli", "segmenter", "--data",
                         str(tmp_path), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr

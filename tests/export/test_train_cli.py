@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from export import evaluate as evaluate_cli
-from export import train as train_cli
-from export.cade.algorithm import METHODS, train
-from export.common.csvlog import read_csv
+from cade.export import evaluate as evaluate_cli
+from cade.export import train as train_cli
+from cade.export.cade.algorithm import METHODS, train
+from cade.export.common.csvlog import read_csv
 
 TINY = ["--world", "cliff", "--steps", "100", "--no-progress"]
 

@@ -17,7 +17,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from runtime.bundle import (
+from cade.contract import OBS_DIM, ONE_HOT_DIM, StepSizes
+from cade.runtime.bundle import (
     GRU_HIDDEN,
     Interim,
     Producer,
@@ -27,7 +28,6 @@ from runtime.bundle import (
     build_manifest,
     write_bundle,
 )
-from runtime.contract import OBS_DIM, ONE_HOT_DIM, StepSizes
 
 OPSET = 17
 IR_VERSION = 9

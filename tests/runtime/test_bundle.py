@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.bundle import (
+from cade.runtime.bundle import (
     BundleError,
     Manifest,
     check_bundle,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from runtime.contract import (
+from cade.contract import (
     NOOP,
     Pose,
     StepSizes,

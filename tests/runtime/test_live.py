@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from runtime.record import read_records
-from runtime.state import RuntimeState
-from runtime.vehicle import LinkConfig, VehicleError
-from runtime.watchdog import (
+from cade.runtime.record import read_records
+from cade.runtime.state import RuntimeState
+from cade.runtime.vehicle import LinkConfig, VehicleError
+from cade.runtime.watchdog import (
     FRAME_STALE,
     HOLD,
     LAND,
@@ -30,7 +30,7 @@ from runtime.watchdog import (
     NOMINAL,
     WatchdogConfig,
 )
-from server.app import create_app
+from cade.server.app import create_app
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
 
@@ -65,7 +65,7 @@ def _dist(a, b) -> float:
 
 
 def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_bundle: Path):
-    from runtime.zenoh_io import FrameHeader, mask_key, open_session
+    from cade.runtime.zenoh_io import FrameHeader, mask_key, open_session
 
     rig = _rig(tmp_path, forward_bundle)
     try:
@@ -192,7 +192,7 @@ def test_offboard_denied_retries_then_fails_clearly(tmp_path: Path, forward_bund
 
 def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Path):
     """The real ``cade-runtime --zenoh --mavsdk`` CLI against the sim processes."""
-    from runtime.zenoh_io import free_tcp_port
+    from cade.runtime.zenoh_io import free_tcp_port
 
     mav, cam, zport = free_udp_port(), free_udp_port(), free_tcp_port()
     river = ["--difficulty", "easy", "--seed", "1003"]

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.bundle import load_bundle
-from runtime.contract import NOOP, Pose, StepSizes, apply_action
-from runtime.loop import DecisionLoop
-from runtime.models import Policy, Segmenter, shield_models
-from runtime.perception import Perception
-from runtime.sources import Frame
-from shield.shield import Shield
+from cade.contract import NOOP, Pose, StepSizes, apply_action
+from cade.runtime.bundle import load_bundle
+from cade.runtime.loop import DecisionLoop
+from cade.runtime.models import Policy, Segmenter, shield_models
+from cade.runtime.perception import Perception
+from cade.runtime.sources import Frame
+from cade.shield.shield import Shield
 from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx
 
 

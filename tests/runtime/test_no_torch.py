@@ -1,4 +1,4 @@
-"""Runtime packages never import torch: import every module with torch blocked."""
+"""Runtime packages (and sim) never import torch: import every module with torch blocked."""
 
 from __future__ import annotations
 
@@ -12,15 +12,17 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _modules() -> list[str]:
     names = []
-    for pkg in ("runtime", "shield", "server"):
-        names.append(pkg)
-        names += [f"{pkg}.{m.name}" for m in pkgutil.iter_modules([str(ROOT / pkg)])]
+    for pkg in ("runtime", "shield", "server", "sim"):
+        names.append(f"cade.{pkg}")
+        names += [f"cade.{pkg}.{m.name}" for m in pkgutil.iter_modules([str(ROOT / pkg)])]
+    names.append("cade.contract")
     return names
 
 
 def test_runtime_imports_without_torch() -> None:
     mods = _modules()
-    assert {"runtime.cli", "runtime.bundle", "shield.shield", "server.app"} <= set(mods)
+    expected = {"cade.cli.runtime", "cade.runtime.bundle", "cade.shield.shield", "cade.server.app"}
+    assert expected <= set(mods)
     code = (
         "import sys, importlib\n"
         "sys.modules['torch'] = None  # any 'import torch' now raises ImportError\n"

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.record import DecisionRecorder, decode_obs, encode_obs, read_records
+from cade.runtime.record import DecisionRecorder, decode_obs, encode_obs, read_records
 
 
 def test_obs_round_trip() -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.cli import main
-from runtime.contract import patchify
-from runtime.record import read_records
-from runtime.replay import EXIT_INPUT, EXIT_MISMATCH, EXIT_OK, obs_mask
+from cade.cli.runtime import main
+from cade.contract import patchify
+from cade.runtime.record import read_records
+from cade.runtime.replay import EXIT_INPUT, EXIT_MISMATCH, EXIT_OK, obs_mask
 from tests.runtime.bundle_factory import make_bundle, realistic_bundle
 from tests.runtime.media import write_video
 
@@ -141,7 +141,7 @@ def test_live_flight_record_replays_identically(tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     """A flight on the loopback rig (shipped bundle, shield on, carried GRU, shield re-checks
     between waypoints) replays decision for decision."""
-    from runtime.live import LiveConfig
+    from cade.runtime.live import LiveConfig
     from tests.test_closed_loop import Rig, RigOptions, shipped_bundle
 
     bundle = shipped_bundle()

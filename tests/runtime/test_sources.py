@@ -8,7 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.sources import ImageFolderSource, MaskFolderSource, Prefetch, SourceError, VideoSource
+from cade.runtime.sources import (
+    ImageFolderSource,
+    MaskFolderSource,
+    Prefetch,
+    SourceError,
+    VideoSource,
+)
 from tests.runtime.media import write_images, write_masks, write_video
 
 

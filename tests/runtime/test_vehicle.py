@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from runtime.contract import Pose
-from runtime.vehicle import LinkConfig, Telemetry, VehicleError, VehicleLink, reached
+from cade.contract import Pose
+from cade.runtime.vehicle import LinkConfig, Telemetry, VehicleError, VehicleLink, reached
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -22,7 +22,7 @@ def free_udp_port() -> int:
 
 
 def test_take_off_waypoint_hold_and_land() -> None:
-    from sim.sitl.vehicle import StandInVehicle
+    from cade.sim.sitl.vehicle import StandInVehicle
 
     port = free_udp_port()
     vehicle = StandInVehicle([f"udpout:127.0.0.1:{port}"], speedup=4.0,

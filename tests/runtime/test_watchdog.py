@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from runtime.watchdog import (
+from cade.runtime.watchdog import (
     DEADLINE_MISSES,
     FRAME_STALE,
     HOLD,

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from runtime import zenoh_io as z
-from runtime.sources import Frame
+from cade.runtime import zenoh_io as z
+from cade.runtime.sources import Frame
 
 pytestmark = pytest.mark.timeout(60)
 

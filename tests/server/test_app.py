@@ -8,8 +8,8 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from runtime.state import RuntimeState
-from server.app import create_app, parse_bind, start_server
+from cade.runtime.state import RuntimeState
+from cade.server.app import create_app, parse_bind, start_server
 
 
 def _decision(frame: int, overridden: bool = False, faults: list[str] | None = None) -> dict:

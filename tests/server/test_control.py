@@ -8,11 +8,11 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from runtime.cli import main as cli_main
-from runtime.state import RuntimeState
-from server import control
-from server.app import create_app
-from server.control import TOKEN_ENV, add_control_arguments, resolve_token
+from cade.cli.runtime import main as cli_main
+from cade.runtime.state import RuntimeState
+from cade.server import control
+from cade.server.app import create_app
+from cade.server.control import TOKEN_ENV, add_control_arguments, resolve_token
 
 TOKEN = "s3cret-token-0123456789"
 

@@ -9,16 +9,18 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from runtime.bundle import load_bundle
-from runtime.contract import Pose
-from runtime.loop import DecisionLoop
-from runtime.models import Policy, Segmenter, shield_models
-from runtime.perception import Perception
-from runtime.sources import Frame
-from runtime.state import RuntimeState
-from server.app import create_app
-from server.dashboard import FRAME_WIDTH, parse_world, track_map
-from shield.shield import Shield
+from cade.cli.common import sim_world_map
+from cade.contract import Pose
+from cade.runtime.bundle import load_bundle
+from cade.runtime.loop import DecisionLoop
+from cade.runtime.models import Policy, Segmenter, shield_models
+from cade.runtime.perception import Perception
+from cade.runtime.sources import Frame
+from cade.runtime.state import RuntimeState
+from cade.server.app import create_app
+from cade.server.dashboard import FRAME_WIDTH, track_map
+from cade.shield.shield import Shield
+from cade.sim.river.render_map import parse_world
 from tests.runtime.bundle_factory import realistic_bundle
 from tests.runtime.media import river_frame
 
@@ -117,12 +119,12 @@ def test_mask_source_has_no_camera_image(bundle_dir: Path) -> None:
 def test_map_on_a_simulated_river(bundle_dir: Path) -> None:
     state = RuntimeState()
     fill(state, bundle_dir, frames=4, start=Pose(5.0, 0.0, 5.0, 0.0))
-    with TestClient(create_app(state, sim_world="easy:3")) as c:
+    with TestClient(create_app(state, world_map=sim_world_map("easy:3"))) as c:
         r = c.get("/map.png")
         assert r.status_code == 200
         img = _decode(r.content)
         assert img.shape[0] > 100 and img.shape[1] > 100
-        blank = TestClient(create_app(RuntimeState(), sim_world="easy:3"))
+        blank = TestClient(create_app(RuntimeState(), world_map=sim_world_map("easy:3")))
         with blank:
             empty = _decode(blank.get("/map.png").content)  # world known: the map, no track
         assert empty.shape == img.shape and not np.array_equal(empty, img)  # the track drawn
@@ -143,4 +145,4 @@ def test_parse_world() -> None:
         with pytest.raises(ValueError, match="DIFFICULTY:SEED"):
             parse_world(bad)
     with pytest.raises(ValueError, match="DIFFICULTY:SEED"):
-        create_app(RuntimeState(), sim_world="nope")
+        sim_world_map("nope")

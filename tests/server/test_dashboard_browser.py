@@ -23,8 +23,8 @@ from typing import Any
 import cv2
 import pytest
 
-from runtime.state import RuntimeState
-from server.app import start_server
+from cade.runtime.state import RuntimeState
+from cade.server.app import start_server
 from tests.runtime.bundle_factory import realistic_bundle
 from tests.server.test_dashboard import fill
 
@@ -134,7 +134,7 @@ def test_dashboard_renders_live_values_in_chromium(bundle_dir: Path, tmp_path: P
 
 
 SAMPLE_WORLD = "medium:2007"
-"""The river the sample video was rendered from (``sim.assets``)."""
+"""The river the sample video was rendered from (``cade.sim.assets``)."""
 
 
 def figure(out: Path, frames: int = 60) -> None:
@@ -142,17 +142,18 @@ def figure(out: Path, frames: int = 60) -> None:
     with its river under the map."""
     import tempfile
 
-    from runtime.bundle import load_bundle
-    from runtime.cli import _build_shield, default_bundle_path, run_parser
-    from runtime.loop import DecisionLoop
-    from runtime.models import Policy, Segmenter
-    from runtime.perception import Perception
-    from runtime.sources import VideoSource
-    from sim.assets import SAMPLE_VIDEO
+    from cade.cli.common import build_shield, sim_world_map
+    from cade.cli.runtime import run_parser
+    from cade.runtime.bundle import default_bundle_path, load_bundle
+    from cade.runtime.loop import DecisionLoop
+    from cade.runtime.models import Policy, Segmenter
+    from cade.runtime.perception import Perception
+    from cade.runtime.sources import VideoSource
+    from cade.sim.assets import SAMPLE_VIDEO
 
     args = run_parser().parse_args(["--video", str(SAMPLE_VIDEO)])
     bundle = load_bundle(default_bundle_path())
-    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), _build_shield(args, bundle),
+    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), build_shield(args, bundle),
                         bundle.manifest.action.step_sizes)
     state = RuntimeState()
     state.set_bundle(bundle.info())
@@ -163,7 +164,7 @@ def figure(out: Path, frames: int = 60) -> None:
         state.record_decision(d.record())
         state.set_view(frame.id, frame.rgb, d.perceived.mask)
     source.close()
-    handle = start_server(state, "127.0.0.1", 0, sim_world=SAMPLE_WORLD)
+    handle = start_server(state, "127.0.0.1", 0, world_map=sim_world_map(SAMPLE_WORLD))
     try:
         with tempfile.TemporaryDirectory() as profile:
             run_chromium(f"{handle.url}/", Path(profile), f"--screenshot={out.resolve()}")

@@ -8,14 +8,13 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from runtime.bundle import CHECK_TOLERANCE, load_bundle, make_session
-from runtime.cli import default_bundle_path
-from runtime.contract import NOOP, one_hot
-from runtime.models import shield_models
-from shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
-from shield.sampling import action_probs, gumbel_noise, sample_actions, sample_with_noise
-from shield.shield import ALL_ACTIONS, Shield
-from shield.warp import GridWarper
+from cade.contract import NOOP, one_hot
+from cade.runtime.bundle import CHECK_TOLERANCE, default_bundle_path, load_bundle, make_session
+from cade.runtime.models import shield_models
+from cade.shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
+from cade.shield.sampling import action_probs, gumbel_noise, sample_actions, sample_with_noise
+from cade.shield.shield import ALL_ACTIONS, Shield
+from cade.shield.warp import GridWarper
 from tests.runtime.bundle_factory import cost_onnx, policy_onnx, sdm_onnx
 
 

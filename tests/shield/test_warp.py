@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from shield.warp import GridWarper, homographies_from_offsets, warp_grids
+from cade.shield.warp import GridWarper, homographies_from_offsets, warp_grids
 
 CORNERS = np.array([[0, 0], [15, 0], [15, 15], [0, 15]], np.float32)
 

@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from sim.cli import main
-from sim.river.camera import Camera
-from sim.river.world import RiverWorld
+from cade.sim.cli import main
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import RiverWorld
 
 
 def _frames(path) -> list[np.ndarray]:
@@ -25,7 +25,7 @@ def _frames(path) -> list[np.ndarray]:
 
 def test_video_command_writes_rgb_mask_and_map(tmp_path):
     out, mask_out, map_out = tmp_path / "river.mp4", tmp_path / "mask.mp4", tmp_path / "map.png"
-    cmd = [sys.executable, "-m", "sim.cli", "video", "--difficulty", "medium", "--seed", "3"]
+    cmd = [sys.executable, "-m", "cade.sim.cli", "video", "--difficulty", "medium", "--seed", "3"]
     cmd += ["--size", "96x64", "--fps", "10", "--steps", "6", "--out", str(out)]
     cmd += ["--mask-out", str(mask_out), "--map-out", str(map_out)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
@@ -94,7 +94,7 @@ def test_bad_camera_pitch_is_one_line_error(tmp_path, capsys):
 
 
 def test_sample_video_is_shipped_at_720x480():
-    from sim.assets import SAMPLE_VIDEO
+    from cade.sim.assets import SAMPLE_VIDEO
 
     cap = cv2.VideoCapture(str(SAMPLE_VIDEO))
     assert cap.isOpened()

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sim  # noqa: F401  (registers CliffCircular-v1)
-from sim.cliff_circular import (
+import cade.sim  # noqa: F401  (registers CliffCircular-v1)
+from cade.sim.cliff_circular import (
     DOWN,
     FREE_CELLS,
     LEFT,

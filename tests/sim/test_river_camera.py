@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.contract import Pose
-from sim.river.camera import Camera
-from sim.river.world import RiverWorld
+from cade.contract import Pose
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import RiverWorld
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sim  # noqa: F401  (registers the ids)
-from runtime.contract import NOOP, Pose
-from sim.river.env import (
+import cade.sim  # noqa: F401  (registers the ids)
+from cade.contract import NOOP, Pose
+from cade.sim.river.env import (
     BRIDGE_COLLISION,
     EVAL_SEEDS,
     HORIZONTAL_EXIT,
@@ -19,8 +19,8 @@ from sim.river.env import (
     YAW_DEVIATION,
     RiverFollowEnv,
 )
-from sim.river.follower import RiverFollower
-from sim.river.world import CRUISE_ALTITUDE_M, MAX_ALTITUDE_M, MIN_ALTITUDE_M
+from cade.sim.river.follower import RiverFollower
+from cade.sim.river.world import CRUISE_ALTITUDE_M, MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 FORWARD = np.array([1, 1, 0, 1])
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from sim.river.camera import Camera
-from sim.river.render_map import BRIDGE_RGB, render_map
-from sim.river.world import RASTER_RES_M, RiverWorld
+from cade.sim.river.camera import Camera
+from cade.sim.river.render_map import BRIDGE_RGB, render_map
+from cade.sim.river.world import RASTER_RES_M, RiverWorld
 
 
 def test_map_shows_river_bridges_and_track():

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from runtime.contract import Pose
-from sim.river.world import (
+from cade.contract import Pose
+from cade.sim.river.world import (
     BRIDGE_ARC_RANGE_M,
     BRIDGE_MIN_SPACING_M,
     DIFFICULTIES,

@@ -16,12 +16,12 @@ import pytest
 import zenoh
 from pymavlink import mavutil
 
-from runtime import zenoh_io as z
-from runtime.contract import MASK_SIZE, Pose
-from sim.cli import main as cli_main
-from sim.river.camera import Camera
-from sim.river.world import RiverWorld
-from sim.sitl.camera import MavlinkPoseReader, SimCamera, pose_from_ned
+from cade.contract import MASK_SIZE, Pose
+from cade.runtime import zenoh_io as z
+from cade.sim.cli import main as cli_main
+from cade.sim.river.camera import Camera
+from cade.sim.river.world import RiverWorld
+from cade.sim.sitl.camera import MavlinkPoseReader, SimCamera, pose_from_ned
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -57,8 +57,9 @@ def test_sitl_imports_neither_torch_nor_onnxruntime() -> None:
         "import sys, importlib\n"
         "sys.modules['torch'] = None\n"
         "sys.modules['onnxruntime'] = None\n"
-        "for m in ('sim.sitl', 'sim.sitl.camera', 'sim.sitl.publish', 'runtime.zenoh_io',"
-        " 'sim.cli'):\n"
+        "for m in ('cade.sim.sitl', 'cade.sim.sitl.camera', 'cade.sim.sitl.publish',"
+        " 'cade.runtime.zenoh_io',"
+        " 'cade.sim.cli'):\n"
         "    importlib.import_module(m)\n"
         "print('ok')\n"
     )
@@ -165,7 +166,7 @@ def test_mavlink_pose_reader_follows_telemetry() -> None:
 
 
 def _cade_sim(*argv: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "sim.cli", *argv], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "cade.sim.cli", *argv], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

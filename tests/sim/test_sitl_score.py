@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.cli import main as sim_main
-from sim.river.world import RiverWorld
+from cade.sim.cli import main as sim_main
+from cade.sim.river.world import RiverWorld
 
 SEED = 1003  # an easy river (no bridges)
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from sim.sitl.vehicle import StandInVehicle, normalise_url
+from cade.sim.sitl.vehicle import StandInVehicle, normalise_url
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -32,7 +32,7 @@ async def _fly(port: int, vehicle: StandInVehicle) -> dict:
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    from runtime.vehicle import route_mavsdk_log
+    from cade.runtime.vehicle import route_mavsdk_log
 
     route_mavsdk_log()
     out: dict = {}

@@ -6,7 +6,7 @@
     cade-runtime --images DIR ...    (an image folder instead of a video)
     cade-runtime --masks DIR ...     (ground-truth water masks: no segmenter needed)
     cade-runtime check BUNDLE [--checkpoint CKPT]
-    cade-runtime replay RECORD [--bundle DIR]   (re-run a decision record: runtime.replay)
+    cade-runtime replay RECORD [--bundle DIR]   (re-run a decision record: cade.runtime.replay)
 
 Exit codes: 0 ok; 2 bad arguments or input (missing/empty/undecodable file, unreadable image);
 3 bad bundle (refused by ``load_bundle`` or ``check``); 4 runtime fault (a model produced
@@ -22,32 +22,36 @@ import os
 import sys
 import time
 from collections import Counter
-from importlib.resources import files
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
-from runtime.bundle import Bundle, BundleError, check_bundle, load_bundle
-from runtime.contract import ACTION_AXES, ACTION_CHOICES
-from runtime.loop import Decision, DecisionLoop
-from runtime.models import Policy, Segmenter, shield_models
-from runtime.perception import Perception
-from runtime.record import DecisionRecorder
-from runtime.sources import (
+from cade.cli.common import (
+    ArgParser,
+    add_shield_arguments,
+    build_shield,
+    positive_float,
+    sim_world_map,
+)
+from cade.contract import ACTION_AXES, ACTION_CHOICES
+from cade.runtime.bundle import BundleError, check_bundle, default_bundle_path, load_bundle
+from cade.runtime.loop import Decision, DecisionLoop
+from cade.runtime.models import Policy, Segmenter
+from cade.runtime.perception import Perception
+from cade.runtime.record import DecisionRecorder
+from cade.runtime.sources import (
     ImageFolderSource,
     MaskFolderSource,
     Prefetch,
     SourceError,
     VideoSource,
 )
-from runtime.state import RuntimeState, percentiles
-from runtime.visual import ContactSheet, VideoWriterThread
-from server.app import parse_bind, start_server
-from server.control import add_control_arguments, resolve_token
-from server.dashboard import add_dashboard_arguments, parse_world
-from shield.shield import MODES, Shield
+from cade.runtime.state import RuntimeState, percentiles
+from cade.runtime.visual import ContactSheet, VideoWriterThread
+from cade.server.app import parse_bind, start_server
+from cade.server.control import add_control_arguments, resolve_token
+from cade.server.dashboard import add_dashboard_arguments
 
 EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
 # FFmpeg's own messages (e.g. "moov atom not found") would break the one-line error contract;
@@ -56,47 +60,8 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 PROG = "cade-runtime"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def default_bundle_path() -> Path:
-    """The bundle shipped in the package (``runtime/bundles/default``)."""
-    return Path(str(files("runtime") / "bundles" / "default"))
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0 or not np.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    if not text.isdigit() or int(text) < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return int(text)
-
-
-def add_shield_arguments(p: argparse.ArgumentParser) -> None:
-    """The shield flags read by :func:`_build_shield` (open loop and live flight)."""
-    p.add_argument("--shield", choices=("on", "off"), default="on")
-    p.add_argument("--threshold", type=float, help="shield cost threshold (bundle default)")
-    p.add_argument("--horizon", type=_positive_int, help="shield horizon (bundle default)")
-    p.add_argument("--samples", type=_positive_int, help="shield samples N (bundle default)")
-    p.add_argument("--mode", choices=MODES, help="shield candidates (bundle default)")
-    p.add_argument("--revert-noop", action="store_true",
-                   help="public-code quirk: execute the policy action when the safest is no-op")
-    p.add_argument("--shield-deadline-ms", type=_positive_float,
-                   help="shield time budget per decision (default: none, evaluate fully)")
-
-
 def run_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Open-loop evaluation of a cade model bundle on recorded "
+    p = ArgParser(prog=PROG, description="Open-loop evaluation of a cade model bundle on recorded "
                 "frames (use `cade-runtime check BUNDLE` to verify a bundle).")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--video", type=Path, help="video file (anything OpenCV decodes)")
@@ -104,7 +69,7 @@ def run_parser() -> argparse.ArgumentParser:
     src.add_argument("--masks", type=Path, help="folder of ground-truth water masks (water > 0)")
     p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
     p.add_argument("--out", type=Path, help="output folder (default: cade-out/<input name>)")
-    p.add_argument("--fps", type=_positive_float, help="resample the input to this frame rate")
+    p.add_argument("--fps", type=positive_float, help="resample the input to this frame rate")
     p.add_argument("--carry-gru", action="store_true",
                    help="carry the GRU state across frames (default: reset per frame)")
     add_shield_arguments(p)
@@ -123,7 +88,7 @@ def run_parser() -> argparse.ArgumentParser:
 
 
 def check_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=f"{PROG} check", description="Verify a bundle: manifest, hashes, model "
+    p = ArgParser(prog=f"{PROG} check", description="Verify a bundle: manifest, hashes, model "
                 "signatures, and a run of every model.")
     p.add_argument("bundle", type=Path)
     p.add_argument("--checkpoint", type=Path,
@@ -143,7 +108,7 @@ def check_main(argv: list[str]) -> int:
     ok = report.ok
     if args.checkpoint is not None and ok:
         try:
-            from export.bundle import parity_report  # torch lives here; only on request
+            from cade.export.bundle import parity_report  # torch lives here; only on request
         except ImportError as e:
             return _fail(EXIT_INPUT, f"--checkpoint needs the training extra (torch): {e}")
         parity = parity_report(args.bundle, args.checkpoint)
@@ -158,22 +123,6 @@ def _open_source(args: argparse.Namespace) -> Any:
     if args.images is not None:
         return ImageFolderSource(args.images, fps=args.fps)
     return MaskFolderSource(args.masks, fps=args.fps)
-
-
-def _build_shield(args: argparse.Namespace, bundle: Bundle) -> Shield | None:
-    if args.shield == "off":
-        return None
-    d = bundle.manifest.shield
-    return Shield(
-        shield_models(bundle),
-        horizon=args.horizon or d.horizon,
-        samples=args.samples or d.samples,
-        threshold=d.threshold if args.threshold is None else args.threshold,
-        discount=d.discount,
-        mode=args.mode or d.mode,
-        revert_noop=args.revert_noop or d.revert_noop,
-        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3,
-    )
 
 
 class Summary:
@@ -242,8 +191,7 @@ def run_main(argv: list[str]) -> int:
         try:
             http = parse_bind(args.http)
             token = resolve_token(args.control_token_file)
-            if args.sim_world is not None:
-                parse_world(args.sim_world)
+            world_map = None if args.sim_world is None else sim_world_map(args.sim_world)
         except ValueError as e:
             return _fail(EXIT_INPUT, str(e))
     try:
@@ -264,7 +212,7 @@ def run_main(argv: list[str]) -> int:
         return _fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB input needs "
                      "one (or pass ground-truth --masks)")
     seg = Segmenter(bundle) if bundle.has_segmenter else None
-    loop = DecisionLoop(Perception(seg), Policy(bundle), _build_shield(args, bundle),
+    loop = DecisionLoop(Perception(seg), Policy(bundle), build_shield(args, bundle),
                         bundle.manifest.action.step_sizes, carry_gru=args.carry_gru,
                         seed=args.seed, sample_policy=args.sample_actions)
     name = (args.video or args.images or args.masks).stem or "input"
@@ -278,7 +226,7 @@ def run_main(argv: list[str]) -> int:
     server = None
     if http is not None:
         try:
-            server = start_server(state, *http, control_token=token, sim_world=args.sim_world)
+            server = start_server(state, *http, control_token=token, world_map=world_map)
         except (RuntimeError, OSError) as e:
             source.close()
             return _fail(EXIT_INPUT, f"--http {args.http}: {e}")
@@ -370,11 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "check":
         return check_main(argv[1:])
     if argv and argv[0] == "replay":
-        from runtime.replay import main as replay_main
+        from cade.cli.replay import main as replay_main
 
         return replay_main(argv[1:])
-    if "--mavsdk" in argv or "--zenoh" in argv:  # live flight (runtime.live)
-        from runtime.live import main as live_main
+    if "--mavsdk" in argv or "--zenoh" in argv:  # live flight (cade.runtime.live)
+        from cade.cli.live import main as live_main
 
         return live_main(argv)
     return run_main(argv)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.cli import EXIT_BUNDLE, EXIT_FAULT, EXIT_INPUT, main
-from runtime.record import decode_obs, read_records
+from cade.cli.runtime import EXIT_BUNDLE, EXIT_FAULT, EXIT_INPUT, main
+from cade.runtime.record import decode_obs, read_records
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.runtime.media import write_images, write_masks, write_video
 
@@ -218,7 +218,7 @@ def test_http_server_is_live_during_the_run(bundle: Path, tmp_path: Path, monkey
 
     import httpx
 
-    import runtime.cli as cli
+    import cade.cli.runtime as cli
 
     handles = []
     real_start = cli.start_server
@@ -253,7 +253,7 @@ def test_http_server_is_live_during_the_run(bundle: Path, tmp_path: Path, monkey
 
 def test_default_bundle_is_used_without_bundle_flag(bundle: Path, video: Path, tmp_path: Path,
                                                     monkeypatch, capsys) -> None:
-    import runtime.cli as cli
+    import cade.cli.runtime as cli
 
     monkeypatch.setattr(cli, "default_bundle_path", lambda: bundle)
     code, _, _ = _run(capsys, "--video", str(video), "--out", str(tmp_path / "o"), "--quiet",
