@@ -16,12 +16,14 @@ def _modules() -> list[str]:
         names.append(f"cade.{pkg}")
         names += [f"cade.{pkg}.{m.name}" for m in pkgutil.iter_modules([str(ROOT / pkg)])]
     names.append("cade.contract")
+    names += [f"cade.cli.{m.name}" for m in pkgutil.iter_modules([str(ROOT / "cade" / "cli")])]
     return names
 
 
 def test_runtime_imports_without_torch() -> None:
     mods = _modules()
-    expected = {"cade.cli.runtime", "cade.runtime.bundle", "cade.shield.shield", "cade.server.app"}
+    expected = {"cade.cli.runtime", "cade.cli.live", "cade.runtime.bundle", "cade.shield.shield",
+                "cade.server.app"}
     assert expected <= set(mods)
     code = (
         "import sys, importlib\n"
