@@ -3,9 +3,11 @@
     cade-study advantages   [--steps N] [--seeds 1,2,3] [--episodes 30] [--jobs 2]
     cade-study cade-cliff   ...
     cade-study cade-river   ... [--methods mgae+lagrangian] [--update-mode batch]
+    cade-study ...          --ray [ADDRESS] [--cpus-per-trial 1]   (trials as Ray tasks)
 
 Each experiment trains every method on the medium level for each seed (``cade-train``, in
-parallel subprocesses, resumable), evaluates every checkpoint on easy / medium / hard
+parallel subprocesses, resumable; or as Ray tasks on a cluster with ``--ray``, see
+:mod:`cade.export.ray_runner`), evaluates every checkpoint on easy / medium / hard
 (``--episodes`` per level and seed, the fixed evaluation episodes of ``cade-eval``; the CADE
 experiments also with the safety layer at inference, rows marked ``+SL@eval``), adds a
 uniform-random policy as a reference row, and writes into ``--out/<world>-<N>k/``:
@@ -39,6 +41,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
+from cade.export import ray_runner  # noqa: E402
 from cade.export.cade.worlds import DIFFICULTIES, world  # noqa: E402
 from cade.export.common.config import read_config_file  # noqa: E402
 from cade.export.common.csvlog import read_csv  # noqa: E402
@@ -268,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         help="'off' skips the evaluations with the safety layer at inference",
     )
     p.add_argument("--out", type=Path, default=Path("runs/study"))
+    ray_runner.add_ray_arguments(p)
     ns = p.parse_args(argv)
     try:
         if ns.experiment not in EXPERIMENTS:
@@ -290,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"cade-study: error: {exc}", file=sys.stderr)
         return 2
+    if ns.ray is not None:  # Ray workers have their own working directories
+        ns.out = ns.out.resolve()
     base = ns.out / f"{exp.world}-{steps // 1000}k"
     base.mkdir(parents=True, exist_ok=True)
     jobs = []
@@ -317,8 +323,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"done: {out}", flush=True)
 
     try:
-        with ThreadPoolExecutor(ns.jobs) as pool:
-            list(pool.map(do, jobs))
+        if ns.ray is None:
+            with ThreadPoolExecutor(ns.jobs) as pool:
+                list(pool.map(do, jobs))
+        else:
+            ray_runner.run_trials(do, jobs, ns.ray, ns.cpus_per_trial, ns.trial_retries,
+                                  label=lambda job: str(job[0]))
     except RuntimeError as exc:
         print(f"cade-study: error: {exc}", file=sys.stderr)
         return 1

@@ -3,5 +3,5 @@
 # Extra arguments go to pytest (e.g. scripts/test.sh -m slow).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/bootstrap.sh train,dev
+scripts/bootstrap.sh train,dev,cluster
 exec .venv/bin/python -m pytest -q "$@"
