@@ -4,7 +4,8 @@
 has been processed), ``/status`` (JSON), ``/metrics`` (Prometheus text), the dashboard at ``/``
 with its image endpoints (``cade.server.dashboard``), and the operator endpoints ``POST
 /control/{hold,land,resume}`` behind a bearer token (``cade.server.control``; disabled without a
-token). :func:`start_server` runs uvicorn in a background thread, bound to 127.0.0.1 by
+token). A live runtime also serves the fleet page ``/fleet`` (``cade.server.fleet``).
+:func:`start_server` runs uvicorn in a background thread, bound to 127.0.0.1 by
 default; port 0 picks a free port.
 """
 
@@ -16,6 +17,7 @@ import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import uvicorn
 from fastapi import FastAPI, Response
@@ -25,15 +27,19 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from cade.runtime.state import RuntimeState
 from cade.server.control import control_router
 from cade.server.dashboard import WorldMap, install_dashboard
+from cade.server.fleet import fleet_router
+
+if TYPE_CHECKING:  # zenoh is imported only where a fleet is watched
+    from cade.runtime.fleet import FleetMonitor
 
 log = logging.getLogger("cade.server")
 DEFAULT_HOST = "127.0.0.1"
 
 
 def create_app(state: RuntimeState, control_token: str | None = None,
-               world_map: WorldMap | None = None) -> FastAPI:
+               world_map: WorldMap | None = None, fleet: FleetMonitor | None = None) -> FastAPI:
     """The app; ``control_token`` enables ``/control/*`` (see ``control.resolve_token``),
-    ``world_map`` draws the dashboard map on that world."""
+    ``world_map`` draws the dashboard map on that world, ``fleet`` adds the fleet page."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -63,6 +69,8 @@ def create_app(state: RuntimeState, control_token: str | None = None,
 
     app.include_router(control_router(state, control_token))
     install_dashboard(app, state, world_map)
+    if fleet is not None:
+        app.include_router(fleet_router(fleet))
     return app
 
 
@@ -92,10 +100,11 @@ class ServerHandle:
 
 def start_server(state: RuntimeState, host: str = DEFAULT_HOST, port: int = 0,
                  timeout_s: float = 10.0, control_token: str | None = None,
-                 world_map: WorldMap | None = None) -> ServerHandle:
-    """Serve ``create_app(state, control_token, world_map)`` from a daemon thread; returns once
-    the socket is bound."""
-    app = create_app(state, control_token, world_map)
+                 world_map: WorldMap | None = None,
+                 fleet: FleetMonitor | None = None) -> ServerHandle:
+    """Serve ``create_app(state, control_token, world_map, fleet)`` from a daemon thread;
+    returns once the socket is bound."""
+    app = create_app(state, control_token, world_map, fleet)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning",
                             access_log=False, lifespan="on")
     server = uvicorn.Server(config)

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from cade.sim import fleet as sim_fleet
 from cade.sim.args import parse_size, positive
 from cade.sim.sitl import camera as sitl_camera
 from cade.sim.sitl import publish as sitl_publish
@@ -158,6 +159,7 @@ SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     sitl_camera.add_parser,
     sitl_vehicle.add_parser,
     sitl_score.add_parser,
+    sim_fleet.add_parser,
 )
 """Each registers one sub-command on the ``cade-sim`` parser."""
 

@@ -131,10 +131,16 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         return fail(EXIT_INPUT, str(e))
     server = None
+    fleet = None
     if http is not None:
+        from cade.runtime.fleet import FleetMonitor
+
+        fleet = FleetMonitor(session)  # the dashboard's /fleet page: every vehicle on the network
         try:
-            server = start_server(state, *http, control_token=token, world_map=world_map)
+            server = start_server(state, *http, control_token=token, world_map=world_map,
+                                  fleet=fleet)
         except (RuntimeError, OSError) as e:
+            fleet.close()
             session.close()
             return fail(EXIT_INPUT, f"--http {args.http}: {e}")
         print(f"{PROG}: serving {server.url} (control "
@@ -151,6 +157,8 @@ def main(argv: list[str]) -> int:
         publisher.close()
         if server is not None:
             server.stop()
+        if fleet is not None:
+            fleet.close()
     s = runner.stats.to_dict()
     (args.out / "summary.json").write_text(json.dumps(
         {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
