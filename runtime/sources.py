@@ -7,7 +7,10 @@
 * :class:`MaskFolderSource` — sorted ground-truth water masks (grey images, water > 0).
 
 Bad input raises :class:`SourceError` with a one-line message: at open (missing path, empty
-file, not decodable, no frames) or during iteration (an unreadable image). A video that stops
+file, not decodable, no frames, a video frame over the pixel limit) or during iteration (an
+unreadable image, or one over the limits). Every image and video frame is bounded by
+:class:`~cade.runtime.imageio.ImageLimits` (pixels, aspect ratio, file bytes), checked on the
+header before decoding (:mod:`cade.runtime.imageio`). A video that stops
 decoding early (truncated) ends iteration; ``truncated`` then says so. :class:`Prefetch` decodes
 in a background thread for open-loop evaluation (bounded queue: every frame, in order).
 """
@@ -26,6 +29,8 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
+
+from cade.runtime.imageio import ImageError, ImageLimits, read_image_file
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 DEFAULT_FPS = 30.0
@@ -71,14 +76,22 @@ def _check_file(path: Path) -> None:
 
 
 class VideoSource:
-    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+    def __init__(self, path: str | Path, fps: float | None = None,
+                 limits: ImageLimits | None = None) -> None:
         self.path = Path(path)
         if fps is not None and not (math.isfinite(fps) and fps > 0):
             raise SourceError(f"--fps must be a positive number, got {fps}")
         _check_file(self.path)
+        self.limits = limits or ImageLimits()
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
             raise SourceError(f"{self.path}: cannot be decoded as a video")
+        try:  # the stream header's size, before any frame is decoded
+            self.limits.check_size(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                                   int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), "video frame")
+        except ImageError as e:
+            cap.release()
+            raise SourceError(f"{self.path}: {e}") from None
         ok, first = cap.read()
         if not ok or first is None:
             cap.release()
@@ -89,6 +102,11 @@ class VideoSource:
         self.target_fps = fps
         self.frame_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         self.height, self.width = first.shape[:2]
+        try:  # the stream header may say 0x0: the first frame's size is the one that counts
+            self.limits.check_size(self.width, self.height, "video frame")
+        except ImageError as e:
+            cap.release()
+            raise SourceError(f"{self.path}: {e}") from None
         self._cap, self._first = cap, first
         self.decoded = 0
         self.truncated = False
@@ -156,8 +174,10 @@ class VideoSource:
 class _FolderSource(ABC):
     kind = "images"
 
-    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+    def __init__(self, path: str | Path, fps: float | None = None,
+                 limits: ImageLimits | None = None) -> None:
         self.path = Path(path)
+        self.limits = limits or ImageLimits()
         if not self.path.exists():
             raise SourceError(f"{self.path}: no such directory")
         if not self.path.is_dir():
@@ -171,9 +191,10 @@ class _FolderSource(ABC):
 
     def __iter__(self) -> Iterator[Frame]:
         for i, p in enumerate(self.files):
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None or img.size == 0:
-                raise SourceError(f"{p}: cannot be read as an image")
+            try:
+                img = read_image_file(p, self.limits)
+            except ImageError as e:
+                raise SourceError(str(e)) from None
             frame = self._make(i, p, img)
             self._last = frame
             yield frame

@@ -31,9 +31,12 @@ an open Zenoh session can keep a script from exiting.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import hmac
 import json
 import math
 import socket
+import stat
 import struct
 import threading
 import time
@@ -47,6 +50,13 @@ import cv2
 import numpy as np
 import zenoh
 
+from cade.runtime.imageio import (
+    DEFAULT_MAX_PIXELS,
+    ImageError,
+    ImageLimits,
+    decode_image_bytes,
+)
+from cade.runtime.imageio import read_header as read_image_header
 from cade.runtime.record import finite_or_none, json_default
 from cade.runtime.sources import Frame
 
@@ -66,6 +76,19 @@ DEFAULT_STATUS_HZ = 2.0
 """Most status publications per second (the loop may offer one per tick)."""
 _BAD_NAME_CHARS = set("/*$?#")
 """Characters a vehicle or camera name must not contain (key separators and wildcards)."""
+DEFAULT_MAX_PAYLOAD_BYTES = 8 * 1024 * 1024
+"""Largest camera payload accepted (a 1920x1080 raw RGB frame is 6.2 MB)."""
+ATTACHMENT_MARGIN_BYTES = 64 * 1024
+"""Room above ``max_payload_bytes`` for the attachment and Zenoh's own framing when the
+session's receive limit (``transport/link/rx/max_message_size``) is derived from it."""
+DEFAULT_FRAME_MAX_AGE_S = 2.0
+"""With frame authentication: a signed frame captured longer ago than this (or this far in the
+future), by the receiver's wall clock, is refused as a replay."""
+MIN_FRAME_KEY_BYTES = 32
+"""Shortest frame-authentication key (HMAC-SHA256 wants at least its 32-byte output size)."""
+PATH_SETTINGS = ("frame_key_file", "tls_root_ca", "tls_certificate", "tls_private_key",
+                 "password_file", "credentials_file")
+"""Settings that name files; relative paths in a settings file are relative to that file."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +116,38 @@ class ZenohSettings:
     """JPEG quality of published frames (1-100)."""
     status_hz: float = DEFAULT_STATUS_HZ
     """Most status publications per second."""
+    max_payload_bytes: int = DEFAULT_MAX_PAYLOAD_BYTES
+    """Camera payloads over this size are dropped unread; the session's receive limit is set
+    from it too, so Zenoh never reassembles a larger message."""
+    max_pixels: int = DEFAULT_MAX_PIXELS
+    """Camera frames of more pixels (from the frame header and the JPEG header, before
+    decoding) are dropped."""
+    frame_key_file: str | None = None
+    """Frame authentication: a file holding a secret key (at least 32 bytes, readable by its
+    owner only). Publishers sign every frame (HMAC-SHA256 over key, attachment and payload);
+    the runtime drops unsigned, forged and replayed frames and counts them."""
+    frame_max_age_s: float = DEFAULT_FRAME_MAX_AGE_S
+    """With frame authentication: signed frames captured longer ago (or further ahead) than
+    this by the receiver's wall clock are refused as replays."""
+    tls_root_ca: str | None = None
+    """TLS: the certificate authority (PEM) that signed every node's certificate. Setting the
+    three ``tls_*`` files turns on TLS with mutual authentication: every endpoint must then be
+    ``tls/...`` and a peer without a certificate of this CA cannot connect."""
+    tls_certificate: str | None = None
+    """TLS: this node's certificate (PEM; its common name is the node's identity in
+    ``access_control``)."""
+    tls_private_key: str | None = None
+    """TLS: this node's private key (PEM)."""
+    user: str | None = None
+    """User/password authentication: this node's user name (with ``password_file``)."""
+    password_file: str | None = None
+    """User/password authentication: a file holding this node's password."""
+    credentials_file: str | None = None
+    """User/password authentication on a listening node: a file of ``user:password`` lines,
+    the only credentials it accepts."""
+    access_control: dict[str, Any] | None = None
+    """Zenoh's ``access_control`` object (rules, subjects, policies), passed verbatim: which
+    peer may put or subscribe on which keys (example in configs/zenoh/)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -121,6 +176,44 @@ class ZenohSettings:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality!r}")
         if not (math.isfinite(self.status_hz) and self.status_hz > 0):
             raise ValueError(f"status_hz must be a positive number, got {self.status_hz!r}")
+        self._check_security()
+
+    def _check_security(self) -> None:
+        for name in ("max_payload_bytes", "max_pixels"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not (isinstance(self.frame_max_age_s, int | float) and
+                math.isfinite(self.frame_max_age_s) and self.frame_max_age_s > 0):
+            raise ValueError(f"frame_max_age_s must be a positive number, got "
+                             f"{self.frame_max_age_s!r}")
+        for name in PATH_SETTINGS + ("user",):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, str) or not v):
+                raise ValueError(f"{name} must be a non-empty string, got {v!r}")
+        tls = [self.tls_root_ca, self.tls_certificate, self.tls_private_key]
+        if any(tls) and not all(tls):
+            raise ValueError("TLS needs all of tls_root_ca, tls_certificate and tls_private_key")
+        if all(tls):
+            plain = [ep for ep in (self.listen or ()) + self.connect if not ep.startswith("tls/")]
+            if plain:
+                raise ValueError(f"with TLS every endpoint must be tls/..., got {plain}")
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("user/password authentication needs both user and password_file")
+        if self.credentials_file is not None and self.user is None:
+            raise ValueError("credentials_file needs this node's own user and password_file")
+        if self.access_control is not None and not isinstance(self.access_control, dict):
+            raise ValueError("access_control must be an object (Zenoh's access_control "
+                             "section: rules, subjects, policies)")
+
+    @property
+    def tls(self) -> bool:
+        """TLS with mutual authentication is configured."""
+        return self.tls_root_ca is not None
+
+    def frame_key(self) -> bytes | None:
+        """The frame-authentication key (None without ``frame_key_file``); ValueError."""
+        return None if self.frame_key_file is None else load_frame_key(self.frame_key_file)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ZenohSettings:
@@ -148,6 +241,10 @@ class ZenohSettings:
             raise ValueError(f"zenoh settings file {str(p)!r} is not valid: {e}") from None
         if not isinstance(data, dict):
             raise ValueError(f"zenoh settings file {str(p)!r} must hold an object of settings")
+        for name in PATH_SETTINGS:  # relative to the settings file
+            v = data.get(name)
+            if isinstance(v, str) and v and not Path(v).is_absolute():
+                data[name] = str(p.parent / v)
         return cls.from_dict(data)
 
     def with_overrides(self, **overrides: Any) -> ZenohSettings:
@@ -170,7 +267,42 @@ class ZenohSettings:
         if self.connect:
             c.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         c.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        # Zenoh reassembles fragmented messages up to 1 GiB by default: bound it by our limit
+        c.insert_json5("transport/link/rx/max_message_size",
+                       json.dumps(self.max_payload_bytes + ATTACHMENT_MARGIN_BYTES))
+        try:
+            self._insert_security(c)
+        except zenoh.ZError as e:
+            raise ValueError(f"zenoh security settings refused: {e}") from None
         return c
+
+    def _insert_security(self, c: zenoh.Config) -> None:
+        """TLS (mutual), user/password and access control into ``c``; ValueError naming a
+        missing file."""
+        for name in PATH_SETTINGS:
+            v = getattr(self, name)
+            if v is not None and not Path(v).is_file():
+                raise ValueError(f"{name} {v!r} does not exist or is not a file")
+        if self.tls:
+            tls = {"root_ca_certificate": self.tls_root_ca, "enable_mtls": True,
+                   "verify_name_on_connect": True,
+                   "listen_certificate": self.tls_certificate,
+                   "listen_private_key": self.tls_private_key,
+                   "connect_certificate": self.tls_certificate,
+                   "connect_private_key": self.tls_private_key}
+            c.insert_json5("transport/link/tls", json.dumps(tls))
+            c.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+        if self.user is not None:
+            assert self.password_file is not None
+            password = Path(self.password_file).read_text(encoding="utf-8").strip()
+            if not password:
+                raise ValueError(f"password_file {self.password_file!r} is empty")
+            usrpwd: dict[str, Any] = {"user": self.user, "password": password}
+            if self.credentials_file is not None:
+                usrpwd["dictionary_file"] = self.credentials_file
+            c.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if self.access_control is not None:
+            c.insert_json5("access_control", json.dumps(self.access_control))
 
 
 def check_name(name: str, what: str = "name") -> str:
@@ -181,6 +313,24 @@ def check_name(name: str, what: str = "name") -> str:
             f"{''.join(sorted(_BAD_NAME_CHARS))}, got {name!r}"
         )
     return name
+
+
+def load_frame_key(path: str | Path) -> bytes:
+    """The secret key in ``path`` (surrounding whitespace stripped); ValueError with one line
+    when the file is missing, too short, or readable by group or others."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+        key = p.read_bytes().strip()
+    except OSError as e:
+        raise ValueError(f"frame key file {str(p)!r}: {e.strerror or e}") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ValueError(f"frame key file {str(p)!r} is accessible by group or others "
+                         f"(mode {stat.S_IMODE(mode):o}): chmod 600 it")
+    if len(key) < MIN_FRAME_KEY_BYTES:
+        raise ValueError(f"frame key file {str(p)!r} holds {len(key)} bytes, at least "
+                         f"{MIN_FRAME_KEY_BYTES} are needed (e.g. 64 hex digits)")
+    return key
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser | Any, camera: bool = True) -> None:
@@ -202,6 +352,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser | Any, camera: bool = Tr
                    help="multicast scouting on the LAN (default off)")
     g.add_argument("--vehicle", default=None, help=f"vehicle name in the keys "
                                                    f"(default {DEFAULT_VEHICLE})")
+    g.add_argument("--frame-key-file", default=None, metavar="FILE",
+                   help="frame authentication key (HMAC-SHA256; >= 32 bytes, mode 600): "
+                        "publishers sign frames, the runtime drops unsigned/forged/replayed ones")
     if camera:
         g.add_argument("--camera", default=None, help=f"camera name in the keys "
                                                       f"(default {DEFAULT_CAMERA})")
@@ -223,6 +376,7 @@ def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
         vehicle=getattr(args, "vehicle", None),
         camera=getattr(args, "camera", None),
         encoding=getattr(args, "encoding", None),
+        frame_key_file=getattr(args, "frame_key_file", None),
     )
 
 
@@ -384,23 +538,63 @@ def encode_image(img: np.ndarray, encoding: str, jpeg_quality: int = DEFAULT_JPE
     return payload, header
 
 
-def decode_image(payload: bytes, header: FrameHeader) -> np.ndarray:
-    """The image of a payload: RGB ``(H, W, 3)`` or mask ``(H, W)`` uint8; FrameFormatError."""
+def decode_image(payload: bytes, header: FrameHeader,
+                 limits: ImageLimits | None = None) -> np.ndarray:
+    """The image of a payload: RGB ``(H, W, 3)`` or mask ``(H, W)`` uint8; FrameFormatError.
+
+    The header's size is checked against ``limits`` first; a JPEG payload must be a JPEG of
+    exactly the header's size (read from the JPEG header, before decoding).
+    """
+    lim = limits or ImageLimits()
     shape = (header.height, header.width) + ((3,) if header.channels == 3 else ())
-    if header.encoding == "raw":
-        if len(payload) != header.raw_size:
-            raise FrameFormatError(f"raw payload of {len(payload)} bytes, expected "
-                                   f"{header.raw_size} for {header.width}x{header.height}x"
-                                   f"{header.channels}")
-        return np.frombuffer(payload, dtype=np.uint8).reshape(shape)
-    flag = cv2.IMREAD_GRAYSCALE if header.channels == 1 else cv2.IMREAD_COLOR
-    img = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), flag) if payload else None
-    if img is None:
-        raise FrameFormatError(f"corrupt JPEG payload ({len(payload)} bytes)")
-    if img.shape[:2] != shape[:2]:
-        raise FrameFormatError(f"JPEG of {img.shape[1]}x{img.shape[0]}, header says "
-                               f"{header.width}x{header.height}")
+    try:
+        lim.check_size(header.width, header.height, "frame")
+        if header.encoding == "raw":
+            if len(payload) != header.raw_size:
+                raise FrameFormatError(f"raw payload of {len(payload)} bytes, expected "
+                                       f"{header.raw_size} for {header.width}x{header.height}x"
+                                       f"{header.channels}")
+            return np.frombuffer(payload, dtype=np.uint8).reshape(shape)
+        flag = cv2.IMREAD_GRAYSCALE if header.channels == 1 else cv2.IMREAD_COLOR
+        img = decode_image_bytes(payload, lim, flag, expect_format="jpeg",
+                                 expect_size=(header.width, header.height), what="payload")
+    except ImageError as e:
+        raise FrameFormatError(str(e)) from None
     return img if header.channels == 1 else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+# --- frame authentication ----------------------------------------------------------------------
+
+FRAME_TAG_SIZE = 32
+"""Bytes of the HMAC-SHA256 tag that follows the frame header in a signed attachment."""
+_MAC_CONTEXT = b"cade-frame-v1\x00"
+"""Domain separation: a cade frame tag cannot be taken for any other use of the key."""
+
+
+def frame_tag(key: bytes, key_expr: str, header: bytes, payload: bytes) -> bytes:
+    """HMAC-SHA256 over the key expression, the 28-byte header and the payload.
+
+    The key expression is covered so a signed mask cannot be replayed as a camera frame (or
+    one vehicle's frames on another's key); the header covers sequence number and capture
+    time, which the receiver's replay check relies on.
+    """
+    mac = hmac.new(key, _MAC_CONTEXT, hashlib.sha256)
+    mac.update(key_expr.encode("utf-8") + b"\x00")
+    mac.update(header)
+    mac.update(payload)
+    return mac.digest()
+
+
+def split_attachment(att: bytes) -> tuple[FrameHeader, bytes, bytes | None]:
+    """``(header, header bytes, tag or None)`` of an attachment: the header, optionally
+    followed by a 32-byte tag (FrameFormatError for any other length)."""
+    if len(att) == FrameHeader.SIZE:
+        return FrameHeader.from_bytes(att), att, None
+    if len(att) == FrameHeader.SIZE + FRAME_TAG_SIZE:
+        head = att[:FrameHeader.SIZE]
+        return FrameHeader.from_bytes(head), head, att[FrameHeader.SIZE:]
+    raise FrameFormatError(f"attachment of {len(att)} bytes, expected {FrameHeader.SIZE} "
+                           f"(or {FrameHeader.SIZE + FRAME_TAG_SIZE} signed)")
 
 
 # --- camera publisher --------------------------------------------------------------------------
@@ -429,6 +623,13 @@ class CameraPublisher:
         """Sequence number of the next frame."""
         self.published = 0
         self.bytes_published = 0
+        self._key = settings.frame_key()
+        self.signed = self._key is not None
+        """Frames carry an HMAC tag (``frame_key_file`` is set)."""
+
+    def _attachment(self, key_expr: str, payload: bytes, header: FrameHeader) -> bytes:
+        head = header.to_bytes()
+        return head if self._key is None else head + frame_tag(self._key, key_expr, head, payload)
 
     def publish(self, rgb: np.ndarray, t_capture: float | None = None,
                 mask: np.ndarray | None = None) -> int:
@@ -441,8 +642,8 @@ class CameraPublisher:
             raise ValueError(f"camera frames must be RGB (H, W, 3), got shape {np.shape(rgb)}")
         if mask is not None:
             mpay, mhead = encode_image(np.asarray(mask) > 0, "raw", seq=seq, t_capture=t)
-            self._mask_pub.put(mpay, attachment=mhead.to_bytes())
-        self._pub.put(payload, attachment=header.to_bytes())
+            self._mask_pub.put(mpay, attachment=self._attachment(self.mask_key, mpay, mhead))
+        self._pub.put(payload, attachment=self._attachment(self.key, payload, header))
         self.seq += 1
         self.published += 1
         self.bytes_published += len(payload)
@@ -458,24 +659,58 @@ class CameraPublisher:
 STREAMS = ("camera", "mask")
 """What a :class:`ZenohFrameSource` subscribes to: camera images, or ground-truth masks."""
 POLL_S = 0.002
-"""Sleep between polls of the ring channel while iterating."""
+"""Sleep between polls for a new frame while iterating."""
+MAX_SEQ_GAP = 10_000
+"""A forward jump of the sequence number larger than this counts once as a ``seq_jump``, not
+as that many lost frames (one forged frame must not poison ``seq_gaps``)."""
 
 
 @dataclass
 class SourceCounters:
     received: int = 0
-    """Samples taken from the ring channel (older ones it overwrote are not counted here)."""
+    """Samples that arrived on the key (every one is screened, see ``dropped_*``)."""
     decoded: int = 0
     """Samples decoded into frames."""
     dropped_corrupt: int = 0
-    """Samples dropped: bad attachment, corrupt JPEG, wrong-size raw payload."""
+    """Samples dropped: no or bad attachment, wrong encoding or channels for the key, not a
+    JPEG of the header's size, corrupt JPEG, wrong-size raw payload."""
+    dropped_oversize: int = 0
+    """Samples dropped unread: payload over ``max_payload_bytes``, or an image over
+    ``max_pixels`` or the aspect limit (by the frame header and the JPEG header)."""
+    dropped_forged: int = 0
+    """With frame authentication: samples without a tag, or whose tag does not verify."""
+    dropped_replayed: int = 0
+    """With frame authentication: correctly signed samples not newer than the last accepted
+    one, or captured outside ``frame_max_age_s`` of the receiver's clock."""
+    overwritten: int = 0
+    """Accepted samples replaced by a newer one before ``latest()`` took them."""
     seq_gaps: int = 0
-    """Frames missing between consecutive received sequence numbers (ring overwrite when the
+    """Frames missing between consecutive decoded sequence numbers (overwrites when the
     consumer is slower than the camera, or loss)."""
     seq_resets: int = 0
     """Times the sequence number went backwards (publisher restarted)."""
+    seq_jumps: int = 0
+    """Times the sequence number jumped forward by more than ``MAX_SEQ_GAP``."""
     last_error: str | None = None
     """Why the last dropped sample was dropped."""
+
+
+class _Drop(Exception):
+    """A sample refused by the screening; ``kind`` names the counter."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass
+class _Candidate:
+    """A sample that passed the screening, waiting for ``latest()`` to decode it."""
+
+    header: FrameHeader
+    payload: bytes
+    mono: float
+    wall: float
 
 
 @dataclass
@@ -488,12 +723,18 @@ class _Latest:
 class ZenohFrameSource:
     """A live :class:`~runtime.sources.FrameSource` on a Zenoh camera (or mask) key.
 
-    ``latest()`` takes the newest sample from the ring channel (if a new one arrived), decodes
-    it in the caller's thread and returns the newest good frame (None before the first). A
-    corrupt sample is dropped and counted and the previous frame is returned again, so its age
-    grows. Frames: ``id`` = sequence number, ``t_capture`` = capture time (wall clock),
-    ``meta`` with ``seq``, ``t_receive`` (wall clock when taken from the channel), ``key``.
-    For ``stream="mask"`` the frame's ``mask`` is the bool water mask and ``rgb`` its picture.
+    Two stages. **Screening**, in the subscriber callback on Zenoh's network thread, does only
+    bounded work: payload size, attachment, encoding and channels for the key, pixel and aspect
+    limits, the JPEG header's size (no decoding), and with a frame key the HMAC tag and the
+    replay window. A refused sample is counted and never replaces the newest accepted one, so
+    a flood of garbage, oversized or forged samples cannot starve the good frames. **Decoding**
+    of the newest accepted sample happens in :meth:`latest`, in the caller's thread.
+
+    ``latest()`` returns the newest good frame (None before the first); a sample that fails to
+    decode is counted and the previous frame is returned again, so its age grows. Frames:
+    ``id`` = sequence number, ``t_capture`` = capture time (wall clock), ``meta`` with ``seq``,
+    ``t_receive`` (wall clock on arrival), ``key``, ``encoding``, ``authenticated``. For
+    ``stream="mask"`` the frame's ``mask`` is the bool water mask and ``rgb`` its picture.
     """
 
     def __init__(self, session: zenoh.Session, settings: ZenohSettings, stream: str = "camera",
@@ -504,13 +745,27 @@ class ZenohFrameSource:
         self.stream = stream
         self.key = (camera_key(settings.vehicle, settings.camera, settings.encoding)
                     if stream == "camera" else mask_key(settings.vehicle, settings.camera))
+        self._encoding = settings.encoding if stream == "camera" else "raw"
+        self._channels = 3 if stream == "camera" else 1
+        self.limits = ImageLimits(max_pixels=settings.max_pixels,
+                                  max_bytes=settings.max_payload_bytes)
+        self._frame_key = settings.frame_key()
+        self._last_order: tuple[float, int] | None = None
         self._session = session
         self._own_session = own_session
-        self._sub = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # consumers (latest) against each other and close
+        self._inbox_lock = threading.Lock()  # the callback against the consumer
+        self._pending: _Candidate | None = None
         self._state = _Latest()
         self.counters = SourceCounters()
         self._closed = False
+        self._sub = session.declare_subscriber(
+            self.key, zenoh.handlers.Callback(self._on_sample, indirect=False))
+
+    @property
+    def authenticated(self) -> bool:
+        """Frames must carry a valid HMAC tag (``frame_key_file`` is set)."""
+        return self._frame_key is not None
 
     @classmethod
     def open(cls, settings: ZenohSettings, stream: str = "camera") -> ZenohFrameSource:
@@ -522,48 +777,126 @@ class ZenohFrameSource:
             session.close()
             raise
 
-    def _take(self) -> None:
-        """Decode the newest sample, if a new one arrived (caller holds the lock)."""
-        sample = self._sub.try_recv()
-        if sample is None:
-            return
+    # --- screening (Zenoh's network thread: bounded work only) -------------------------------
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         mono, wall = time.monotonic(), time.time()
-        c = self.counters
-        c.received += 1
         try:
-            att = sample.attachment
-            if att is None:
-                raise FrameFormatError("sample without attachment")
-            header = FrameHeader.from_bytes(att.to_bytes())
-            expected = 3 if self.stream == "camera" else 1
-            if header.channels != expected:
-                raise FrameFormatError(f"{header.channels}-channel image on the {self.stream} "
-                                       f"key, expected {expected}")
-            img = decode_image(sample.payload.to_bytes(), header)
+            cand = self._screen(sample, mono, wall)
+        except _Drop as e:
+            kind, why = e.kind, str(e)
+        except Exception as e:  # nothing may escape into Zenoh's thread
+            kind, why = "corrupt", f"{type(e).__name__}: {e}"
+        else:
+            with self._inbox_lock:
+                self.counters.received += 1
+                if self._pending is not None:
+                    self.counters.overwritten += 1
+                self._pending = cand
+            return
+        with self._inbox_lock:
+            c = self.counters
+            c.received += 1
+            setattr(c, f"dropped_{kind}", getattr(c, f"dropped_{kind}") + 1)
+            c.last_error = why
+
+    def _screen(self, sample: zenoh.Sample, mono: float, wall: float) -> _Candidate:
+        size = len(sample.payload)
+        if size > self.settings.max_payload_bytes:
+            raise _Drop("oversize", f"payload of {size} bytes is over the limit of "
+                                    f"{self.settings.max_payload_bytes} bytes")
+        att = sample.attachment
+        if att is None:
+            raise _Drop("corrupt", "sample without attachment")
+        try:
+            header, head, tag = split_attachment(att.to_bytes())
         except FrameFormatError as e:
-            c.dropped_corrupt += 1
-            c.last_error = str(e)
+            raise _Drop("corrupt", str(e)) from None
+        if header.channels != self._channels or header.encoding != self._encoding:
+            raise _Drop("corrupt", f"{header.encoding} {header.channels}-channel image on the "
+                                   f"{self.stream} key, expected {self._encoding} "
+                                   f"{self._channels}-channel")
+        try:
+            self.limits.check_size(header.width, header.height, "frame")
+        except ImageError as e:
+            raise _Drop("oversize", str(e)) from None
+        payload = sample.payload.to_bytes()
+        if self._frame_key is not None:
+            self._authenticate(header, head, tag, payload, wall)
+        if header.encoding == "raw" and len(payload) != header.raw_size:
+            raise _Drop("corrupt", f"raw payload of {len(payload)} bytes, expected "
+                                   f"{header.raw_size} for {header.width}x{header.height}x"
+                                   f"{header.channels}")
+        if header.encoding == "jpeg":
+            try:
+                head_img = read_image_header(payload)
+            except ImageError as e:
+                raise _Drop("corrupt", f"payload: {e}") from None
+            if head_img.format != "jpeg" or (head_img.width, head_img.height) != \
+                    (header.width, header.height):
+                raise _Drop("corrupt", f"payload is a {head_img.format.upper()} of "
+                                       f"{head_img.width}x{head_img.height}, the header says "
+                                       f"JPEG of {header.width}x{header.height}")
+        return _Candidate(header, payload, mono, wall)
+
+    def _authenticate(self, header: FrameHeader, head: bytes, tag: bytes | None,
+                      payload: bytes, wall: float) -> None:
+        """HMAC tag, then the replay window: signed, fresh and newer than the last accepted."""
+        assert self._frame_key is not None
+        if tag is None:
+            raise _Drop("forged", "unsigned frame (frame authentication is on)")
+        if not hmac.compare_digest(tag, frame_tag(self._frame_key, self.key, head, payload)):
+            raise _Drop("forged", "frame tag does not verify")
+        age = wall - header.t_capture
+        if not abs(age) <= self.settings.frame_max_age_s:
+            raise _Drop("replayed", f"signed frame captured {age:.3f} s ago, outside "
+                                    f"{self.settings.frame_max_age_s:g} s")
+        order = (header.t_capture, header.seq)
+        if self._last_order is not None and order <= self._last_order:
+            raise _Drop("replayed", f"signed frame {header.seq} is not newer than the last "
+                                    f"accepted one")
+        self._last_order = order
+
+    # --- decoding (the consumer's thread) ----------------------------------------------------
+
+    def _take(self) -> None:
+        """Decode the newest accepted sample, if a new one arrived (caller holds ``_lock``)."""
+        with self._inbox_lock:
+            cand, self._pending = self._pending, None
+        if cand is None:
+            return
+        header = cand.header
+        try:
+            img = decode_image(cand.payload, header, self.limits)
+        except FrameFormatError as e:
+            with self._inbox_lock:
+                self.counters.dropped_corrupt += 1
+                self.counters.last_error = str(e)
             return
         st = self._state
+        c = self.counters
         if st.last_seq is not None:
-            if header.seq > st.last_seq + 1:
-                c.seq_gaps += header.seq - st.last_seq - 1
-            elif header.seq <= st.last_seq:
+            gap = header.seq - st.last_seq - 1
+            if gap > MAX_SEQ_GAP:
+                c.seq_jumps += 1
+            elif gap > 0:
+                c.seq_gaps += gap
+            elif gap < 0:
                 c.seq_resets += 1
         st.last_seq = header.seq
-        meta = {"source": "zenoh", "key": self.key, "seq": header.seq, "t_receive": wall,
-                "encoding": header.encoding}
+        meta = {"source": "zenoh", "key": self.key, "seq": header.seq, "t_receive": cand.wall,
+                "encoding": header.encoding, "authenticated": self.authenticated}
         if self.stream == "camera":
             frame = Frame(header.seq, header.t_capture, img, meta=meta)
         else:
             mask = img > 0
             vis = np.repeat((mask * np.uint8(255))[..., None], 3, axis=2)
             frame = Frame(header.seq, header.t_capture, vis, mask=mask, meta=meta)
-        st.frame, st.mono_receive = frame, mono
+        st.frame, st.mono_receive = frame, cand.mono
         c.decoded += 1
 
     def latest(self) -> Frame | None:
-        """The newest decoded frame (decoding a newly arrived sample first); None before any."""
+        """The newest decoded frame (decoding a newly accepted sample first); None before any."""
         with self._lock:
             if not self._closed:
                 self._take()
@@ -575,7 +908,7 @@ class ZenohFrameSource:
         return None if f is None else (time.time() if now is None else now) - f.t_capture
 
     def receive_age_s(self) -> float | None:
-        """Seconds (local monotonic clock) since the newest good frame was received.
+        """Seconds (local monotonic clock) since the newest good frame arrived.
 
         As of the last :meth:`latest` call: the watchdog calls ``latest()`` every tick.
         """
@@ -604,8 +937,11 @@ class ZenohFrameSource:
     def info(self) -> dict[str, Any]:
         age = self.frame_age_s()
         rage = self.receive_age_s()
+        with self._inbox_lock:
+            counters = asdict(self.counters)
         return {"kind": "zenoh", "key": self.key, "stream": self.stream,
-                "settings": self.settings.to_dict(), **asdict(self.counters),
+                "settings": self.settings.to_dict(), **counters,
+                "authenticated": self.authenticated, "tls": self.settings.tls,
                 "last_seq": self._state.last_seq,
                 "frame_age_s": age, "receive_age_s": rage, "truncated": False}
 

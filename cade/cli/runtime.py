@@ -32,10 +32,12 @@ from cade.cli.common import (
     add_shield_arguments,
     build_shield,
     positive_float,
+    positive_int,
     sim_world_map,
 )
 from cade.contract import ACTION_AXES, ACTION_CHOICES
 from cade.runtime.bundle import BundleError, check_bundle, default_bundle_path, load_bundle
+from cade.runtime.imageio import DEFAULT_MAX_PIXELS, ImageLimits
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.models import Policy, Segmenter
 from cade.runtime.perception import Perception
@@ -70,6 +72,9 @@ def run_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
     p.add_argument("--out", type=Path, help="output folder (default: cade-out/<input name>)")
     p.add_argument("--fps", type=positive_float, help="resample the input to this frame rate")
+    p.add_argument("--max-pixels", type=positive_int, default=DEFAULT_MAX_PIXELS,
+                   help="refuse images and video frames of more pixels, read from the header "
+                        f"before decoding (default {DEFAULT_MAX_PIXELS})")
     p.add_argument("--carry-gru", action="store_true",
                    help="carry the GRU state across frames (default: reset per frame)")
     add_shield_arguments(p)
@@ -118,11 +123,12 @@ def check_main(argv: list[str]) -> int:
 
 
 def _open_source(args: argparse.Namespace) -> Any:
+    limits = ImageLimits(max_pixels=args.max_pixels)
     if args.video is not None:
-        return VideoSource(args.video, fps=args.fps)
+        return VideoSource(args.video, fps=args.fps, limits=limits)
     if args.images is not None:
-        return ImageFolderSource(args.images, fps=args.fps)
-    return MaskFolderSource(args.masks, fps=args.fps)
+        return ImageFolderSource(args.images, fps=args.fps, limits=limits)
+    return MaskFolderSource(args.masks, fps=args.fps, limits=limits)
 
 
 class Summary:
