@@ -89,8 +89,8 @@ def main() -> int:
         print(f"runtime CPU {100 * cpu / wall:.1f} % of one core")
         print(f"RSS {after_warmup[0]:.1f} -> {after_warmup[-1]:.1f} MB "
               f"(growth {after_warmup[-1] - after_warmup[0]:+.1f} MB after the first minute)")
-        print(f"watchdog transitions {len(rig.runner.watchdog.transitions)}: "
-              f"{[(t.new, t.faults) for t in rig.runner.watchdog.transitions][:10]}")
+        print(f"watchdog transitions {len(rig.runner.supervisor.transitions)}: "
+              f"{[(t.new, t.faults) for t in rig.runner.supervisor.transitions][:10]}")
         sim_main(["score", str(out / "decisions.jsonl"), "--difficulty", args.difficulty,
                   "--seed", str(args.seed)])
     return 0

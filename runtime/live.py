@@ -1,73 +1,89 @@
-"""Live flight: the 20 Hz loop between a live frame source and the MAVSDK vehicle link.
+"""Live flight: the loop between a live frame source and the MAVSDK vehicle link.
 
     cade-runtime --zenoh [CONFIG] --mavsdk udpin://0.0.0.0:14540 [--bundle DIR] [--out DIR]
                  [--rate 20] [--altitude 5] [--duration S] [--time-scale K] [--gt-mask]
-                 [--http 127.0.0.1:8080 [--control-token-file FILE] [--sim-world D:SEED]]
+                 [--max-speed 2] [--acceptance 0.6] [--http 127.0.0.1:8080 ...]
                  [--land-at-end] [--start-yaw DEG] [shield flags] [zenoh flags]
 
-Every tick (``rate_hz``, simulation time) the loop takes the newest frame (never a queue),
-checks the watchdog inputs, and — while the watchdog is NOMINAL — runs one decision:
+:class:`LiveRunner` does I/O only: it reads the newest frame, the vehicle's telemetry and the
+operator's queued requests, runs the decision loop, writes the record and the status. What the
+vehicle is told is decided elsewhere: the pure :class:`~cade.runtime.supervisor.Supervisor`
+decides the flight state (NOMINAL, HOLD, LAND) from the faults, the operator's commands and
+the decisions' faults, and the :class:`~cade.runtime.sendpath.SendPath` is the only code that
+commands the vehicle (it refuses a setpoint unless the state is NOMINAL at the moment of
+sending, and no transition happened since its decision began).
 
-* when the vehicle reached the commanded waypoint (``LinkConfig.reach_tolerance_*``) or
+Every tick (``rate_hz``, simulation time), while NOMINAL:
+
+* when the vehicle arrived at the current waypoint (:func:`cade.runtime.flightpath.arrived`:
+  the moving setpoint reached it and the vehicle is within ``acceptance_m``), or
   ``waypoint_timeout_s`` passed, the policy steps once (its GRU advances, as in training) and
-  the next waypoint is ``apply_action(commanded pose, action)`` (:class:`DecisionLoop`);
+  the next waypoint is ``apply_action(current waypoint, action)`` (:class:`DecisionLoop`);
 * otherwise, on a new frame, the shield re-checks the pending action with the newest
   observation (no GRU step); when it now picks another action, the current waypoint is
-  re-targeted to ``apply_action(base pose, new action)`` from the same base pose.
-
-Operator control (``POST /control/{hold,land,resume}`` with the bearer token, queued on the
-:class:`~runtime.state.RuntimeState`) is taken at the start of every tick while flying: *hold*
-commands a hold at the current position and stops stepping the policy until *resume*; *resume*
-returns to policy flight when the watchdog has no active fault; *land* commands AUTO.LAND
-(final, like the watchdog's LAND; the run ends when the vehicle disarms). Every request and its
-outcome is an ``{"event": "operator", ...}`` line of the record and listed in ``/status``.
-
-A tick whose work overruns its period is a deadline miss (counted; consecutive misses are a
-watchdog fault). The watchdog (:mod:`cade.runtime.watchdog`) holds the vehicle at its current
-position on any fault and lands it when the fault persists; after a link loss the offboard mode
-is restarted (setpoint stream + start with retries) before it recovers. SIGINT (or the end of
-``--duration``) commands a hold, switches PX4 to Hold mode and exits cleanly.
+  re-targeted to ``apply_action(base, new action)`` from the same base;
+* the setpoint of the current :class:`~cade.runtime.flightpath.Leg` (moving toward the
+  waypoint at ``speed``, with its velocity as feed-forward) is sent.
 
 ``time_scale`` K runs the loop's clock K times faster than wall time (tick period, waypoint
-timeout, watchdog limits): for the stand-in vehicle's ``--speedup K`` in closed-loop tests.
+timeout, supervisor limits): for the stand-in vehicle's ``--speedup K``, or PX4 SIH's
+``PX4_SIM_SPEED_FACTOR``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
 from cade.contract import Pose, wrap_deg
+from cade.runtime.flightpath import Leg, SpeedLimits, arrived
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.record import DecisionRecorder
+from cade.runtime.sendpath import SendPath
 from cade.runtime.state import RuntimeState, percentiles
-from cade.runtime.vehicle import VehicleError, VehicleLink
-from cade.runtime.watchdog import (
-    DEADLINE_MISSES,
-    FRAME_STALE,
-    HOLD,
-    LAND,
-    LINK_LOST,
-    MODEL_FAULT,
-    NAN_OUTPUT,
-    NOMINAL,
-    OFFBOARD_LOST,
+from cade.runtime.supervisor import (
+    Command,
+    CommandResult,
+    Fault,
+    FlightState,
+    Outcome,
+    Supervisor,
+    SupervisorConfig,
     Transition,
-    Watchdog,
-    WatchdogConfig,
+    Update,
+    Who,
 )
+from cade.runtime.vehicle import VehicleError, VehicleLink
 
 PROG = "cade-runtime"
-EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
 TICK_WINDOW = 20000
 """Ticks kept for the work-time percentiles (about 17 minutes at 20 Hz)."""
+log = logging.getLogger("cade.live")
+
+
+class Phase(StrEnum):
+    """Where the flight is, from the first second (``/status`` ``phase``, one log line each)."""
+
+    CONNECTING = "connecting"
+    WAITING_CAMERA = "waiting_camera"
+    HEALTH = "health"
+    ARMING = "arming"
+    OFFBOARD = "offboard"
+    CLIMB = "climb"
+    TURN = "turn"
+    FLYING = "flying"
+    STOPPING = "stopping"
+    DONE = "done"
 
 
 @dataclass(frozen=True)
@@ -79,7 +95,13 @@ class LiveConfig:
     altitude_m: float = 5.0
     """Start altitude of the offboard climb (the river world's cruise altitude)."""
     waypoint_timeout_s: float = 3.0
-    """The policy steps again after this long even if the waypoint was not reached."""
+    """The policy steps again after this long even if the vehicle did not arrive."""
+    acceptance_m: float = 0.6
+    """The next step is decided when the vehicle is this close (3-D) to the waypoint."""
+    acceptance_deg: float = 10.0
+    """... and its heading this close to the waypoint's."""
+    speed: SpeedLimits = field(default_factory=SpeedLimits)
+    """Speeds of the setpoint between waypoints."""
     duration_s: float | None = None
     """Stop (hold) after this long in flight; None runs until SIGINT."""
     time_scale: float = 1.0
@@ -91,10 +113,14 @@ class LiveConfig:
     start_yaw_deg: float | None = None
     """Turn to this heading after the climb, before the policy flies (PX4 starts facing where
     it was placed; the simulated river's start heading is the world's). None keeps the heading."""
+    status_period_s: float = 0.25
+    """Wall period of the status refresh before the flight starts (connect, arm, climb)."""
 
     def __post_init__(self) -> None:
-        if not (self.rate_hz > 0 and self.time_scale > 0 and self.waypoint_timeout_s > 0):
-            raise ValueError("rate_hz, time_scale and waypoint_timeout_s must be positive")
+        if not (self.rate_hz > 0 and self.time_scale > 0 and self.waypoint_timeout_s > 0
+                and self.acceptance_m > 0 and self.acceptance_deg > 0):
+            raise ValueError("rate_hz, time_scale, waypoint_timeout_s, acceptance_m and "
+                             "acceptance_deg must be positive")
         if self.duration_s is not None and not self.duration_s > 0:
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")
 
@@ -109,20 +135,40 @@ class LiveStats:
     stale_ticks: int = 0
     hold_ticks: int = 0
     offboard_restarts: int = 0
-    operator_hold_ticks: int = 0
     operator_requests: int = 0
     tick_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TICK_WINDOW))
     """Work time of the last ticks in wall milliseconds (the deadline is the wall period)."""
     tick_ms_max: float = 0.0
+    misses_in_row: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {"ticks": self.ticks, "decisions": self.decisions, "waypoints": self.waypoints,
                 "retargets": self.retargets, "deadline_misses": self.deadline_misses,
                 "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
                 "offboard_restarts": self.offboard_restarts,
-                "operator_hold_ticks": self.operator_hold_ticks,
                 "operator_requests": self.operator_requests,
                 "tick_ms": {**percentiles(self.tick_ms), "max": self.tick_ms_max}}
+
+
+@dataclass
+class Plan:
+    """The waypoint being flown: the policy's lattice (``base`` -> ``leg.end``) and the leg."""
+
+    base: Pose
+    """The pose the current waypoint was planned from (re-targets plan from it too)."""
+    leg: Leg
+    action: np.ndarray | None
+    started: float
+    epoch: int
+    """The supervisor's epoch when this waypoint was decided: sent only while it holds."""
+
+
+@dataclass
+class FrameClock:
+    """When this runtime first saw the newest frame (its own monotonic clock)."""
+
+    frame_id: int | None = None
+    seen: float | None = None
 
 
 def _pose_dict(p: Pose | None) -> dict[str, float] | None:
@@ -131,8 +177,21 @@ def _pose_dict(p: Pose | None) -> dict[str, float] | None:
     return {"north": p.north, "east": p.east, "altitude": p.altitude, "yaw_deg": p.yaw_deg}
 
 
+def decision_faults(faults: list[str]) -> set[Fault]:
+    """The supervisor's view of one decision's faults."""
+    out: set[Fault] = set()
+    for f in faults:
+        if "degenerate" in f:
+            out.add(Fault.DEGENERATE_FRAME)
+        elif "finite" in f or "nan" in f.lower():
+            out.add(Fault.NAN_OUTPUT)
+        else:
+            out.add(Fault.MODEL_FAULT)
+    return out
+
+
 class LiveRunner:
-    """Runs the live loop: take-off, ticks, watchdog, clean stop."""
+    """Runs the live flight: start-up, ticks, clean stop. I/O only (see the module doc)."""
 
     def __init__(
         self,
@@ -142,60 +201,53 @@ class LiveRunner:
         state: RuntimeState,
         recorder: DecisionRecorder,
         config: LiveConfig | None = None,
-        watchdog_config: WatchdogConfig | None = None,
+        supervisor_config: SupervisorConfig | None = None,
         publisher: Any = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``clock``: wall seconds (tests pass a hand clock)."""
         self.loop, self.source, self.vehicle = loop, source, vehicle
         self.state, self.recorder, self.publisher = state, recorder, publisher
         self.config = config or LiveConfig()
+        self._clock = clock
         self.stats = LiveStats()
-        self.watchdog = Watchdog(watchdog_config, on_hold=self._on_hold,
-                                 on_land=self.vehicle.land_blocking,
-                                 on_transition=self._on_transition,
-                                 time_scale=self.config.time_scale)
-        self._stop = asyncio.Event()
-        self._transitions: list[Transition] = []
-        self._last_frame_id: int | None = None
-        self._last_frame_t: float | None = None
-        self._base: Pose | None = None
-        self._executing: np.ndarray | None = None
-        self._wp_started = 0.0
-        self._misses_in_row = 0
-        self._offboard_task: asyncio.Task | None = None
-        self._last_status = -math.inf
-        self._offboard_unconfirmed = False
-        """Set on a link loss: offboard is restarted (not trusted from old telemetry)."""
+        self.supervisor = Supervisor(supervisor_config)
+        self._events: deque[Transition] = deque()
+        self.send = SendPath(vehicle, self.supervisor, self.now, self._on_update)
+        self.plan: Plan | None = None
+        self.frames = FrameClock()
+        self.phase = Phase.CONNECTING
         self.stop_reason: str | None = None
         self.error: str | None = None
+        self._stop = asyncio.Event()
         self._aloop: asyncio.AbstractEventLoop | None = None
-        self.flying = False
-        """True from the end of the climb until the loop stops."""
-        self.operator_hold = False
-        """An operator's hold: the policy does not step until a resume."""
-        self.operator_land = False
-        """The operator commanded the landing (final)."""
-        self._land_task: asyncio.Task | None = None
+        self._offboard_task: asyncio.Task | None = None
+        self._offboard_unconfirmed = False
+        """Set on a link loss: offboard is restarted (not trusted from old telemetry)."""
+        self._last_status = -math.inf
         state.set_vehicle_link(False)  # live mode: /readyz also checks the vehicle link
+        state.set_flight_ok(True)
 
-    # --- clock and callbacks -----------------------------------------------------------------
+    # --- clock, state, callbacks -------------------------------------------------------------
 
     def now(self) -> float:
-        return time.monotonic() * self.config.time_scale
-
-    def _on_hold(self) -> None:
-        self.vehicle.hold_here()
-        self._base = self.vehicle.commanded
-
-    def _on_transition(self, tr: Transition) -> None:
-        self._transitions.append(tr)  # written by the loop (the recorder is not thread-safe)
+        """Simulation seconds."""
+        return self._clock() * self.config.time_scale
 
     @property
-    def flight_state(self) -> str:
-        """NOMINAL (the policy flies), HOLD (watchdog or operator) or LAND (final, either)."""
-        wd = self.watchdog.state
-        if self.operator_land or wd == LAND:
-            return LAND
-        return HOLD if self.operator_hold else wd
+    def flight_state(self) -> FlightState:
+        return self.supervisor.state
+
+    @property
+    def flying(self) -> bool:
+        return self.phase == Phase.FLYING
+
+    def _on_update(self, u: Update) -> None:
+        """Called by the send path (maybe from its monitor thread) after acting on ``u``:
+        readiness at once, the transitions queued for the record (written by the loop: the
+        recorder is not thread-safe)."""
+        self.state.set_flight_ok(not self.supervisor.fault_hold and u.state != FlightState.LAND)
+        self._events.extend(u.transitions)
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Stop after the current tick (call on the event loop's thread)."""
@@ -211,18 +263,27 @@ class LiveRunner:
         with contextlib.suppress(RuntimeError):  # closed meanwhile: the run is over anyway
             aloop.call_soon_threadsafe(self.request_stop, reason)
 
-    # --- status ------------------------------------------------------------------------------
+    # --- status and record -------------------------------------------------------------------
 
     def live_info(self) -> dict[str, Any]:
-        return {"camera": self.source.info(), "vehicle": self.vehicle.telemetry.to_dict(),
+        sup = self.supervisor.info()
+        return {"phase": str(self.phase), "flight_state": sup["state"],
+                "camera": self.source.info(), "vehicle": self.vehicle.telemetry.to_dict(),
                 "setpoint": _pose_dict(self.vehicle.commanded),
-                "watchdog": self.watchdog.info(), "loop": self.stats.to_dict(),
-                "operator": {"hold": self.operator_hold, "land": self.operator_land},
+                "waypoint": None if self.plan is None else _pose_dict(self.plan.leg.end),
+                "watchdog": sup, "loop": self.stats.to_dict(),
+                "send": {"sent": self.send.sent, "refused": self.send.refused,
+                         "offboard_stopped": self.send.offboard_stopped,
+                         "land_error": self.send.land_error},
+                "operator": {"hold": self.supervisor.operator_hold,
+                             "land": self.supervisor.landed_by == Who.OPERATOR},
                 "time_scale": self.config.time_scale}
 
     def _publish_status(self, force: bool = False) -> None:
-        """Refresh ``/status`` (every tick) and the Zenoh status (at the publisher's rate)."""
-        self.state.set_source(self.live_info(), f"live:{self.flight_state}")
+        """Refresh ``/status`` and the Zenoh status (at the publisher's rate, or now)."""
+        mode = "live:" + (str(self.flight_state) if self.phase in (
+            Phase.FLYING, Phase.STOPPING, Phase.DONE) else str(self.phase))
+        self.state.set_source(self.live_info(), mode)
         self.state.set_vehicle_link(self.vehicle.telemetry.connected)
         if self.publisher is None:
             return
@@ -231,77 +292,38 @@ class LiveRunner:
             self._last_status = now
             self.publisher.publish_status(self.state.status(), force=True)
 
-    def _flush_transitions(self) -> None:
-        while self._transitions:
-            tr = self._transitions.pop(0)
-            line = {"event": "watchdog", "t_wall": time.time(), **tr.to_dict(),
-                    "pose": _pose_dict(self.vehicle.telemetry.pose)}
-            self.recorder.write(line)
-            for f in tr.faults:
-                self.state.record_fault(f"watchdog:{f}")
-            if tr.new == LAND:
+    def _set_phase(self, phase: Phase, detail: str = "") -> None:
+        self.phase = phase
+        tel = self.vehicle.telemetry
+        log.info("phase %s%s (PX4 %s, armed %s)", phase, f": {detail}" if detail else "",
+                 tel.flight_mode, tel.armed)
+        self.recorder.write({"event": "phase", "t_wall": time.time(), "phase": str(phase),
+                             "detail": detail, "flight_mode": tel.flight_mode,
+                             "armed": tel.armed, "pose": _pose_dict(tel.pose)})
+        self._publish_status(force=True)
+
+    def _flush_events(self) -> None:
+        while self._events:
+            tr = self._events.popleft()
+            tel = self.vehicle.telemetry
+            self.recorder.write({"event": "watchdog", "t_wall": time.time(), **tr.to_dict(),
+                                 "flight_mode": tel.flight_mode, "armed": tel.armed,
+                                 "pose": _pose_dict(tel.pose)})
+            log.info("flight state %s -> %s by the %s%s (PX4 %s)", tr.old, tr.new, tr.who,
+                     f" on {', '.join(tr.faults)}" if tr.faults else "", tel.flight_mode)
+            if tr.who == Who.WATCHDOG:
+                for f in tr.faults:
+                    self.state.record_fault(f"watchdog:{f}")
+            if tr.new == FlightState.LAND:
                 self.state.accept_control(False)
             self._publish_status(force=True)
-
-    # --- one tick ----------------------------------------------------------------------------
-
-    def _fresh_frame(self, now: float) -> Any:
-        frame = self.source.latest()
-        if frame is None:
-            return None
-        if frame.id != self._last_frame_id or self._last_frame_t is None:
-            self._last_frame_id, self._last_frame_t = frame.id, now
-            frame_new = True
-        else:
-            frame_new = False
-        if now - self._last_frame_t > self.watchdog.config.frame_age_limit_s:
-            return None
-        if frame_new:
-            self.state.note_frame()
-        return frame, frame_new
-
-    def _decide(self, frame: Any, frame_new: bool, now: float, faults: set[str]) -> None:
-        v = self.vehicle
-        commanded = v.commanded
-        assert commanded is not None
-        new_wp = v.reached(commanded) or now - self._wp_started >= self.config.waypoint_timeout_s
-        if not new_wp and not frame_new:
-            return
-        try:
-            if new_wp:
-                self.loop.pose = commanded
-                d = self.loop.step(frame, new_waypoint=True)
-            else:
-                assert self._base is not None
-                self.loop.pose = self._base
-                d = self.loop.step(frame, new_waypoint=False)
-        except Exception as e:  # a model raised: hold (watchdog), say why in the record
-            self.state.record_fault(f"decision: {type(e).__name__}")
-            faults.add(MODEL_FAULT)
-            return
-        self.stats.decisions += 1
-        if d.faults:
-            faults.add(NAN_OUTPUT if any("finite" in f for f in d.faults) else MODEL_FAULT)
-        retarget = False
-        if new_wp and not d.faults:
-            self._base, self._executing, self._wp_started = commanded, d.action, now
-            v.command(d.waypoint)
-            self.stats.waypoints += 1
-        elif not d.faults and self._executing is not None and \
-                not np.array_equal(d.action, self._executing):
-            self._executing = d.action
-            self.loop.prev_action = d.action
-            v.command(d.waypoint)
-            self.stats.retargets += 1
-            retarget = True
-        self._record(d, new_wp, retarget, now)
 
     def _record(self, d: Decision, new_wp: bool, retarget: bool, now: float) -> None:
         line = d.record()
         line.update({
             "t_sim": now, "new_waypoint": new_wp, "retarget": retarget,
             "setpoint": _pose_dict(self.vehicle.commanded),
-            "vehicle": self.vehicle.telemetry.to_dict(), "watchdog": self.watchdog.state,
+            "vehicle": self.vehicle.telemetry.to_dict(), "watchdog": str(self.flight_state),
         })
         self.recorder.write(line)
         self.state.record_decision(line)
@@ -309,107 +331,135 @@ class LiveRunner:
         if self.publisher is not None:
             self.publisher.publish_decision(line)
 
-    async def _restart_offboard(self) -> None:
-        pose = self.vehicle.hold_here()
-        if pose is None:
-            return
-        self.stats.offboard_restarts += 1
-        try:
-            await self.vehicle.start_offboard(pose)
-            self._offboard_unconfirmed = False
-        except VehicleError as e:
-            self.state.record_fault("offboard_restart")
-            self.error = str(e)
-
-    # --- operator control --------------------------------------------------------------------
-
-    def _take_control(self, now: float) -> None:
-        """Act on the queued operator requests, oldest first; record each with its outcome."""
-        for req in self.state.take_control_requests():
-            self.stats.operator_requests += 1
-            outcome, detail = self._control(req["command"])
-            self._record_control(req, outcome, detail, now)
-
-    def _record_control(self, req: dict[str, Any], outcome: str, detail: str,
-                        now: float) -> None:
-        self.state.resolve_control(req["id"], outcome, detail)
+    def _record_control(self, req: dict[str, Any], res: CommandResult, now: float) -> None:
+        self.stats.operator_requests += 1
+        self.state.resolve_control(req["id"], str(res.outcome), res.detail)
+        tel = self.vehicle.telemetry
         self.recorder.write({"event": "operator", "who": "operator", "id": req["id"],
                              "command": req["command"], "origin": req["origin"],
                              "t_request": req["t_wall"], "t_wall": time.time(), "t_sim": now,
-                             "outcome": outcome, "detail": detail,
-                             "watchdog": self.watchdog.state,
-                             "pose": _pose_dict(self.vehicle.telemetry.pose)})
+                             "outcome": str(res.outcome), "detail": res.detail,
+                             "watchdog": str(self.flight_state), "flight_mode": tel.flight_mode,
+                             "pose": _pose_dict(tel.pose)})
+        log.info("operator %s: %s (%s)", req["command"], res.outcome, res.detail)
         self._publish_status(force=True)
 
-    def _control(self, command: str) -> tuple[str, str]:
-        """``(outcome, detail)`` of one operator command: done, ignored or refused."""
-        if self.flight_state == LAND:
-            return "refused", "landing: LAND is final"
-        if command == "hold":
-            was = self.operator_hold
-            self.operator_hold = True
-            self._on_hold()
-            return "done", ("already holding; " if was else "") + \
-                "holding at the current position until resume"
-        if command == "land":
-            self.operator_land = True
-            self.state.accept_control(False)
-            self.watchdog.stop()  # PX4 lands by itself: no hold may interrupt the landing
-            self._land_task = asyncio.create_task(self._land())
-            return "done", "landing (AUTO.LAND)"
-        faults = self.watchdog.faults  # resume
-        if faults:
-            return "refused", f"watchdog fault active: {', '.join(sorted(faults))}"
-        if self.watchdog.state == HOLD and not self.watchdog.config.recover:
-            return "refused", "the watchdog holds and its recovery is disabled (--no-recover)"
-        if not self.operator_hold:
-            return "ignored", "not holding: the policy is flying"
-        self.operator_hold = False
-        return "done", "policy flight resumed" + (
-            "" if self.watchdog.state == NOMINAL else " once the watchdog recovers")
+    # --- one tick ----------------------------------------------------------------------------
 
-    async def _land(self) -> None:
-        try:
-            await self.vehicle.land()
-        except (VehicleError, TimeoutError) as e:
-            self.state.record_fault("operator_land")
-            self.error = f"operator land: {e}"
+    def _fresh_frame(self, now: float) -> tuple[Any, bool] | None:
+        frame = self.source.latest()
+        if frame is None:
+            return None
+        fc = self.frames
+        frame_new = frame.id != fc.frame_id or fc.seen is None
+        if frame_new:
+            fc.frame_id, fc.seen = frame.id, now
+        assert fc.seen is not None
+        if now - fc.seen > self.supervisor.config.frame_age_limit_s:
+            return None
+        if frame_new:
+            self.state.note_frame()
+        return frame, frame_new
 
-    # --- one tick (continued) ----------------------------------------------------------------
+    def _condition_faults(self) -> set[Fault]:
+        faults: set[Fault] = set()
+        tel = self.vehicle.telemetry
+        if not tel.connected:
+            faults.add(Fault.LINK_LOST)
+            self._offboard_unconfirmed = True  # the mode we last heard of may be stale
+        elif tel.flight_mode != "OFFBOARD" or self._offboard_unconfirmed:
+            faults.add(Fault.OFFBOARD_LOST)
+        if self.stats.misses_in_row >= self.supervisor.config.deadline_miss_limit:
+            faults.add(Fault.DEADLINE_MISSES)
+        return faults
 
     def tick(self) -> None:
         now = self.now()
         self.stats.ticks += 1
-        self.watchdog.beat()
-        self._take_control(now)
-        if self.operator_land:  # PX4 lands; nothing to decide or guard
-            self._flush_transitions()
-            return
-        faults: set[str] = set()
-        tel = self.vehicle.telemetry
-        if not tel.connected:
-            faults.add(LINK_LOST)
-            self._offboard_unconfirmed = True  # the mode we last heard of may be stale
-        elif (tel.flight_mode != "OFFBOARD" or self._offboard_unconfirmed) and \
-                self.watchdog.state != LAND:
-            faults.add(OFFBOARD_LOST)
-        if self._misses_in_row >= self.watchdog.config.deadline_miss_limit:
-            faults.add(DEADLINE_MISSES)
+        self.send.beat()
+        reqs = self.state.take_control_requests()
+        faults = self._condition_faults()
         got = self._fresh_frame(now)
         if got is None:
-            faults.add(FRAME_STALE)
+            faults.add(Fault.FRAME_STALE)
             self.stats.stale_ticks += 1
-        elif self.operator_hold:
-            self.stats.operator_hold_ticks += 1
-        elif self.watchdog.state == NOMINAL and not faults:
-            self._decide(*got, now, faults)
-        state = self.watchdog.update(faults)
-        if state == HOLD:
+        u = self.send.update(now, faults=faults, commands=[Command(r["command"]) for r in reqs])
+        for req, res in zip(reqs, u.results, strict=True):
+            self._record_control(req, res, now)
+        if u.state == FlightState.NOMINAL and got is not None:
+            self._fly(now, *got, faults)
+        elif u.state == FlightState.HOLD:
             self.stats.hold_ticks += 1
-            if (OFFBOARD_LOST in faults and LINK_LOST not in faults
+            if (Fault.OFFBOARD_LOST in faults and Fault.LINK_LOST not in faults
                     and (self._offboard_task is None or self._offboard_task.done())):
                 self._offboard_task = asyncio.create_task(self._restart_offboard())
-        self._flush_transitions()
+        self._flush_events()
+
+    def _replan(self, now: float) -> Plan:
+        """A plan that starts where the vehicle was told to be (after the climb or a hold)."""
+        start = self.send.hold_pose if self.plan is not None else None
+        start = start or self.vehicle.commanded or self.loop.pose
+        self.loop.pose = start
+        return Plan(start, Leg(start, start, now, 0.0), None, now, self.send.epoch)
+
+    def _fly(self, now: float, frame: Any, frame_new: bool, faults: set[Fault]) -> None:
+        c = self.config
+        if self.plan is None or self.plan.epoch != self.send.epoch:
+            self.plan = self._replan(now)  # first tick of the flight, or resumed after a hold
+        plan = self.plan
+        new_wp = arrived(plan.leg, now, self.vehicle.telemetry.pose, c.acceptance_m,
+                         c.acceptance_deg) or now - plan.started >= c.waypoint_timeout_s
+        if new_wp or frame_new:
+            self._decide(frame, new_wp, now, faults)
+        self._stream(now)
+
+    def _decide(self, frame: Any, new_wp: bool, now: float, faults: set[Fault]) -> None:
+        plan = self.plan
+        assert plan is not None
+        epoch = self.send.epoch  # the decision may only send while this holds
+        self.loop.pose = plan.leg.end if new_wp else plan.base
+        try:
+            d = self.loop.step(frame, new_waypoint=new_wp)
+        except Exception as e:  # a model raised: the supervisor holds, the record says why
+            self.state.record_fault(f"decision: {type(e).__name__}")
+            self.send.update(now, faults=faults, decided=True,
+                             decision_faults={Fault.MODEL_FAULT})
+            return
+        self.stats.decisions += 1
+        self.send.update(now, faults=faults, decided=True,
+                         decision_faults=decision_faults(d.faults))
+        retarget = False
+        here, _ = plan.leg.setpoint(now)
+        if d.faults:
+            pass
+        elif new_wp:
+            self.plan = Plan(plan.leg.end, Leg.plan(here, d.waypoint, now, self.config.speed),
+                             d.action, now, epoch)
+            self.stats.waypoints += 1
+        elif plan.action is not None and not np.array_equal(d.action, plan.action):
+            self.loop.prev_action = d.action
+            self.plan = Plan(plan.base, Leg.plan(here, d.waypoint, now, self.config.speed),
+                             d.action, plan.started, epoch)
+            self.stats.retargets += 1
+            retarget = True
+        self._record(d, new_wp, retarget, now)
+
+    def _stream(self, now: float) -> None:
+        """Send the current leg's setpoint (refused by the send path unless NOMINAL at its
+        epoch)."""
+        plan = self.plan
+        if plan is not None:
+            pose, vel = plan.leg.setpoint(now)
+            self.send.setpoint(pose, plan.epoch, vel)
+
+    async def _restart_offboard(self) -> None:
+        self.stats.offboard_restarts += 1
+        try:
+            if await self.send.restart_offboard(self.vehicle.config.stream_before_start_s):
+                self._offboard_unconfirmed = False
+        except VehicleError as e:
+            self.state.record_fault("offboard_restart")
+            log.warning("offboard restart: %s", e)
 
     # --- the run -----------------------------------------------------------------------------
 
@@ -421,62 +471,78 @@ class LiveRunner:
                                    " s: is the camera publishing on the expected key?")
             await asyncio.sleep(0.02)
 
+    async def _status_until_flying(self) -> None:
+        while self.phase != Phase.FLYING and not self._stop.is_set():
+            self._publish_status()
+            await asyncio.sleep(self.config.status_period_s)
+
+    async def _start(self, connect: bool) -> Pose:
+        c, v = self.config, self.vehicle
+        if connect:
+            self._set_phase(Phase.CONNECTING, v.url)
+            await v.connect()
+        self._set_phase(Phase.WAITING_CAMERA)
+        await self.wait_first_frame()
+        start = await v.take_off(c.altitude_m, speedup=c.time_scale,
+                                 on_phase=lambda p: self._set_phase(Phase(p)))
+        if c.start_yaw_deg is not None:
+            self._set_phase(Phase.TURN, f"to {c.start_yaw_deg:g} deg")
+            start = await self._turn_to(start, c.start_yaw_deg)
+        return start
+
     async def run(self, connect: bool = True) -> LiveStats:
         c = self.config
-        v = self.vehicle
         self._aloop = asyncio.get_running_loop()
         if self.stop_reason is not None:
             return self.stats
-        if connect:
-            await v.connect()
-        await self.wait_first_frame()
-        start = await v.take_off(c.altitude_m, speedup=c.time_scale)
-        if c.start_yaw_deg is not None:
-            start = await self._turn_to(start, c.start_yaw_deg)
-        self.loop.pose = start
-        self._base = start
-        self._wp_started = self.now()
-        self.watchdog.start()
-        self.flying = True
-        self.state.accept_control(True)
-        period = 1.0 / (c.rate_hz * c.time_scale)
-        t_end = None if c.duration_s is None else self.now() + c.duration_s
-        next_t = time.monotonic()
+        status = asyncio.create_task(self._status_until_flying())
         try:
-            while not self._stop.is_set():
-                if self.flight_state == LAND and not v.telemetry.armed:
-                    who = "operator" if self.operator_land else "watchdog"
-                    self.request_stop(f"landed by the {who}")
-                    break
-                if t_end is not None and self.now() >= t_end:
-                    self.request_stop("duration reached")
-                    break
-                t0 = time.monotonic()
-                self.tick()
-                work = time.monotonic() - t0
-                self.stats.tick_ms.append(work * 1e3)
-                self.stats.tick_ms_max = max(self.stats.tick_ms_max, work * 1e3)
-                if work > period:
-                    self.stats.deadline_misses += 1
-                    self._misses_in_row += 1
-                else:
-                    self._misses_in_row = 0
-                self._publish_status()
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay < 0:
-                    next_t = time.monotonic()  # do not try to catch up missed ticks
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._stop.wait(), max(0.0, delay))
+            start = await self._start(connect)
         finally:
-            self.flying = False
-            self.watchdog.stop()
+            status.cancel()
+        self.loop.pose = start
+        self.send.start_monitor()
+        self._set_phase(Phase.FLYING)
+        self.state.accept_control(True)
+        try:
+            await self._ticks(1.0 / (c.rate_hz * c.time_scale))
+        finally:
+            self.send.stop_monitor()
             await self._finish()
         return self.stats
 
+    async def _ticks(self, period: float) -> None:
+        c, v = self.config, self.vehicle
+        t_end = None if c.duration_s is None else self.now() + c.duration_s
+        next_t = self._clock()
+        while not self._stop.is_set():
+            if self.flight_state == FlightState.LAND and not v.telemetry.armed:
+                self.request_stop(f"landed by the {self.supervisor.landed_by}")
+                break
+            if t_end is not None and self.now() >= t_end:
+                self.request_stop("duration reached")
+                break
+            t0 = self._clock()
+            self.tick()
+            work = self._clock() - t0
+            self.stats.tick_ms.append(work * 1e3)
+            self.stats.tick_ms_max = max(self.stats.tick_ms_max, work * 1e3)
+            if work > period:
+                self.stats.deadline_misses += 1
+                self.stats.misses_in_row += 1
+            else:
+                self.stats.misses_in_row = 0
+            self._publish_status()
+            next_t += period
+            delay = next_t - self._clock()
+            if delay < 0:
+                next_t = self._clock()  # do not try to catch up missed ticks
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._stop.wait(), max(0.0, delay))
+
     async def _turn_to(self, start: Pose, yaw_deg: float) -> Pose:
         target = Pose(start.north, start.east, start.altitude, wrap_deg(yaw_deg))
-        self.vehicle.command(target)
+        self.send.setpoint(target, self.send.epoch)
         timeout = self.vehicle.config.climb_timeout_s
         deadline = time.monotonic() + timeout / self.config.time_scale
         while not self.vehicle.reached(target):
@@ -488,28 +554,35 @@ class LiveRunner:
 
     async def _finish(self) -> None:
         v = self.vehicle
+        self._set_phase(Phase.STOPPING, self.stop_reason or "")
         self.state.accept_control(False)
         for req in self.state.take_control_requests():  # queued during the last tick
-            self._record_control(req, "refused", "the flight has stopped", self.now())
-        if self._land_task is not None:
-            await self._land_task  # the land command's own timeout bounds this
+            res = CommandResult(Command(req["command"]), Outcome.REFUSED,
+                                "the flight has stopped")
+            self._record_control(req, res, self.now())
         if self._offboard_task is not None and not self._offboard_task.done():
             self._offboard_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._offboard_task
-        if self.flight_state != LAND and v.telemetry.connected:
+        aloop = asyncio.get_running_loop()
+        if self.flight_state != FlightState.LAND and v.telemetry.connected:
+            end = self.send.final_land if self.config.land_at_end else self.send.final_hold
             try:
-                if self.config.land_at_end:
-                    await v.land()
-                else:
-                    v.hold_here()
-                    await v.hold_mode()
+                await asyncio.wait_for(aloop.run_in_executor(None, end),
+                                       v.config.command_timeout_s)
             except (VehicleError, TimeoutError) as e:
                 self.error = self.error or f"final hold/land: {e}"
-        self._flush_transitions()
+        await aloop.run_in_executor(None, self.send.wait_landing_command,
+                                    v.config.command_timeout_s)
+        if self.send.land_error:
+            self.error = self.error or f"land: {self.send.land_error}"
+        self._flush_events()
         self.recorder.write({"event": "stop", "t_wall": time.time(),
                              "reason": self.stop_reason, "stats": self.stats.to_dict(),
-                             "watchdog": self.watchdog.info(),
+                             "watchdog": self.supervisor.info(),
+                             "send": {"sent": self.send.sent, "refused": self.send.refused},
+                             "flight_mode": v.telemetry.flight_mode,
                              "pose": _pose_dict(v.telemetry.pose)})
         self.state.finished = True
-        self._publish_status(force=True)
+        self._set_phase(Phase.DONE, self.stop_reason or "")
+

@@ -69,6 +69,8 @@ class RuntimeState:
         self._control_ids = 0
         self._vehicle_link: bool | None = None
         """None outside live flight (``/readyz`` then has no vehicle check)."""
+        self._flight_ok: bool | None = None
+        """Live flight: False from the moment the supervisor holds on a fault or lands."""
         self.registry = CollectorRegistry()
         self._m_frames = PromCounter("cade_frames", "Frames processed", registry=self.registry)
         self._m_overrides = PromCounter("cade_shield_overrides", "Shield overrides",
@@ -212,6 +214,13 @@ class RuntimeState:
         with self._lock:
             self._vehicle_link = bool(connected)
 
+    def set_flight_ok(self, ok: bool) -> None:
+        """Live flight: whether the supervisor is free of a fault hold and not landing (the
+        first call adds the ``flight_nominal`` check to :meth:`ready`; an operator's hold is not
+        a fault and keeps it true)."""
+        with self._lock:
+            self._flight_ok = bool(ok)
+
     def ready(self) -> tuple[bool, dict[str, bool]]:
         """``/readyz``: models loaded, a frame processed and fresh, and in live flight the
         vehicle link up."""
@@ -224,6 +233,8 @@ class RuntimeState:
             }
             if self._vehicle_link is not None:
                 checks["vehicle_link"] = self._vehicle_link
+            if self._flight_ok is not None:
+                checks["flight_nominal"] = self._flight_ok
         return all(checks.values()), checks
 
     def status(self) -> dict[str, Any]:

@@ -28,6 +28,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -251,17 +252,25 @@ class VehicleLink:
         raise VehicleError(f"offboard start refused {c.offboard_retries} times (last answer: "
                            f"{last})")
 
-    async def take_off(self, altitude_m: float, speedup: float = 1.0) -> Pose:
+    async def take_off(self, altitude_m: float, speedup: float = 1.0,
+                       on_phase: Callable[[str], Any] | None = None) -> Pose:
         """Health gate, arm, offboard climb to ``altitude_m`` above the current position.
 
-        Returns the commanded start pose (current north/east/yaw at ``altitude_m``).
+        ``on_phase`` is called with ``"health"``, ``"arming"``, ``"offboard"`` and ``"climb"``
+        as each begins. Returns the commanded start pose (current north/east/yaw at
+        ``altitude_m``).
         """
+        phase = on_phase or (lambda _: None)
+        phase("health")
         await self.wait_healthy()
         here = self._tel.pose
         assert here is not None
         target = Pose(here.north, here.east, altitude_m, here.yaw_deg)
+        phase("arming")
         await self.arm()
+        phase("offboard")
         await self.start_offboard(target)
+        phase("climb")
         deadline = time.monotonic() + self.config.climb_timeout_s / speedup
         while time.monotonic() < deadline:
             p = self._tel.pose
@@ -273,15 +282,43 @@ class VehicleLink:
 
     # --- flight (thread-safe, no event loop needed) ------------------------------------------
 
-    def command(self, pose: Pose) -> None:
-        """Set the offboard position setpoint to ``pose`` (MAVSDK keeps re-sending it)."""
-        from mavsdk.plugins.offboard import PositionNedYaw
+    def command(self, pose: Pose, velocity: tuple[float, float, float] | None = None) -> None:
+        """Set the offboard position setpoint to ``pose``, with an optional NED velocity
+        feed-forward in m/s (MAVSDK keeps re-sending it at 20 Hz). Call it through
+        :class:`cade.runtime.sendpath.SendPath` in flight."""
+        from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 
+        vals = (pose.north, pose.east, pose.altitude, pose.yaw_deg, *(velocity or ()))
+        if not all(math.isfinite(float(x)) for x in vals):
+            raise VehicleError(f"refusing a non-finite setpoint {pose} velocity {velocity}")
         sp = PositionNedYaw(float(pose.north), float(pose.east), float(-pose.altitude),
                             float(pose.yaw_deg))
-        self._offboard._plugin.set_position_ned(sp)
+        if velocity is None:
+            self._offboard._plugin.set_position_ned(sp)
+        else:
+            vn, ve, vd = (float(v) for v in velocity)
+            self._offboard._plugin.set_position_velocity_ned(
+                sp, VelocityNedYaw(vn, ve, vd, float(pose.yaw_deg)))
         self.commanded = pose
         self.setpoints_sent += 1
+
+    def start_offboard_blocking(self) -> None:
+        """Switch PX4 to OFFBOARD (a setpoint must be streaming); blocks until PX4 answers."""
+        from mavsdk.plugins.offboard import OffboardError
+
+        try:
+            self._offboard._plugin.start()
+        except OffboardError as e:
+            raise VehicleError(f"offboard start refused: {e.result.name}") from None
+
+    def stop_offboard_blocking(self) -> None:
+        """Leave OFFBOARD: MAVSDK stops streaming setpoints and PX4 switches to Hold."""
+        from mavsdk.plugins.offboard import OffboardError
+
+        try:
+            self._offboard._plugin.stop()
+        except OffboardError as e:
+            raise VehicleError(f"offboard stop refused: {e.result.name}") from None
 
     def hold_here(self) -> Pose | None:
         """Command a position hold at the current measured pose; returns it (None if unknown)."""

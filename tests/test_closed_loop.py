@@ -30,8 +30,8 @@ from cade.runtime.models import Policy, Segmenter, shield_models
 from cade.runtime.perception import Perception
 from cade.runtime.record import DecisionRecorder
 from cade.runtime.state import RuntimeState
+from cade.runtime.supervisor import SupervisorConfig
 from cade.runtime.vehicle import LinkConfig, VehicleLink
-from cade.runtime.watchdog import WatchdogConfig
 from cade.server.app import start_server
 from cade.shield.shield import Shield
 
@@ -57,11 +57,16 @@ class RigOptions:
     deny_offboard: bool = False
     shield: bool = True
     live: LiveConfig | None = None
-    watchdog: WatchdogConfig | None = None
+    watchdog: SupervisorConfig | None = None
     link: LinkConfig | None = None
     http: bool = False
     control_token: str | None = None
     """Serve ``/control/*`` with this bearer token (needs ``http``)."""
+    autopilot: tuple[str, str] | None = None
+    """Fly an autopilot that is already running instead of ``cade-sim vehicle``: (the
+    runtime's MAVSDK URL, the camera's pymavlink URL), e.g. PX4 SITL's two links."""
+    camera_rate: float | None = None
+    """Camera frames per wall second (default 20 x speedup)."""
 
 
 class Rig:
@@ -77,18 +82,22 @@ class Rig:
         )
 
         self.out, self.opts = out, opts
-        mav_port, cam_port = free_udp_port(), free_udp_port()
         rt_settings, _ = loopback_pair()
         river = ["--difficulty", opts.difficulty, "--seed", str(opts.seed)]
-        self.vehicle_cmd = [
-            str(SIM), "vehicle", "--connect", f"udpout:127.0.0.1:{mav_port}",
-            "--connect", f"udpout:127.0.0.1:{cam_port}", "--speedup", str(opts.speedup),
-            "--log", str(out / "vehicle.jsonl"), *river,
-            *(["--deny-offboard"] if opts.deny_offboard else [])]
+        if opts.autopilot is None:
+            mav_port, cam_port = free_udp_port(), free_udp_port()
+            mavsdk_url, camera_url = f"udpin://127.0.0.1:{mav_port}", f"udpin:127.0.0.1:{cam_port}"
+            self.vehicle_cmd: list[str] | None = [
+                str(SIM), "vehicle", "--connect", f"udpout:127.0.0.1:{mav_port}",
+                "--connect", f"udpout:127.0.0.1:{cam_port}", "--speedup", str(opts.speedup),
+                "--log", str(out / "vehicle.jsonl"), *river,
+                *(["--deny-offboard"] if opts.deny_offboard else [])]
+        else:
+            (mavsdk_url, camera_url), self.vehicle_cmd = opts.autopilot, None
         self.camera_cmd = [
-            str(SIM), "camera", "--mavlink", f"udpin:127.0.0.1:{cam_port}", *river,
-            "--rate", str(20.0 * opts.speedup), "--listen", "tcp/127.0.0.1:0",
-            "--connect", rt_settings.listen[0], "--no-multicast"]
+            str(SIM), "camera", "--mavlink", camera_url, *river,
+            "--rate", str(opts.camera_rate or 20.0 * opts.speedup), "--listen",
+            "tcp/127.0.0.1:0", "--connect", rt_settings.listen[0], "--no-multicast"]
         self.procs: dict[str, subprocess.Popen] = {}
         self.rt_session = open_session(rt_settings)
         bundle = load_bundle(opts.bundle)
@@ -108,7 +117,7 @@ class Rig:
         self.server = start_server(self.state, "127.0.0.1", 0,
                                    control_token=opts.control_token) if opts.http else None
         self.recorder = DecisionRecorder(out / "decisions.jsonl")
-        self.link = VehicleLink(f"udpin://127.0.0.1:{mav_port}", opts.link)
+        self.link = VehicleLink(mavsdk_url, opts.link)
         live = opts.live or LiveConfig()
         live = dataclasses.replace(live, time_scale=opts.speedup)
         self.runner = LiveRunner(loop, self.source, self.link, self.state, self.recorder,
@@ -130,6 +139,8 @@ class Rig:
 
     def start(self) -> Rig:
         for name, cmd in (("vehicle", self.vehicle_cmd), ("camera", self.camera_cmd)):
+            if cmd is None:
+                continue
             log = (self.out / f"{name}.log").open("w")
             self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         self._thread = threading.Thread(target=self._runtime, name="runtime", daemon=True)
@@ -218,9 +229,9 @@ def test_closed_loop_follows_the_medium_river(tmp_path: Path) -> None:
     stats = rig.runner.stats
     assert rig.runner.stop_reason == "duration reached", rig.runner.error
     # the only holds allowed are the load-induced ones (deadline misses on a shared machine)
-    faults = {f for t in rig.runner.watchdog.transitions for f in t.faults}
-    assert faults <= {"deadline_misses"}, rig.runner.watchdog.info()
-    assert rig.runner.watchdog.state != "LAND"
+    faults = {f for t in rig.runner.supervisor.transitions for f in t.faults}
+    assert faults <= {"deadline_misses"}, rig.runner.supervisor.info()
+    assert rig.runner.supervisor.state != "LAND"
     assert stats.waypoints >= 30
     recs = [r for r in rig.records() if "event" not in r]
     assert len(recs) == stats.decisions and recs[-1]["vehicle"]["connected"]

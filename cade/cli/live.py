@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import logging
 import signal
 import sys
 from pathlib import Path
@@ -18,20 +19,19 @@ from cade.cli.common import (
     sim_world_map,
 )
 from cade.runtime.bundle import default_bundle_path
-from cade.runtime.live import (
-    EXIT_BUNDLE,
-    EXIT_FAULT,
-    EXIT_INPUT,
-    EXIT_OK,
-    PROG,
-    LiveConfig,
-    LiveRunner,
-)
+from cade.runtime.flightpath import SpeedLimits
+from cade.runtime.live import PROG, LiveConfig, LiveRunner
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.record import DecisionRecorder
 from cade.runtime.state import RuntimeState
+from cade.runtime.supervisor import SupervisorConfig, Who
 from cade.runtime.vehicle import LinkConfig, VehicleError, VehicleLink
-from cade.runtime.watchdog import WatchdogConfig
+
+EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
+EXIT_FAILSAFE_LAND = 5
+"""The flight ended in the supervisor's landing (a persistent fault)."""
+EXIT_OPERATOR_LAND = 6
+"""The flight ended in the operator's landing."""
 
 
 def parser() -> argparse.ArgumentParser:
@@ -53,7 +53,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--time-scale", type=positive_float, default=1.0,
                    help="sim seconds per wall second (match the stand-in's --speedup)")
     p.add_argument("--waypoint-timeout", type=positive_float, default=3.0,
-                   help="policy steps again after this many seconds without reaching")
+                   help="policy steps again after this many seconds without arriving")
+    p.add_argument("--acceptance", type=positive_float, default=0.6, metavar="M",
+                   help="decide the next step when the vehicle is this close to the waypoint")
+    p.add_argument("--max-speed", type=positive_float, default=2.0, metavar="M_S",
+                   help="horizontal speed between waypoints (keep below PX4's MPC_XY_VEL_MAX)")
+    p.add_argument("--max-climb", type=positive_float, default=1.0, metavar="M_S",
+                   help="vertical speed between waypoints (keep below PX4's MPC_Z_VEL_MAX_*)")
+    p.add_argument("--max-yaw-rate", type=positive_float, default=45.0, metavar="DEG_S",
+                   help="yaw rate between waypoints (keep below PX4's MPC_YAWRAUTO_MAX)")
     p.add_argument("--frame-age-limit", type=positive_float, default=0.5,
                    help="watchdog: hold when the newest frame is older (s)")
     p.add_argument("--land-after", type=positive_float, default=10.0,
@@ -89,6 +97,8 @@ def main(argv: list[str]) -> int:
     from cade.server.control import resolve_token
 
     args = parser().parse_args(argv)
+    logging.basicConfig(stream=sys.stderr, format=f"{PROG}: %(message)s")
+    logging.getLogger("cade.live").setLevel(logging.INFO)
     if args.zenoh and args.zenoh_config is None:
         args.zenoh_config = Path(args.zenoh)
 
@@ -107,9 +117,11 @@ def main(argv: list[str]) -> int:
         vehicle = VehicleLink(args.mavsdk, LinkConfig())
         config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
                             time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
-                            land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw)
-        wconfig = WatchdogConfig(frame_age_limit_s=args.frame_age_limit,
-                                 land_after_s=args.land_after, recover=not args.no_recover)
+                            land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw,
+                            acceptance_m=args.acceptance,
+                            speed=SpeedLimits(args.max_speed, args.max_climb, args.max_yaw_rate))
+        wconfig = SupervisorConfig(frame_age_limit_s=args.frame_age_limit,
+                                   land_after_s=args.land_after, recover=not args.no_recover)
     except (ValueError, OSError) as e:
         return fail(EXIT_INPUT, str(e))
     bundle_path = args.bundle or default_bundle_path()
@@ -159,14 +171,20 @@ def main(argv: list[str]) -> int:
             server.stop()
         if fleet is not None:
             fleet.close()
+    if code == EXIT_OK and runner.supervisor.landed_by == Who.WATCHDOG:
+        code = EXIT_FAILSAFE_LAND
+    elif code == EXIT_OK and runner.supervisor.landed_by == Who.OPERATOR:
+        code = EXIT_OPERATOR_LAND
     s = runner.stats.to_dict()
     (args.out / "summary.json").write_text(json.dumps(
         {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
-         "watchdog": runner.watchdog.info()}, indent=2) + "\n")
+         "exit_code": code, "flight_state": str(runner.flight_state),
+         "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
+         "watchdog": runner.supervisor.info()}, indent=2) + "\n")
     lat = s["tick_ms"]
     print(f"ticks {s['ticks']}  waypoints {s['waypoints']}  deadline misses "
-          f"{s['deadline_misses']}  tick p99 {lat['p99'] or 0:.2f} ms  watchdog "
-          f"{runner.watchdog.state}  stopped: {runner.stop_reason}")
+          f"{s['deadline_misses']}  tick p99 {lat['p99'] or 0:.2f} ms  flight state "
+          f"{runner.flight_state}  stopped: {runner.stop_reason}")
     if runner.error:
         print(f"{PROG}: error: {runner.error}", file=sys.stderr)
     return code

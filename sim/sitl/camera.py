@@ -28,7 +28,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import signal
 import sys
+import threading
 import time
 from typing import TYPE_CHECKING
 
@@ -236,6 +238,8 @@ def run(args: argparse.Namespace) -> int:
     period = 1.0 / args.rate
     late = 0
     t_start = time.monotonic()
+    stop = threading.Event()  # SIGTERM: finish the frame, print the summary, exit 0
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         with open_session(settings) as session:
             publisher = CameraPublisher(session, settings)
@@ -248,7 +252,8 @@ def run(args: argparse.Namespace) -> int:
             bar = tqdm(desc="camera", unit="frame", file=sys.stderr, total=args.frames)
             next_tick = time.monotonic()
             try:
-                while args.frames is None or sim.published < args.frames:
+                while (args.frames is None or sim.published < args.frames) and \
+                        not stop.is_set():
                     now = time.monotonic()
                     if args.duration is not None and now - t_start >= args.duration:
                         break
@@ -259,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
                     next_tick += period
                     wait = next_tick - time.monotonic()
                     if wait > 0:
-                        time.sleep(wait)
+                        stop.wait(wait)
                     elif -wait > period:  # a whole tick behind: count it, do not catch up
                         late += 1
                         next_tick = time.monotonic()
@@ -267,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
                 bar.close()
                 publisher.close()
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if reader is not None:
             reader.close()
     waited = "" if reader is None or reader.pose_known else "; no pose received"

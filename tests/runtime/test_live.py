@@ -20,21 +20,15 @@ from fastapi.testclient import TestClient
 
 from cade.runtime.record import read_records
 from cade.runtime.state import RuntimeState
+from cade.runtime.supervisor import Fault, FlightState, SupervisorConfig
 from cade.runtime.vehicle import LinkConfig, VehicleError
-from cade.runtime.watchdog import (
-    FRAME_STALE,
-    HOLD,
-    LAND,
-    LINK_LOST,
-    LOOP_STALLED,
-    NOMINAL,
-    WatchdogConfig,
-)
 from cade.server.app import create_app
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
 
 pytestmark = pytest.mark.timeout(180)
+FRAME_STALE, LINK_LOST, LOOP_STALLED = Fault.FRAME_STALE, Fault.LINK_LOST, Fault.LOOP_STALLED
+NOMINAL, HOLD, LAND = FlightState.NOMINAL, FlightState.HOLD, FlightState.LAND
 SPEEDUP = 2.0
 FRAME_AGE_LIMIT_S = 0.5
 TOKEN = "operator-token-0123456789"
@@ -51,13 +45,13 @@ def forward_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _rig(tmp: Path, bundle: Path, land_after_s: float = 30.0, **kw) -> Rig:
     opts = RigOptions(bundle, difficulty="easy", seed=1003, speedup=SPEEDUP, gt_mask=True,
-                      shield=False, watchdog=WatchdogConfig(frame_age_limit_s=FRAME_AGE_LIMIT_S,
+                      shield=False, watchdog=SupervisorConfig(frame_age_limit_s=FRAME_AGE_LIMIT_S,
                                                             land_after_s=land_after_s), **kw)
     return Rig(tmp, opts).start()
 
 
 def _transitions(rig: Rig) -> list:
-    return list(rig.runner.watchdog.transitions)
+    return list(rig.runner.supervisor.transitions)
 
 
 def _dist(a, b) -> float:
@@ -73,11 +67,14 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
         rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
         # 1. the camera feed stops -> HOLD within 250 ms after the frame-age limit
         rig.pause("camera")
-        rig.wait_until(lambda: rig.runner.watchdog.state == HOLD, 5, "hold on a stale feed")
+        rig.wait_until(lambda: rig.runner.supervisor.state == HOLD, 5, "hold on a stale feed")
         tr = _transitions(rig)[-1]
         assert FRAME_STALE in tr.faults
-        late = tr.t - rig.runner._last_frame_t - FRAME_AGE_LIMIT_S
+        late = tr.t - rig.runner.frames.seen - FRAME_AGE_LIMIT_S
         assert 0.0 <= late <= 0.25, late
+        # readiness fails with the hold, not when the frames are 2 s old
+        ready, checks = rig.state.ready()
+        assert not ready and checks["flight_nominal"] is False and checks["frames_fresh"]
         held = rig.link.commanded
         here = rig.link.telemetry.pose
         assert held is not None and here is not None and _dist(held, here) < 0.5
@@ -102,7 +99,7 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
         assert rig.runner.stats.ticks > ticks and not rig.runtime_done()
         # 3. the feed returns -> NOMINAL again, the policy steps again
         rig.resume("camera")
-        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery")
+        rig.wait_until(lambda: rig.runner.supervisor.state == NOMINAL, 10, "recovery")
         wps = rig.runner.stats.waypoints
         rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "a waypoint after recovery")
         # 4. a stalled loop (a decision that blocks) -> the monitor thread commands the hold
@@ -116,7 +113,7 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
         rig.runner.loop.step = slow_step
         rig.wait_until(lambda: any(LOOP_STALLED in t.faults for t in _transitions(rig)), 10,
                        "hold on a stalled loop")
-        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery after stall")
+        rig.wait_until(lambda: rig.runner.supervisor.state == NOMINAL, 10, "recovery after stall")
     finally:
         rig.close()
     events = [r for r in rig.records() if r.get("event") == "watchdog"]
@@ -137,14 +134,16 @@ def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundl
         rig.wait_flying()
         rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
         assert _readyz(rig) == (200, {"models_loaded": True, "frame_processed": True,
-                                      "frames_fresh": True, "vehicle_link": True})
+                                      "frames_fresh": True, "vehicle_link": True,
+                                      "flight_nominal": True})
         rig.set_link(False)
-        rig.wait_until(lambda: rig.runner.watchdog.state == HOLD, 10, "hold on link loss")
-        rig.wait_until(lambda: LINK_LOST in rig.runner.watchdog.faults, 10, "link lost")
-        code, checks = _readyz(rig)  # the camera still streams: only the link fails
+        rig.wait_until(lambda: rig.runner.supervisor.state == HOLD, 10, "hold on link loss")
+        rig.wait_until(lambda: LINK_LOST in rig.runner.supervisor.faults, 10, "link lost")
+        code, checks = _readyz(rig)  # the camera still streams: the link and the flight fail
         assert code == 503 and checks["vehicle_link"] is False and checks["frames_fresh"]
+        assert checks["flight_nominal"] is False
         rig.set_link(True)
-        rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 20, "recovery")
+        rig.wait_until(lambda: rig.runner.supervisor.state == NOMINAL, 20, "recovery")
         assert rig.runner.stats.offboard_restarts >= 1
         assert rig.link.telemetry.flight_mode == "OFFBOARD"
         wps = rig.runner.stats.waypoints
@@ -152,7 +151,7 @@ def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundl
         assert _readyz(rig)[0] == 200
     finally:
         rig.close()
-    faults = {f for t in rig.runner.watchdog.transitions for f in t.faults}
+    faults = {f for t in rig.runner.supervisor.transitions for f in t.faults}
     assert LINK_LOST in faults
     modes = [json.loads(line)["mode"] for line in (tmp_path / "vehicle.jsonl").open()]
     changes = [m for i, m in enumerate(modes) if i == 0 or m != modes[i - 1]]
@@ -169,7 +168,7 @@ def test_persistent_fault_escalates_hold_to_land(tmp_path: Path, forward_bundle:
         rig.wait_until(rig.runtime_done, 30, "hold, land and the end of the run")
     finally:
         rig.close()
-    hold, land = rig.runner.watchdog.transitions[-2:]  # (a loaded machine may add holds
+    hold, land = rig.runner.supervisor.transitions[-2:]  # (a loaded machine may add holds
     assert (hold.new, land.new) == (HOLD, LAND)         # on deadline misses before these)
     assert FRAME_STALE in hold.faults
     assert 2.0 <= land.t - hold.t <= 2.0 + 0.25
@@ -294,14 +293,15 @@ def test_operator_hold_resume_and_land(tmp_path: Path, forward_bundle: Path):
             assert rig.runner.stats.waypoints == wps and _dist(rig.link.commanded, held) < 0.3
             # resume is refused while the watchdog sees a fault (here: the camera stopped)
             rig.pause("camera")
-            rig.wait_until(lambda: FRAME_STALE in rig.runner.watchdog.faults, 5, "stale feed")
+            rig.wait_until(lambda: FRAME_STALE in rig.runner.supervisor.faults, 5, "stale feed")
             assert c.post("/control/resume", headers=AUTH).status_code == 202
             rig.wait_until(lambda: done(2), 5, "the refused resume")
             assert requests()["requests"][1]["status"] == "refused"
             assert "frame_stale" in requests()["requests"][1]["detail"]
             rig.resume("camera")
-            rig.wait_until(lambda: rig.runner.watchdog.state == NOMINAL, 10, "recovery")
+            rig.wait_until(lambda: not rig.runner.supervisor.fault_hold, 10, "recovery")
             assert rig.runner.stats.waypoints == wps  # still the operator's hold
+            assert rig.runner.flight_state == HOLD
             # resume: policy flight again
             assert c.post("/control/resume", headers=AUTH).status_code == 202
             rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "flight after resume")
@@ -315,7 +315,8 @@ def test_operator_hold_resume_and_land(tmp_path: Path, forward_bundle: Path):
     finally:
         rig.close()
     assert rig.runner.stop_reason == "landed by the operator", rig.runner.error
-    assert rig.runner.error is None and rig.runner.watchdog.state != LAND
+    assert rig.runner.error is None and rig.runner.supervisor.landed_by == "operator"
+    assert rig.runner.send.offboard_stopped  # offboard off before AUTO.LAND
     assert status["mode"] == "live:LAND" and status["source"]["operator"]["land"]
     reqs = status["control"]["requests"]
     assert [(q["who"], q["command"], q["status"]) for q in reqs] == [

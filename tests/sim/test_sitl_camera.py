@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import socket
 import subprocess
 import sys
@@ -238,6 +239,27 @@ def test_cade_sim_camera_at_fixed_pose(world: RiverWorld, listener) -> None:
     assert rgb_src_frame.rgb is not None and rgb_src_frame.rgb.shape == (64, 64, 3)
     # the CLI parsed the pose from text: compare with the mask at that (rounded) pose
     np.testing.assert_array_equal(mask.mask, Camera().render_mask(world, pose, MASK_SIZE))
+
+
+def test_cade_sim_camera_stops_cleanly_on_sigterm(world: RiverWorld, listener) -> None:
+    """SIGTERM (a service manager, a test rig) ends the camera like the end of --frames."""
+    a, listen, endpoint = listener
+    src = z.ZenohFrameSource(a, listen, stream="mask")
+    pose = world.start_pose()
+    proc = _cade_sim("camera", "--pose", f"{pose.north},{pose.east},{pose.altitude},0",
+                     "--seed", "2021", "--size", "64x64", "--rate", "20",
+                     "--connect", endpoint, "--listen", "tcp/127.0.0.1:0")
+    try:
+        assert src.wait_frame(CLI_TIMEOUT_S) is not None, "no frame from the camera"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=CLI_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        src.close()
+    assert proc.returncode == 0, err
+    assert "published" in out and "Traceback" not in err
 
 
 def test_cade_sim_camera_follows_mavlink_telemetry(world: RiverWorld, listener) -> None:
