@@ -110,10 +110,30 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
             rig.runner.loop.step = step
             return step(*a, **k)
 
+        # every command the vehicle gets while not NOMINAL must be a hold (finding 10: the
+        # stalled decision's waypoint used to be sent after the monitor's hold)
+        link, bad, holding = rig.link, [], []
+        command, hold_here = link.command, link.hold_here
+
+        def spy_command(pose, velocity=None):
+            if rig.runner.flight_state != NOMINAL and not holding:
+                bad.append(pose)
+            command(pose, velocity)
+
+        def spy_hold():
+            holding.append(1)
+            try:
+                return hold_here()
+            finally:
+                holding.pop()
+
+        link.command, link.hold_here = spy_command, spy_hold
+        refused = rig.runner.send.refused
         rig.runner.loop.step = slow_step
         rig.wait_until(lambda: any(LOOP_STALLED in t.faults for t in _transitions(rig)), 10,
                        "hold on a stalled loop")
         rig.wait_until(lambda: rig.runner.supervisor.state == NOMINAL, 10, "recovery after stall")
+        assert bad == [] and rig.runner.send.refused > refused
     finally:
         rig.close()
     events = [r for r in rig.records() if r.get("event") == "watchdog"]
