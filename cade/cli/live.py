@@ -171,12 +171,17 @@ def main(argv: list[str]) -> int:
             server.stop()
         if fleet is not None:
             fleet.close()
+    return _summary(args.out, runner, code)
+
+
+def _summary(out: Path, runner: LiveRunner, code: int) -> int:
+    """Write ``summary.json``, print the closing line; the exit status (a landing is not OK)."""
     if code == EXIT_OK and runner.supervisor.landed_by == Who.WATCHDOG:
         code = EXIT_FAILSAFE_LAND
     elif code == EXIT_OK and runner.supervisor.landed_by == Who.OPERATOR:
         code = EXIT_OPERATOR_LAND
     s = runner.stats.to_dict()
-    (args.out / "summary.json").write_text(json.dumps(
+    (out / "summary.json").write_text(json.dumps(
         {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
          "exit_code": code, "flight_state": str(runner.flight_state),
          "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
