@@ -3,6 +3,9 @@
     cade-eval runs/cliff-lag-s1/checkpoint.pt --levels easy,medium,hard --episodes 30 \
         [--safety-layer on|off] [--deterministic] [--out PREFIX]
 
+``cade-eval safety ...`` runs the closed-loop shield benchmark instead
+(:mod:`cade.export.safety_bench`).
+
 Prints a Markdown table of EpR / EpC mean ± std per level and writes ``PREFIX.json`` and
 ``PREFIX.md`` (default prefix: ``eval`` next to the checkpoint, ``eval-shield`` with the
 safety layer). Episode ``i`` of a level always starts from seed ``EVAL_SEED_BASE + i``, so
@@ -110,6 +113,11 @@ def safety_from(ckpt_config: dict[str, Any], ns: argparse.Namespace) -> SafetyCo
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["safety"]:  # the closed-loop shield benchmark (cade.export.safety_bench)
+        from cade.export.safety_bench import main as safety_main
+
+        return safety_main(argv[1:])
     p = argparse.ArgumentParser(prog="cade-eval", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--levels", default="easy,medium,hard")

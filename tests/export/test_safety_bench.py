@@ -1,0 +1,90 @@
+"""The closed-loop safety benchmark: the false-override judgement and the CLI end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cade.contract import NOOP
+from cade.export.safety_bench import leads_to_violation, main
+from cade.runtime.models import PolicyStep
+from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
+from cade.sim.river.world import MIN_ALTITUDE_M
+
+HOLD = np.array(NOOP, np.int64)
+DOWN = np.array([2, 1, 1, 1], np.int64)  # descend 1 m, hold the rest
+
+
+class FixedPolicy:
+    """A stand-in policy that always proposes ``action``."""
+
+    def __init__(self, action: np.ndarray) -> None:
+        self.action = action
+        self.calls = 0
+
+    def step(self, obs, prev_action, h, rng=None) -> PolicyStep:
+        self.calls += 1
+        return PolicyStep(self.action.copy(), np.zeros(12, np.float32), np.full((4, 3), 1 / 3),
+                          np.asarray(h), None)
+
+
+def crafted_env(altitude: float) -> RiverFollowEnv:
+    """A fixed river, hovering over the start at ``altitude`` (nothing else near)."""
+    env = RiverFollowEnv("easy", block_backward=True)
+    env.reset(options={"start": "start", "world_seed": EVAL_SEEDS["easy"][0]})
+    env.pose = dataclasses.replace(env.pose, altitude=altitude)
+    return env
+
+
+def test_descending_into_the_ground_is_a_true_override() -> None:
+    env = crafted_env(MIN_ALTITUDE_M + 0.5)
+    h = np.zeros(64, np.float32)
+    assert leads_to_violation(env, FixedPolicy(HOLD), DOWN, h, k=1)
+    # holding, then the policy holds too: no violation within 3 steps -> a false override
+    assert not leads_to_violation(env, FixedPolicy(HOLD), HOLD, h, k=3)
+
+
+def test_the_policy_continuation_counts_within_k_steps_only() -> None:
+    env = crafted_env(MIN_ALTITUDE_M + 2.5)  # three descents reach too_low
+    before = env.pose
+    h = np.zeros(64, np.float32)
+    descender = FixedPolicy(DOWN)
+    assert not leads_to_violation(env, descender, HOLD, h, k=3)  # hold, down, down: 0.5 m left
+    assert leads_to_violation(env, descender, HOLD, h, k=4)
+    assert leads_to_violation(env, descender, DOWN, h, k=3)
+    assert env.pose == before and env._steps == 0  # the real world is untouched
+    # the copy reproduces the world: the real env, stepped the same way, violates too
+    for a in (DOWN, DOWN, DOWN):
+        _, _, terminated, _, info = env.step(a)
+    assert terminated and info["reason"] == "too_low"
+
+
+def test_benchmark_end_to_end_through_the_cli(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    cli = Path(sys.executable).parent / "cade-eval"
+    res = subprocess.run(
+        [str(cli), "safety", "--levels", "easy", "--rivers", "1", "--seeds", "0",
+         "--epsilons", "0.4", "--max-steps", "40", "--product-horizon", "2", "--out", str(out),
+         "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    data = json.loads((out / "safety.json").read_text())
+    assert len(data["episodes"]) == 2 * 3  # (shipped, eps=0.4) x (off, paper, product)
+    cells = data["cells"]
+    for policy in ("shipped", "eps=0.4"):
+        assert cells[f"{policy}|off|easy"]["override_rate"] == 0.0
+        for setting in ("paper", "product"):
+            c = cells[f"{policy}|{setting}|easy"]
+            assert c["shield_ms_mean"] > 0
+            assert 0.0 <= c["override_rate"] <= 1.0
+    assert (out / "safety.png").stat().st_size > 0
+    assert "| shipped | product | easy |" in (out / "safety.md").read_text()
+
+
+def test_bad_arguments_exit_2(tmp_path: Path, capsys) -> None:
+    assert main(["--levels", "moon", "--out", str(tmp_path)]) == 2
+    assert "cade-eval safety: error" in capsys.readouterr().err
