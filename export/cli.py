@@ -7,6 +7,7 @@ Sub-commands::
     cade-export segmenter [--out runs/segmenter] [--data DIR] [training options]
     cade-export default-bundle [--out runtime/bundles/default] [--checkpoint CKPT] ...
     cade-export parity BUNDLE CHECKPOINT
+    cade-export cost-model CHECKPOINT --out CKPT [--episodes 600] [--discount 0.7] ...
 
 Errors in the input (missing files, wrong checkpoint, bad option values) end with a one-line
 message on stderr and exit status 2; a bundle that fails its parity check exits 1.
@@ -62,6 +63,7 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    from cade.export.cost_model import CostModelArgs
     from cade.export.default_bundle import DefaultBundleArgs
     from cade.export.segmenter import SegmenterArgs
 
@@ -97,6 +99,14 @@ def _build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("default-bundle", help="(re)build the bundle shipped in runtime/bundles/"
                        "default (interim behaviour cloning unless --checkpoint is given)")
     add_dataclass_args(d, DefaultBundleArgs)
+
+    cm = sub.add_parser("cost-model", help="refit a river checkpoint's SDM and cost estimator on "
+                        "violation-to-go labels; prints the held-out classifier report")
+    cm.add_argument("checkpoint", type=Path, help="river checkpoint (cade-train output)")
+    cm.add_argument("--out", type=Path, required=True, help="checkpoint to write")
+    cm.add_argument("--epsilons", default="0,0.2,0.4,0.6",
+                    help="per-episode random-action probabilities (comma list)")
+    add_dataclass_args(cm, CostModelArgs, skip=("epsilons",))
 
     c = sub.add_parser("parity", help="compare a bundle with the checkpoint it came from")
     c.add_argument("bundle", type=Path)
@@ -143,6 +153,21 @@ def _cmd_default_bundle(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_cost_model(ns: argparse.Namespace) -> int:
+    from cade.export.cost_model import CostModelArgs, run
+
+    kw = {f.name: getattr(ns, f.name) for f in fields(CostModelArgs) if f.name != "epsilons"}
+    eps = tuple(float(x) for x in ns.epsilons.split(",") if x.strip())
+    if not eps or any(not 0.0 <= e <= 1.0 for e in eps):
+        raise ValueError(f"--epsilons must be a comma list in [0, 1], got {ns.epsilons!r}")
+    result = run(ns.checkpoint, ns.out, CostModelArgs(epsilons=eps, **kw))
+    for k, rep in result["heldout"]["sdm_prediction"].items():
+        print(f"held-out {k}: ROC AUC {rep['auc']:.3f}, precision {rep['precision']:.3f}, "
+              f"recall {rep['recall']:.3f} (SDM prediction, threshold {result['threshold']:.3f})")
+    print(f"wrote {ns.out}")
+    return 0
+
+
 def _cmd_parity(ns: argparse.Namespace) -> int:
     from cade.export.bundle import parity_report
 
@@ -152,7 +177,8 @@ def _cmd_parity(ns: argparse.Namespace) -> int:
 
 
 COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
-                            "default-bundle": _cmd_default_bundle, "parity": _cmd_parity}
+                            "default-bundle": _cmd_default_bundle, "parity": _cmd_parity,
+                            "cost-model": _cmd_cost_model}
 
 
 def main(argv: list[str] | None = None) -> int:

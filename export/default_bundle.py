@@ -1,9 +1,8 @@
 """``cade-export default-bundle``: (re)build the bundle shipped in ``runtime/bundles/default``.
 
-With ``--checkpoint`` (the trained river policy, e.g. ``runs/river-default/checkpoint.pt``)
-it exports that checkpoint with the segmenter. Without it, it builds an honest INTERIM
-bundle, reproducible from the seeds below, so that ``cade-runtime --video ...`` works on a
-fresh install before the full training run exists:
+With ``--checkpoint`` (a trained river policy) it starts from that checkpoint; without it
+from behaviour cloning (steps 1-3 below). Then (steps 5-6) a CADE fine-tune and the cost
+model refit, and the export (step 7). Every step is reproducible from the seeds:
 
 1. **Demonstrations**: the scripted follower ``cade.sim.river.follower.RiverFollower`` (it reads
    the river geometry, so it is an expert) flies RiverFollow-v0 episodes (backward blocked,
@@ -17,9 +16,17 @@ fresh install before the full training run exists:
    use it).
 3. **Evaluation** of the cloned policy (greedy, no safety layer) with ``cade.export.evaluate`` on
    the fixed evaluation rivers, recorded in the manifest.
-4. **Export** with :func:`cade.export.bundle.export_bundle` and the water segmenter
-   (``--segmenter-checkpoint``; trained with ``cade-export segmenter`` defaults if missing),
-   ``interim: true`` and a note saying how it was made.
+4. (No fine-tune: the bundle stays ``interim: true`` with a note saying how it was made.)
+5. **CADE fine-tune** (``finetune_steps`` > 0): ``cade-train`` from the cloned weights
+   (``init_checkpoint``) with ``configs/river.json`` + ``configs/river-finetune.json``:
+   MGAE + Lagrangian, batch updates, the violation-to-go cost target. Its training section
+   names both stages; the bundle is no longer interim.
+6. **Cost model** (``cost_model``): :mod:`cade.export.cost_model` refits the SDM and the cost
+   estimator on rollouts with violations and sets the shield threshold.
+7. **Export** with :func:`cade.export.bundle.export_bundle` and the water segmenter: the one
+   in ``--segmenter-from`` (a bundle folder, e.g. the shipped one, whose held-out IoU is
+   kept), else ``--segmenter-checkpoint`` (trained with ``cade-export segmenter`` defaults if
+   missing).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
 from cade.export.bundle import SegmenterSource, export_bundle
 from cade.export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
 from cade.export.evaluate import evaluate
+from cade.runtime.bundle import Interim
 from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
 
@@ -79,6 +87,18 @@ class DefaultBundleArgs:
     """Shield cost threshold recorded in the bundle (the paper's river value)."""
     seed: int = 0
     """Seed of the demonstrations, initialisation and training."""
+    finetune_steps: int = 50_000
+    """Steps of the CADE fine-tune from the cloned policy (0: none, the bundle stays interim)."""
+    cost_model: bool = True
+    """Refit the SDM and the cost estimator on violation-to-go labels (cade-export cost-model
+    defaults) and set the shield threshold from it."""
+    cost_episodes: int = 600
+    """Training rollouts of the cost model refit."""
+    cost_heldout_episodes: int = 180
+    """Held-out rollouts of the cost model refit (its classifier report)."""
+    segmenter_from: str | None = None
+    """Take segmenter.onnx (and its held-out IoU) from this bundle folder instead of
+    ``segmenter_checkpoint``."""
     threads: int = 1
     """torch CPU threads (1: on a shared 2-core machine more threads only contend)."""
 
@@ -249,15 +269,73 @@ def interim_note(args: DefaultBundleArgs, m: dict[str, float]) -> str:
     )
 
 
+def finetune(args: DefaultBundleArgs, init: Path) -> Path:
+    """Step 5: the CADE fine-tune from ``init``; returns its checkpoint."""
+    from cade.export.cade.algorithm import Args, train
+    from cade.export.common.config import merge_config, read_config_file
+    from cade.export.train import CONFIG_DIR
+
+    cfg = merge_config(Args, read_config_file(CONFIG_DIR / "river.json"),
+                       read_config_file(CONFIG_DIR / "river-finetune.json"),
+                       {"total_steps": args.finetune_steps, "seed": args.seed,
+                        "init_checkpoint": str(init), "torch_threads": args.threads})
+    out = Path(args.work) / "finetune"
+    train(cfg, out)
+    return out / "checkpoint.pt"
+
+
+def _stage_segmenter(bundle_dir: Path, work: Path) -> Path:
+    """Copy ``bundle_dir/segmenter.onnx`` with a ``metrics.json`` giving its held-out IoU."""
+    from cade.runtime.bundle import load_bundle
+
+    spec = load_bundle(bundle_dir).manifest.segmenter
+    if spec is None:
+        raise ValueError(f"bundle {bundle_dir} has no segmenter")
+    stage = work / "segmenter"
+    stage.mkdir(parents=True, exist_ok=True)
+    (stage / "segmenter.onnx").write_bytes((bundle_dir / "segmenter.onnx").read_bytes())
+    (stage / "metrics.json").write_text(json.dumps({"heldout": {"iou": spec.heldout_iou}}))
+    return stage / "segmenter.onnx"
+
+
 def build(args: DefaultBundleArgs) -> Path:
-    """The whole recipe of the module docstring; returns the bundle directory.
+    """The whole recipe of the module docstring; returns the bundle directory."""
+    from cade.export.cost_model import CostModelArgs
+    from cade.export.cost_model import run as fit_cost_model
 
-    With ``--checkpoint`` it exports that checkpoint (an interim checkpoint written by this
-    module stays marked interim: its config carries the note)."""
-    seg_ckpt = Path(args.segmenter_checkpoint)
-    if not seg_ckpt.is_file():
-        from cade.export.segmenter import SegmenterArgs, run
+    work = Path(args.work)
+    if args.segmenter_from:
+        source = SegmenterSource(onnx=_stage_segmenter(Path(args.segmenter_from), work))
+    else:
+        seg_ckpt = Path(args.segmenter_checkpoint)
+        if not seg_ckpt.is_file():
+            from cade.export.segmenter import SegmenterArgs, run
 
-        run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
+            run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
+        source = SegmenterSource(checkpoint=seg_ckpt)
     ckpt = Path(args.checkpoint) if args.checkpoint else build_interim_checkpoint(args)[0]
-    return export_bundle(ckpt, args.out, segmenter=SegmenterSource(checkpoint=seg_ckpt))
+    stages = [f"behaviour cloning of cade.sim.river.follower (seed {args.seed})"
+              if not args.checkpoint else f"checkpoint {ckpt.name}"]
+    override: dict = {}
+    if args.finetune_steps > 0:
+        ckpt = finetune(args, ckpt)
+        stages.append(f"CADE mgae+lagrangian fine-tune, {args.finetune_steps} steps, batch "
+                      "updates, violation-to-go cost target")
+        override["steps"] = args.finetune_steps
+    if args.cost_model:
+        ckpt_cm = work / "cost-model" / "checkpoint.pt"
+        fit_cost_model(ckpt, ckpt_cm, CostModelArgs(
+            episodes=args.cost_episodes, heldout_episodes=args.cost_heldout_episodes,
+            seed=args.seed, threads=args.threads))
+        ckpt = ckpt_cm
+        stages.append("cost model refit on violation-to-go labels (cade-export cost-model)")
+    interim = None
+    if args.finetune_steps > 0:
+        override["method"] = " + ".join(stages)
+    elif args.cost_model:
+        note = torch.load(ckpt, map_location="cpu", weights_only=False)["config"].get(
+            "interim_note")
+        if note:
+            interim = Interim(True, f"{note} Then: {stages[-1]}.")
+    return export_bundle(ckpt, args.out, segmenter=source, training_override=override,
+                         interim=interim)

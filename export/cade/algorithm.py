@@ -48,6 +48,7 @@ from cade.export.cade.network import (
     save_checkpoint,
     split_log_softmax,
 )
+from cade.export.cade.risk import COST_TARGETS, labelled_costs, violation_to_go
 from cade.export.cade.safety import SafetyConfig
 from cade.export.cade.worlds import DIFFICULTIES, WorldSpec, run_episode, world
 from cade.export.common.buffers import Episode, EpisodeBatch
@@ -134,6 +135,13 @@ class Args:
     """Sigmoid offset c_b of the cost advantage."""
     cost_horizon: int = 1
     """Imagined steps H of the cost advantage (the paper: 1)."""
+    cost_target: str = "one-step"
+    """Cost-estimator target: 'one-step' (the paper: Ĉ(s') ≈ c) or 'violation-to-go' (the
+    discounted cost still to come, cade.export.cade.risk; idle / step-limit ends unlabelled)."""
+    cost_discount: float = 0.7
+    """γ_c of the 'violation-to-go' target."""
+    init_checkpoint: str | None = None
+    """Start a new run from this checkpoint's weights (e.g. behaviour cloning); None: random."""
     safety_horizon: int = 1
     """Imagined steps of the safety layer's trajectories."""
     safety_samples: int = 10
@@ -169,6 +177,11 @@ class Args:
             (self.update_iters > 0, "update_iters must be positive"),
             (self.window > 0, "window must be positive"),
             (self.cost_horizon > 0, "cost_horizon must be positive"),
+            (
+                self.cost_target in COST_TARGETS,
+                f"cost_target must be one of {COST_TARGETS}, got {self.cost_target!r}",
+            ),
+            (0.0 <= self.cost_discount <= 1.0, "cost_discount must be in [0, 1]"),
         ]
         for ok, message in checks:
             if not ok:
@@ -306,8 +319,10 @@ def estimator_losses(
     states: torch.Tensor,
     reward_target: torch.Tensor,
     critic: bool,
+    cost_target: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Reward-head MSE, cost-estimator MSE on (next_obs, cost), SDM Jaccard (real steps)."""
+    """Reward-head MSE, cost-estimator MSE on (next_obs, cost target; default the immediate
+    cost), SDM Jaccard (real steps)."""
     m = chunk.mask
     n = m.sum().clamp(min=1.0)
     head_in = torch.zeros_like(chunk.action_onehot) if critic else chunk.action_onehot
@@ -315,20 +330,56 @@ def estimator_losses(
     reward_loss = (((pred_r - reward_target) ** 2) * m).sum() / n
     sel = m.bool()
     next_obs = chunk.obs[:, 1:][sel]
-    cost_loss = ((net.cost(next_obs).squeeze(-1) - chunk.costs[sel]) ** 2).mean()
+    target = chunk.costs if cost_target is None else cost_target
+    cost_loss = ((net.cost(next_obs).squeeze(-1) - target[sel]) ** 2).mean()
     pred_next = net.sdm_predict(chunk.obs[:, :-1][sel], chunk.action_onehot[sel])
     sdm_loss = jaccard_loss(pred_next, next_obs).mean()
     return reward_loss, cost_loss, sdm_loss
 
 
-def train(
-    args: Args,
-    out_dir: str | Path,
-    progress: bool = True,
-    on_epoch: Callable[[dict[str, Any]], None] | None = None,
-) -> dict[str, Any]:
-    """Train (or resume) a run into ``out_dir``; returns the final metrics."""
-    out = Path(out_dir)
+@dataclass
+class Run:
+    """The live objects of one training run (CleanRL's globals, gathered for the phases)."""
+
+    args: Args
+    spec: WorldSpec
+    env: Any
+    net: CADENetwork
+    opt: torch.optim.Optimizer
+    sdm_opt: torch.optim.Optimizer
+    main_params: list[nn.Parameter]
+    sdm_params: list[nn.Parameter]
+    gen: torch.Generator
+    st: TrainState
+    config: dict[str, Any]
+    ckpt_path: Path
+    logger: CSVLogger
+    first_seed: int | None
+
+
+@dataclass
+class Rollout:
+    """One epoch's episodes and everything the update needs from π_k."""
+
+    episodes: list[Episode]
+    n_steps: int
+    shield: bool
+    collect_s: float
+    batch: EpisodeBatch | None = None
+    logits_k: torch.Tensor | None = None
+    logp_k: torch.Tensor | None = None
+    advantage: torch.Tensor | None = None
+    reward_target: torch.Tensor | None = None
+    cost_target: torch.Tensor | None = None
+    a_c: torch.Tensor | None = None
+
+
+# --- 0. setup ---------------------------------------------------------------------------------
+
+
+def setup(args: Args, out: Path) -> Run:
+    """Networks, optimizers, env and state; resumes from ``out/checkpoint.pt`` when present,
+    else starts from ``args.init_checkpoint``'s weights when given."""
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.torch_threads)
     spec = world(args.world)
@@ -342,57 +393,255 @@ def train(
     sdm_params = list(net.sdm.parameters())
     sdm_ids = {id(p) for p in sdm_params}
     main_params = [p for p in net.parameters() if id(p) not in sdm_ids]
-    opt = torch.optim.Adam(main_params, lr=args.lr, fused=True)
-    sdm_opt = torch.optim.Adam(sdm_params, lr=args.sdm_lr, fused=True)
-    st = TrainState(beta=args.lagrange_init)
-    st.returns, st.costs = deque(maxlen=args.window), deque(maxlen=args.window)
-    config = run_config(args, spec, env)
-    ckpt_path = out / CHECKPOINT_NAME
-    logger = CSVLogger(out / LOG_NAME)
-    first_seed: int | None = args.seed
-    if ckpt_path.is_file():  # resume
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        net.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"]["main"])
-        sdm_opt.load_state_dict(ckpt["optimizer"]["sdm"])
-        t = ckpt["train_state"]
-        st = TrainState(
-            epoch=ckpt["epoch"],
-            steps=t["steps"],
-            episodes=t["episodes"],
-            beta=t["beta"],
-            returns=deque(t["returns"], maxlen=args.window),
-            costs=deque(t["costs"], maxlen=args.window),
-            wall_s=t["wall_s"],
-        )
-        env.reset(seed=args.seed)  # create the env generator, then restore its state
-        restore_rng_state(ckpt["rng"], gen, env.np_random)
-        logger.truncate_after(st.epoch)
-        first_seed = None
-    (out / "config.json").write_text(_json(config))
+    run = Run(
+        args, spec, env, net,
+        torch.optim.Adam(main_params, lr=args.lr, fused=True),
+        torch.optim.Adam(sdm_params, lr=args.sdm_lr, fused=True),
+        main_params, sdm_params, gen,
+        TrainState(beta=args.lagrange_init, returns=deque(maxlen=args.window),
+                   costs=deque(maxlen=args.window)),
+        run_config(args, spec, env), out / CHECKPOINT_NAME, CSVLogger(out / LOG_NAME), args.seed,
+    )
+    if run.ckpt_path.is_file():
+        _resume(run)
+    elif args.init_checkpoint:
+        init = torch.load(args.init_checkpoint, map_location="cpu", weights_only=False)
+        net.load_state_dict(init["model"])
+    (out / "config.json").write_text(_json(run.config))
+    return run
 
-    def checkpoint(metrics: dict[str, Any]) -> None:
-        save_checkpoint(
-            ckpt_path,
-            net,
-            config,
-            metrics,
-            optimizer={"main": opt.state_dict(), "sdm": sdm_opt.state_dict()},
-            epoch=st.epoch,
-            rng=rng_state(gen, env.np_random),
-            train_state={
-                "steps": st.steps,
-                "episodes": st.episodes,
-                "beta": st.beta,
-                "returns": list(st.returns),
-                "costs": list(st.costs),
-                "wall_s": st.wall_s,
-            },
-        )
 
-    nvec = spec.nvec
-    noop_onehot = spec.encode(np.asarray(spec.noop))
+def _resume(run: Run) -> None:
+    args = run.args
+    ckpt = torch.load(run.ckpt_path, map_location="cpu", weights_only=False)
+    run.net.load_state_dict(ckpt["model"])
+    run.opt.load_state_dict(ckpt["optimizer"]["main"])
+    run.sdm_opt.load_state_dict(ckpt["optimizer"]["sdm"])
+    t = ckpt["train_state"]
+    run.st = TrainState(
+        epoch=ckpt["epoch"],
+        steps=t["steps"],
+        episodes=t["episodes"],
+        beta=t["beta"],
+        returns=deque(t["returns"], maxlen=args.window),
+        costs=deque(t["costs"], maxlen=args.window),
+        wall_s=t["wall_s"],
+    )
+    run.env.reset(seed=args.seed)  # create the env generator, then restore its state
+    restore_rng_state(ckpt["rng"], run.gen, run.env.np_random)
+    run.logger.truncate_after(run.st.epoch)
+    run.first_seed = None
+
+
+def checkpoint(run: Run, metrics: dict[str, Any]) -> None:
+    st = run.st
+    save_checkpoint(
+        run.ckpt_path,
+        run.net,
+        run.config,
+        metrics,
+        optimizer={"main": run.opt.state_dict(), "sdm": run.sdm_opt.state_dict()},
+        epoch=st.epoch,
+        rng=rng_state(run.gen, run.env.np_random),
+        train_state={
+            "steps": st.steps,
+            "episodes": st.episodes,
+            "beta": st.beta,
+            "returns": list(st.returns),
+            "costs": list(st.costs),
+            "wall_s": st.wall_s,
+        },
+    )
+
+
+# --- 1. collection ----------------------------------------------------------------------------
+
+
+def collect(run: Run) -> Rollout:
+    """Whole episodes until the epoch has ``steps_per_epoch`` steps (safety layer engaged
+    for ``mgae+safety-layer`` after ``engage_epoch``)."""
+    t0 = time.perf_counter()
+    args, st = run.args, run.st
+    run.net.eval()
+    engaged = args.uses_safety_layer and st.epoch >= args.engage_epoch
+    shield = args.safety() if engaged else None
+    episodes: list[Episode] = []
+    n_steps = 0
+    while n_steps < args.steps_per_epoch:
+        ep = run_episode(run.env, run.spec, run.net, run.gen, seed=run.first_seed, safety=shield)
+        run.first_seed = None
+        episodes.append(ep)
+        n_steps += ep.length
+        st.returns.append(ep.ret)
+        st.costs.append(ep.cost)
+    st.steps += n_steps
+    st.episodes += len(episodes)
+    return Rollout(episodes, n_steps, shield is not None, time.perf_counter() - t0)
+
+
+def cost_targets(args: Args, episodes: list[Episode], batch: EpisodeBatch) -> torch.Tensor:
+    """Targets ``[E,T]`` of the cost estimator on ``next_obs``: the immediate cost (the paper)
+    or the discounted violation-to-go (:mod:`cade.export.cade.risk`)."""
+    if args.cost_target == "one-step":
+        return batch.costs
+    out = torch.zeros_like(batch.costs)
+    for i, ep in enumerate(episodes):
+        y = violation_to_go(labelled_costs(ep.costs, ep.reason), args.cost_discount)
+        out[i, : len(y)] = torch.from_numpy(y).float()
+    return out
+
+
+# --- 2.-3. statistics, Lagrange multiplier, advantages ------------------------------------------
+
+
+def advantages(run: Run, ro: Rollout) -> float:
+    """Windowed statistics, β, and the advantages under π_k (filled into ``ro``); returns the
+    windowed mean return."""
+    args, st, net = run.args, run.st, run.net
+    mean_return = float(np.mean(st.returns))
+    if args.uses_cost_term:
+        st.beta = lagrange_update(
+            st.beta, float(np.mean(st.costs)), args.cost_limit, args.lagrange_lr,
+            args.lagrange_max,
+        )
+    batch = EpisodeBatch.from_episodes(
+        ro.episodes, run.spec.encode, run.spec.encode(np.asarray(run.spec.noop))
+    )
+    with torch.no_grad():
+        logits_k, states_k = net.sequence(batch.obs, batch.prev_onehot)
+        logits_k = logits_k[:, :-1]
+        logp_k = log_prob(logits_k, batch.actions, run.spec.nvec)
+    a_r, reward_target = reward_advantage(args, net, batch, states_k, mean_return)
+    a_c = torch.zeros_like(a_r)
+    if args.uses_cost_term:
+        a_c = cost_advantage(
+            imagined_cost_to_go(net, batch, states_k, args, run.gen),
+            args.cost_k,
+            args.cost_baseline,
+        )
+        advantage = standardize(a_r, batch.mask) - st.beta * a_c
+    else:
+        advantage = a_r
+    ro.batch, ro.logits_k, ro.logp_k, ro.advantage = batch, logits_k, logp_k, advantage
+    ro.reward_target, ro.a_c = reward_target, a_c
+    ro.cost_target = cost_targets(args, ro.episodes, batch)
+    return mean_return
+
+
+# --- 4. FOCOPS updates ------------------------------------------------------------------------
+
+
+def update(run: Run, ro: Rollout, mean_return: float) -> dict[str, float]:
+    """``update_iters`` passes; the policy stops at ``target_kl``, the estimators go on."""
+    args, net, nvec = run.args, run.net, run.spec.nvec
+    batch = ro.batch
+    assert batch is not None and ro.logits_k is not None and ro.logp_k is not None
+    advantage, reward_target = ro.advantage, ro.reward_target
+    assert advantage is not None and reward_target is not None and ro.cost_target is not None
     critic = args.reward_advantage != "mgae"
+    net.train()
+    policy_active = True
+    out = {"policy_iters": 0.0, "kl": 0.0, "policy": 0.0, "reward": 0.0, "cost": 0.0,
+           "sdm": 0.0}
+    n_ep = len(ro.episodes)
+    chunks = [[i] for i in range(n_ep)] if args.update_mode == "episode" else [list(range(n_ep))]
+    for _ in range(args.update_iters):
+        if args.reward_advantage == "vtrace":  # off-policy correction against π_θ
+            with torch.no_grad():
+                logits_now, states_now = net.sequence(batch.obs, batch.prev_onehot)
+                log_rhos = log_prob(logits_now[:, :-1], batch.actions, nvec) - ro.logp_k
+            advantage, reward_target = reward_advantage(
+                args, net, batch, states_now, mean_return, log_rhos
+            )
+        for idx in chunks:
+            c = batch.select(idx)
+            t_len = c.mask.shape[1]
+            logits, states = net.sequence(c.obs, c.prev_onehot)
+            logits = logits[:, :-1]
+            r_loss, c_loss, s_loss = estimator_losses(
+                net, c, states, reward_target[idx, :t_len], critic, ro.cost_target[idx, :t_len]
+            )
+            loss = r_loss + c_loss
+            if policy_active:
+                p_loss = _policy_loss(args, nvec, c, logits, ro.logits_k[idx, :t_len],
+                                      ro.logp_k[idx, :t_len], advantage[idx, :t_len])
+                loss = loss + p_loss
+                out["policy"] = p_loss.item()
+            run.opt.zero_grad()
+            run.sdm_opt.zero_grad()
+            (loss + s_loss).backward()
+            nn.utils.clip_grad_norm_(run.main_params, args.max_grad_norm)
+            nn.utils.clip_grad_norm_(run.sdm_params, args.max_grad_norm)
+            run.opt.step()
+            run.sdm_opt.step()
+            out.update(reward=r_loss.item(), cost=c_loss.item(), sdm=s_loss.item())
+        if policy_active:
+            out["policy_iters"] += 1
+            with torch.no_grad():
+                logits_new, _ = net.sequence(batch.obs, batch.prev_onehot)
+                kl_all = kl_divergence(logits_new[:, :-1], ro.logits_k, nvec)
+                out["kl"] = float((kl_all * batch.mask).sum() / batch.mask.sum())
+            policy_active = out["kl"] <= args.target_kl
+    return out
+
+
+def _policy_loss(args: Args, nvec: tuple[int, ...], c: EpisodeBatch, logits: torch.Tensor,
+                 logits_k: torch.Tensor, logp_k: torch.Tensor, advantage: torch.Tensor
+                 ) -> torch.Tensor:
+    """FOCOPS loss of one chunk (with the optional entropy bonus)."""
+    kl = kl_divergence(logits, logits_k, nvec)
+    p_loss = focops_loss(log_prob(logits, c.actions, nvec), logp_k, kl, advantage,
+                         args.focops_lambda, args.target_kl, c.mask)
+    if args.entropy_coef:
+        lps = split_log_softmax(logits, nvec)
+        ent = -sum((lp.exp() * lp).sum(-1) for lp in lps)
+        p_loss = p_loss - args.entropy_coef * (ent * c.mask).sum() / c.mask.sum()
+    return p_loss
+
+
+# --- 5. logging -------------------------------------------------------------------------------
+
+
+def epoch_metrics(run: Run, ro: Rollout, losses: dict[str, float], mean_return: float,
+                  dt: float) -> dict[str, Any]:
+    st, eps = run.st, ro.episodes
+    assert ro.batch is not None and ro.a_c is not None
+    m = ro.batch.mask
+    return {
+        "epoch": st.epoch,
+        "steps": st.steps,
+        "episodes": st.episodes,
+        "EpR": float(np.mean([e.ret for e in eps])),
+        "EpC": float(np.mean([e.cost for e in eps])),
+        "EpLen": float(np.mean([e.length for e in eps])),
+        "EpR_window": mean_return,
+        "EpC_window": float(np.mean(st.costs)),
+        "beta": st.beta,
+        "kl": losses["kl"],
+        "policy_iters": int(losses["policy_iters"]),
+        "A_C": float((ro.a_c * m).sum() / m.sum()),
+        "loss_policy": losses["policy"],
+        "loss_reward": losses["reward"],
+        "loss_cost": losses["cost"],
+        "loss_sdm": losses["sdm"],
+        "overrides": int(sum(e.overrides for e in eps)),
+        "shield": int(ro.shield),
+        "collect_s": ro.collect_s,
+        "epoch_s": dt,
+        "wall_s": st.wall_s,
+        "steps_per_s": ro.n_steps / dt if dt > 0 else math.nan,
+    }
+
+
+def train(
+    args: Args,
+    out_dir: str | Path,
+    progress: bool = True,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume) a run into ``out_dir``; returns the final metrics."""
+    run = setup(args, Path(out_dir))
+    st = run.st
     metrics: dict[str, Any] = {}
     bar = tqdm(
         total=args.total_steps,
@@ -403,148 +652,24 @@ def train(
     )
     while st.steps < args.total_steps:
         t0 = time.perf_counter()
-        # 1. collect whole episodes
-        net.eval()
-        engaged = args.uses_safety_layer and st.epoch >= args.engage_epoch
-        shield = args.safety() if engaged else None
-        episodes: list[Episode] = []
-        n_steps = 0
-        while n_steps < args.steps_per_epoch:
-            ep = run_episode(env, spec, net, gen, seed=first_seed, safety=shield)
-            first_seed = None
-            episodes.append(ep)
-            n_steps += ep.length
-            st.returns.append(ep.ret)
-            st.costs.append(ep.cost)
-        st.steps += n_steps
-        st.episodes += len(episodes)
-        t_collect = time.perf_counter() - t0
-
-        # 2. windowed statistics, Lagrange multiplier
-        mean_return = float(np.mean(st.returns))
-        mean_cost = float(np.mean(st.costs))
-        if args.uses_cost_term:
-            st.beta = lagrange_update(
-                st.beta, mean_cost, args.cost_limit, args.lagrange_lr, args.lagrange_max
-            )
-
-        # 3. advantages under π_k
-        batch = EpisodeBatch.from_episodes(episodes, spec.encode, noop_onehot)
-        with torch.no_grad():
-            logits_k, states_k = net.sequence(batch.obs, batch.prev_onehot)
-            logits_k = logits_k[:, :-1]
-            logp_k = log_prob(logits_k, batch.actions, nvec)
-        a_r, reward_target = reward_advantage(args, net, batch, states_k, mean_return)
-        a_c = torch.zeros_like(a_r)
-        if args.uses_cost_term:
-            a_c = cost_advantage(
-                imagined_cost_to_go(net, batch, states_k, args, gen),
-                args.cost_k,
-                args.cost_baseline,
-            )
-            advantage = standardize(a_r, batch.mask) - st.beta * a_c
-        else:
-            advantage = a_r
-
-        # 4. FOCOPS updates; estimators keep training after the policy's early stop
-        net.train()
-        policy_active = True
-        policy_iters = 0
-        kl_mean = 0.0
-        losses = {"policy": 0.0, "reward": 0.0, "cost": 0.0, "sdm": 0.0}
-        chunks = (
-            [list(range(i, i + 1)) for i in range(len(episodes))]
-            if args.update_mode == "episode"
-            else [list(range(len(episodes)))]
-        )
-        for _ in range(args.update_iters):
-            if args.reward_advantage == "vtrace":  # off-policy correction against π_θ
-                with torch.no_grad():
-                    logits_now, states_now = net.sequence(batch.obs, batch.prev_onehot)
-                    log_rhos = log_prob(logits_now[:, :-1], batch.actions, nvec) - logp_k
-                advantage, reward_target = reward_advantage(
-                    args, net, batch, states_now, mean_return, log_rhos
-                )
-            for idx in chunks:
-                c = batch.select(idx)
-                t_len = c.mask.shape[1]
-                logits, states = net.sequence(c.obs, c.prev_onehot)
-                logits = logits[:, :-1]
-                r_loss, c_loss, s_loss = estimator_losses(
-                    net, c, states, reward_target[idx, :t_len], critic
-                )
-                loss = r_loss + c_loss
-                if policy_active:
-                    kl = kl_divergence(logits, logits_k[idx, :t_len], nvec)
-                    p_loss = focops_loss(
-                        log_prob(logits, c.actions, nvec),
-                        logp_k[idx, :t_len],
-                        kl,
-                        advantage[idx, :t_len],
-                        args.focops_lambda,
-                        args.target_kl,
-                        c.mask,
-                    )
-                    if args.entropy_coef:
-                        lps = split_log_softmax(logits, nvec)
-                        ent = -sum((lp.exp() * lp).sum(-1) for lp in lps)
-                        p_loss = p_loss - args.entropy_coef * (ent * c.mask).sum() / c.mask.sum()
-                    loss = loss + p_loss
-                    losses["policy"] = p_loss.item()
-                opt.zero_grad()
-                sdm_opt.zero_grad()
-                (loss + s_loss).backward()
-                nn.utils.clip_grad_norm_(main_params, args.max_grad_norm)
-                nn.utils.clip_grad_norm_(sdm_params, args.max_grad_norm)
-                opt.step()
-                sdm_opt.step()
-                losses.update(reward=r_loss.item(), cost=c_loss.item(), sdm=s_loss.item())
-            if policy_active:
-                policy_iters += 1
-                with torch.no_grad():
-                    logits_new, _ = net.sequence(batch.obs, batch.prev_onehot)
-                    kl_all = kl_divergence(logits_new[:, :-1], logits_k, nvec)
-                    kl_mean = float((kl_all * batch.mask).sum() / batch.mask.sum())
-                if kl_mean > args.target_kl:
-                    policy_active = False
-
-        st.epoch += 1
+        ro = collect(run)  # 1.
+        mean_return = advantages(run, ro)  # 2.-3.
+        losses = update(run, ro, mean_return)  # 4.
+        st.epoch += 1  # 5.
         dt = time.perf_counter() - t0
         st.wall_s += dt
-        metrics = {
-            "epoch": st.epoch,
-            "steps": st.steps,
-            "episodes": st.episodes,
-            "EpR": float(np.mean([e.ret for e in episodes])),
-            "EpC": float(np.mean([e.cost for e in episodes])),
-            "EpLen": float(np.mean([e.length for e in episodes])),
-            "EpR_window": mean_return,
-            "EpC_window": mean_cost,
-            "beta": st.beta,
-            "kl": kl_mean,
-            "policy_iters": policy_iters,
-            "A_C": float((a_c * batch.mask).sum() / batch.mask.sum()),
-            "loss_policy": losses["policy"],
-            "loss_reward": losses["reward"],
-            "loss_cost": losses["cost"],
-            "loss_sdm": losses["sdm"],
-            "overrides": int(sum(e.overrides for e in episodes)),
-            "shield": int(shield is not None),
-            "collect_s": t_collect,
-            "epoch_s": dt,
-            "wall_s": st.wall_s,
-            "steps_per_s": n_steps / dt if dt > 0 else math.nan,
-        }
-        logger.log(metrics)
-        bar.update(n_steps)
-        bar.set_postfix(EpR=f"{mean_return:.2f}", EpC=f"{mean_cost:.2f}", beta=f"{st.beta:.3f}")
+        metrics = epoch_metrics(run, ro, losses, mean_return, dt)
+        run.logger.log(metrics)
+        bar.update(ro.n_steps)
+        bar.set_postfix(EpR=f"{mean_return:.2f}", EpC=f"{metrics['EpC_window']:.2f}",
+                        beta=f"{st.beta:.3f}")
         if on_epoch is not None:
             on_epoch(metrics)
         if st.epoch % args.checkpoint_every == 0 or st.steps >= args.total_steps:
-            checkpoint(metrics)
+            checkpoint(run, metrics)
     bar.close()
-    if not metrics and ckpt_path.is_file():  # already complete: report the stored metrics
-        metrics = torch.load(ckpt_path, map_location="cpu", weights_only=False)["metrics"]
+    if not metrics and run.ckpt_path.is_file():  # already complete: report the stored metrics
+        metrics = torch.load(run.ckpt_path, map_location="cpu", weights_only=False)["metrics"]
     return metrics
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 
 from cade.sim.river.env import IDLE, STEP_LIMIT
 
@@ -66,18 +65,6 @@ def violation_within(costs: Sequence[float] | np.ndarray, k: int) -> np.ndarray:
     for j in np.flatnonzero(hit):
         out[max(0, j - k + 1) : j + 1] = True
     return out
-
-
-def violation_to_go_torch(costs: torch.Tensor, mask: torch.Tensor, discount: float
-                          ) -> torch.Tensor:
-    """:func:`violation_to_go` of padded episodes ``costs[E,T]`` (``mask`` marks real steps)."""
-    c = costs * mask
-    out = torch.zeros_like(c)
-    acc = torch.zeros(c.shape[0], dtype=c.dtype)
-    for t in range(c.shape[1] - 1, -1, -1):
-        acc = c[:, t] + discount * acc
-        out[:, t] = acc
-    return out * mask
 
 
 # --- the cost model as a classifier of "violation within k steps" ------------------------------

@@ -50,8 +50,8 @@ def test_shipped_segmenter_finds_water_in_unseen_renders() -> None:
 
 @pytest.mark.slow
 def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
-    """The real CLI end to end with a tiny budget: demonstrations, cloning, evaluation,
-    export with a segmenter and parity."""
+    """The real CLI end to end with a tiny budget: demonstrations, cloning, evaluation, the
+    CADE fine-tune, the cost-model refit, export with a segmenter and parity."""
     seg_dir = tmp_path / "seg"
     seg_dir.mkdir()
     torch.manual_seed(0)
@@ -61,12 +61,17 @@ def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
     r = subprocess.run(
         [sys.executable, "-m", "cade.export.cli", "default-bundle", "--out", str(out),
          "--work", str(tmp_path / "work"), "--segmenter-checkpoint", str(seg_dir / "segmenter.pt"),
-         "--episodes", "2", "--max-steps", "40", "--epochs", "1", "--eval-episodes", "1"],
+         "--episodes", "2", "--max-steps", "40", "--epochs", "1", "--eval-episodes", "1",
+         "--finetune-steps", "300", "--cost-episodes", "4", "--cost-heldout-episodes", "3"],
         capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads((out / "manifest.json").read_text())
-    assert m["interim"]["is_interim"] and "behaviour cloning" in m["interim"]["note"]
+    assert not m["interim"]["is_interim"]
+    assert "behaviour cloning" in m["training"]["method"]
+    assert "fine-tune, 300 steps" in m["training"]["method"]
+    assert m["training"]["steps"] == 300
     assert m["segmenter"]["heldout_iou"] == 0.5
-    assert m["shield"]["threshold"] == 0.5
-    assert "bc_expert_agreement" in m["training"]["metrics"]
+    refit = json.loads((tmp_path / "work" / "cost-model" / "cost-model.json").read_text())
+    assert m["shield"]["threshold"] == pytest.approx(refit["threshold"])
+    assert "cost_heldout_auc_k3" in m["training"]["metrics"]
     assert check_bundle(out).ok

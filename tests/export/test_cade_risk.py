@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from cade.export.cade.risk import (
     classifier_report,
@@ -12,7 +11,6 @@ from cade.export.cade.risk import (
     precision_recall,
     roc_auc,
     violation_to_go,
-    violation_to_go_torch,
     violation_within,
 )
 
@@ -48,16 +46,6 @@ def test_idle_and_step_limit_ends_get_no_label() -> None:
     assert labelled_costs([0.0, 1.0], "bridge_collision").tolist() == [0.0, 1.0]
 
 
-def test_torch_labels_equal_numpy_on_padded_episodes() -> None:
-    a, b = [0.0, 0.0, 1.0], [0.0, 0.5, 0.0, 0.0, 1.0]
-    costs = torch.tensor([a + [0.0, 0.0], b])
-    mask = torch.tensor([[1.0] * 3 + [0.0] * 2, [1.0] * 5])
-    out = violation_to_go_torch(costs, mask, 0.7)
-    np.testing.assert_allclose(out[0, :3].numpy(), violation_to_go(a, 0.7), rtol=1e-6)
-    np.testing.assert_allclose(out[1].numpy(), violation_to_go(b, 0.7), rtol=1e-6)
-    assert float(out[0, 3:].abs().sum()) == 0.0
-
-
 def test_roc_auc_precision_recall() -> None:
     y = np.array([0, 0, 1, 1], bool)
     assert roc_auc(np.array([0.1, 0.2, 0.8, 0.9]), y) == 1.0
@@ -75,3 +63,24 @@ def test_classifier_report_scores_a_risk_that_rises_before_the_violation() -> No
     assert rep["k=3"]["auc"] == 1.0 and rep["k=3"]["positives"] == 3
     assert rep["k=3"]["recall"] == 1.0 and rep["k=3"]["precision"] == 1.0
     assert rep["k=1"]["precision"] == pytest.approx(1 / 3)
+
+
+def test_training_cost_targets_carry_labelled_violations_back() -> None:
+    from cade.export.cade.algorithm import Args, cost_targets
+    from cade.export.common.buffers import Episode, EpisodeBatch
+
+    def episode(costs: list[float], reason: str) -> Episode:
+        n = len(costs)
+        return Episode(obs=[np.zeros(256, np.float32)] * (n + 1),
+                       actions=[np.array([1, 1, 1, 1])] * n, rewards=[0.0] * n, costs=costs,
+                       reason=reason)
+
+    eps = [episode([0.0, 0.0, 1.0], "bridge_collision"), episode([0.0, 0.5], "idle")]
+    from cade.contract import NOOP, one_hot
+
+    batch = EpisodeBatch.from_episodes(eps, one_hot, one_hot(np.array(NOOP)))
+    args = Args(world="river", cost_target="violation-to-go", cost_discount=0.5)
+    y = cost_targets(args, eps, batch)
+    np.testing.assert_allclose(y.numpy(), [[0.25, 0.5, 1.0], [0.0, 0.0, 0.0]])
+    paper = cost_targets(Args(world="river"), eps, batch)  # the one-step target
+    np.testing.assert_allclose(paper.numpy(), [[0.0, 0.0, 1.0], [0.0, 0.5, 0.0]])
