@@ -283,6 +283,7 @@ class ZenohSettings:
             v = getattr(self, name)
             if v is not None and not Path(v).is_file():
                 raise ValueError(f"{name} {v!r} does not exist or is not a file")
+        self.frame_key()  # a bad key file fails the session's opening, not its first frame
         if self.tls:
             tls = {"root_ca_certificate": self.tls_root_ca, "enable_mtls": True,
                    "verify_name_on_connect": True,

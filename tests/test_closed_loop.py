@@ -67,6 +67,8 @@ class RigOptions:
     runtime's MAVSDK URL, the camera's pymavlink URL), e.g. PX4 SITL's two links."""
     camera_rate: float | None = None
     """Camera frames per wall second (default 20 x speedup)."""
+    frame_key_file: Path | None = None
+    """Frame authentication: the camera signs with this key, the runtime requires it."""
 
 
 class Rig:
@@ -83,6 +85,8 @@ class Rig:
 
         self.out, self.opts = out, opts
         rt_settings, _ = loopback_pair()
+        if opts.frame_key_file is not None:
+            rt_settings = rt_settings.with_overrides(frame_key_file=str(opts.frame_key_file))
         river = ["--difficulty", opts.difficulty, "--seed", str(opts.seed)]
         if opts.autopilot is None:
             mav_port, cam_port = free_udp_port(), free_udp_port()
@@ -98,6 +102,8 @@ class Rig:
             str(SIM), "camera", "--mavlink", camera_url, *river,
             "--rate", str(opts.camera_rate or 20.0 * opts.speedup), "--listen",
             "tcp/127.0.0.1:0", "--connect", rt_settings.listen[0], "--no-multicast"]
+        if opts.frame_key_file is not None:
+            self.camera_cmd += ["--frame-key-file", str(opts.frame_key_file)]
         self.procs: dict[str, subprocess.Popen] = {}
         self.rt_session = open_session(rt_settings)
         bundle = load_bundle(opts.bundle)
