@@ -244,8 +244,9 @@ def run(args: argparse.Namespace) -> int:
         with open_session(settings) as session:
             publisher = CameraPublisher(session, settings)
             sim = SimCamera(world, publisher, camera, args.size, rng)
+            signed = ", signed (frame key)" if publisher.signed else ""
             print(f"publishing {args.size[0]}x{args.size[1]} frames at {args.rate:g} Hz on "
-                  f"{publisher.key} and {publisher.mask_key}", file=sys.stderr)
+                  f"{publisher.key} and {publisher.mask_key}{signed}", file=sys.stderr)
             if reader is not None:
                 print(f"following the pose from MAVLink {args.mavlink} (LOCAL_POSITION_NED, "
                       f"ATTITUDE); no frames until both arrive", file=sys.stderr)

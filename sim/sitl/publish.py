@@ -3,7 +3,8 @@
 Frames go to ``cade/<vehicle>/camera/<name>/jpeg`` (or ``/raw``) with the frame attachment of
 :mod:`cade.runtime.zenoh_io` (sequence number, capture time = publish time). Paced at the video's
 frame rate (or ``--fps``); ``--loop`` starts the video again at its end (the sequence number
-keeps counting, so a receiver sees one continuous stream).
+keeps counting, so a receiver sees one continuous stream). With ``--frame-key-file`` (or
+``frame_key_file`` in the settings file) every frame is signed (HMAC, see docs/zenoh.md).
 """
 
 from __future__ import annotations
@@ -50,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
     period = 1.0 / rate
     with open_session(settings) as session:
         publisher = CameraPublisher(session, settings)
+        signed = ", signed (frame key)" if publisher.signed else ""
         print(f"publishing {args.video} ({video.width}x{video.height}) at {rate:g} frames/s on "
-              f"{publisher.key}", file=sys.stderr)
+              f"{publisher.key}{signed}", file=sys.stderr)
         total = args.frames or (None if args.loop else video.expected_frames())
         bar = tqdm(desc="publish", unit="frame", file=sys.stderr, total=total)
         next_tick = time.monotonic()
