@@ -173,12 +173,14 @@ class ContactSheet:
                 self._kept = [(i, r) for i, r in self._kept if i % self.stride == 0]
         self._seen += 1
 
-    def save(self, path: Path) -> None:
+    def save(self, path: Path) -> bool:
+        """Write the sheet; False when there is nothing to show or OpenCV could not write it."""
         if not self._kept:
-            return
+            return False
         idx = np.linspace(0, len(self._kept) - 1, min(self.rows, len(self._kept))).round()
         chosen = [annotate(self._kept[int(i)][1]) for i in dict.fromkeys(idx)]
         width = max(r.shape[1] for r in chosen)
         padded = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0)), constant_values=255)
                   for r in chosen]
-        cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(padded, axis=0), cv2.COLOR_RGB2BGR))
+        return bool(cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(padded, axis=0),
+                                                        cv2.COLOR_RGB2BGR)))

@@ -277,7 +277,7 @@ def run_main(argv: list[str]) -> int:
     if summary.faults and code == EXIT_OK:
         code = EXIT_FAULT
         error = f"model faults on {sum(summary.faults.values())} frame(s): {dict(summary.faults)}"
-    sheet.save(out / "contact_sheet.png")
+    sheet_written = sheet.save(out / "contact_sheet.png")
     info = source.info()
     s = summary.to_dict()
     s.update({
@@ -300,8 +300,10 @@ def run_main(argv: list[str]) -> int:
         },
         "outputs": {
             "decisions": "decisions.jsonl",
-            "annotated_video": None if video is None or video.error else "annotated.mp4",
-            "contact_sheet": "contact_sheet.png" if summary.frames else None,
+            # only what was written (a refused or failed output is not listed)
+            "annotated_video": "annotated.mp4" if video is not None and not video.error
+            and video.frames else None,
+            "contact_sheet": "contact_sheet.png" if sheet_written else None,
         },
         "http": None if server is None else server.url,
         "error": error,

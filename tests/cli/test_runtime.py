@@ -144,7 +144,7 @@ def test_unreadable_image_mid_run_keeps_record(bundle: Path, tmp_path: Path, cap
     code, _, err = _run(capsys, "--images", str(imgs), "--bundle", str(bundle), "--out",
                         str(out), "--quiet")
     assert code == EXIT_INPUT
-    assert "f002.png: cannot be read as an image" in err
+    assert "f002.png: not a JPEG, PNG or BMP image" in err  # refused from its header
     assert [r["frame"] for r in read_records(out / "decisions.jsonl")] == [0, 1]
     assert json.loads((out / "summary.json").read_text())["exit_code"] == EXIT_INPUT
 

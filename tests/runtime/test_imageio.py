@@ -3,6 +3,7 @@ the decompression bomb of issue 12 (finding 5) and fuzzed headers."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -170,3 +171,36 @@ def test_fuzz_claimed_sizes(width: int, height: int, fmt: str) -> None:
     data = jpeg_with_size(width, height) if fmt == "jpeg" else png_bomb(max(width, 1),
                                                                         max(height, 1), rows=0)
     _check_decode(data)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from tests.runtime.bundle_factory import make_bundle
+
+    return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
+
+
+@pytest.mark.parametrize("good_frames", [0, 3])
+def test_open_loop_run_on_a_bomb_is_one_line_exit_2_and_lists_only_written_outputs(
+        tmp_path: Path, capsys, bundle: Path, good_frames: int) -> None:
+    """Finding 5 end to end (real ``cade-runtime`` entry point): the bomb stops the run with
+    exit 2 and one line naming the file; ``summary.json`` lists only outputs that exist."""
+    from cade.cli.runtime import EXIT_INPUT, main
+
+    folder = write_images(tmp_path / "imgs", frames=good_frames) if good_frames else \
+        tmp_path / "imgs"
+    folder.mkdir(exist_ok=True)
+    (folder / "z_bomb.png").write_bytes(png_bomb(20000, 1))
+    out = tmp_path / "out"
+    code = main(["--images", str(folder), "--bundle", str(bundle),
+                 "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == EXIT_INPUT
+    assert err == ["cade-runtime: error: " + str(folder / "z_bomb.png") + ": image of 20000x1 "
+                   "pixels has an aspect ratio over 16:1"]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == good_frames
+    for key, name in (("annotated_video", "annotated.mp4"),
+                      ("contact_sheet", "contact_sheet.png")):
+        listed = s["outputs"][key]
+        assert (listed is not None) == (out / name).exists() == (good_frames > 0), key
