@@ -32,7 +32,8 @@ sys.path.insert(0, str(ROOT))
 from cade.contract import NOOP, one_hot  # noqa: E402
 from cade.export.bundle import export_bundle, record_inputs  # noqa: E402
 from cade.export.cade.network import CADENetwork, load_checkpoint, save_checkpoint  # noqa: E402
-from cade.export.cade.safety import SafetyConfig, safety_layer  # noqa: E402
+from cade.export.cade.safety import safety_layer  # noqa: E402
+from cade.manifest import ShieldParams  # noqa: E402
 from cade.runtime.bundle import load_bundle  # noqa: E402
 from cade.runtime.models import shield_models  # noqa: E402
 from cade.shield.shield import Shield  # noqa: E402
@@ -94,7 +95,7 @@ def main() -> None:
     print(f"{'N':>4}{'H':>4}" + f"{'p50':>8}{'p99':>8}" * 4 + f"{'wall p50':>9}{'cpu p50':>8}"
           "  (ms)")
     for mode, n, h in CASES:
-        cfg = SafetyConfig(horizon=h, samples=n, threshold=-1.0, mode=mode)
+        cfg = ShieldParams(horizon=h, samples=n, threshold=-1.0, mode=mode)
         shield = Shield(models, horizon=h, samples=n, threshold=-1.0, mode=mode)
         t_wall, t_cpu, r_wall, r_cpu = [], [], [], []
         for i in tqdm(range(args.decisions), leave=False, desc=f"N={n} H={h}"):
@@ -120,7 +121,7 @@ def main() -> None:
         costs = net.cost(net.sdm_predict(torch.from_numpy(obs_all),
                                          torch.from_numpy(one_hot(actions)))).numpy()
     tau = float(np.median(costs))
-    cfg = SafetyConfig(horizon=1, samples=1, threshold=tau, mode="exhaustive")
+    cfg = ShieldParams(horizon=1, samples=1, threshold=tau, mode="exhaustive")
     shield = Shield(models, horizon=1, samples=1, threshold=tau, mode="exhaustive")
     same = 0
     for k in range(n_obs):

@@ -18,10 +18,10 @@ import time
 import torch
 
 from cade.export.cade.algorithm import Args, train
-from cade.export.cade.safety import SafetyConfig
 from cade.export.cade.worlds import run_episode, world
 from cade.export.common.config import read_config_file
 from cade.export.train import CONFIG_DIR
+from cade.manifest import ShieldParams
 
 
 def bench_train(world_name: str, steps: int, mode: str) -> float:
@@ -40,7 +40,7 @@ def bench_collect(world_name: str, episodes: int, safety: bool) -> float:
     env = spec.make("medium", **cfg.get("env_kwargs", {}))
     net = spec.network()
     gen = torch.Generator().manual_seed(0)
-    shield = SafetyConfig(threshold=cfg["safety_threshold"]) if safety else None
+    shield = ShieldParams(threshold=cfg["safety_threshold"]) if safety else None
     n, t0 = 0, time.perf_counter()
     for i in range(episodes):
         n += run_episode(env, spec, net, gen, seed=i, safety=shield).length

@@ -6,15 +6,19 @@ This module is the single implementation of the rules in DESIGN.md §3:
 * the ``MultiDiscrete([3, 3, 3, 3])`` waypoint action, its one-hot encoding
   (:func:`one_hot`) and the action -> waypoint rule (:func:`apply_action`).
 
-It depends on numpy only, so ``sim`` (and anything else) can import it without
+It depends on numpy and pydantic only, so ``sim`` (and anything else) can import it without
 pulling in onnxruntime, OpenCV or torch.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
+from pydantic import ConfigDict, Field
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 
 # --- observation -----------------------------------------------------------------------------
 
@@ -83,19 +87,28 @@ BACKWARD = 2
 """Index of the backward choice on the longitudinal axis."""
 
 
-@dataclass(frozen=True)
-class StepSizes:
-    """Size of one waypoint step per axis (recorded in the model bundle)."""
+STEP_LIMITS = {"vertical_m": 5.0, "yaw_deg": 45.0, "longitudinal_m": 5.0, "lateral_m": 5.0}
+"""Largest step per axis (metres, degrees); every step is finite and > 0."""
 
-    vertical_m: float = 1.0
+
+def _step(default: float, limit: float) -> Any:
+    return Field(default, gt=0.0, le=limit, allow_inf_nan=False, strict=True)
+
+
+@pydantic_dataclass(frozen=True, config=ConfigDict(extra="forbid"))
+class StepSizes:
+    """Size of one waypoint step per axis (recorded in the model bundle). Validated on
+    construction: finite, > 0 and at most :data:`STEP_LIMITS` (``ValueError`` otherwise)."""
+
+    vertical_m: float = _step(1.0, STEP_LIMITS["vertical_m"])
     """Climb / descent per step in metres."""
-    yaw_deg: float = 10.0
+    yaw_deg: float = _step(10.0, STEP_LIMITS["yaw_deg"])
     """Rotation per step in degrees (positive = clockwise seen from above)."""
-    longitudinal_m: float = 1.0
+    longitudinal_m: float = _step(1.0, STEP_LIMITS["longitudinal_m"])
     """Forward / backward translation per step in metres."""
-    lateral_m: float = 0.5
+    lateral_m: float = _step(0.5, STEP_LIMITS["lateral_m"])
     """Left / right translation per step in metres."""
-    block_backward: bool = False
+    block_backward: bool = Field(False, strict=True)
     """When true, the backward choice is replaced by hold (as in the paper's river runs)."""
 
     def to_dict(self) -> dict[str, float | bool]:
@@ -103,7 +116,7 @@ class StepSizes:
 
     @classmethod
     def from_dict(cls, d: dict) -> StepSizes:
-        valid = sorted(cls.__dataclass_fields__)
+        valid = sorted(f.name for f in fields(cls))
         unknown = set(d) - set(valid)
         if unknown:
             raise ValueError(f"unknown step size keys {sorted(unknown)}; valid: {valid}")
@@ -158,6 +171,25 @@ class Pose:
     @property
     def down(self) -> float:
         return -self.altitude
+
+
+class NonFiniteError(ValueError):
+    """A pose, waypoint or setpoint with a NaN or infinite coordinate."""
+
+
+def is_finite_pose(pose: Pose) -> bool:
+    """Every coordinate of ``pose`` is a finite number."""
+    return all(math.isfinite(v) for v in (pose.north, pose.east, pose.altitude, pose.yaw_deg))
+
+
+def require_finite_pose(pose: Pose, what: str = "setpoint") -> Pose:
+    """``pose`` when it is finite; :class:`NonFiniteError` otherwise. Every path that sends a
+    waypoint or setpoint out of the process (the open-loop record, the Zenoh decision
+    publication, the MAVSDK link) calls this last."""
+    if not is_finite_pose(pose):
+        raise NonFiniteError(f"{what} is not finite: north {pose.north}, east {pose.east}, "
+                             f"altitude {pose.altitude}, yaw {pose.yaw_deg}")
+    return pose
 
 
 def wrap_deg(angle: float) -> float:

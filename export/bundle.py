@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import math
 import tarfile
 import warnings
 from dataclasses import dataclass
@@ -33,7 +34,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+import cade.manifest as mf
 import cade.runtime.bundle as rb
+import cade.runtime.bundle_check as rbc
+import cade.runtime.bundle_write as rbw
+import cade.runtime.signatures as sig
 from cade.contract import NOOP, OBS_DIM, StepSizes, one_hot
 from cade.export.cade.network import (
     SDM_FILL_VALUE,
@@ -46,7 +51,7 @@ from cade.shield.warp import warp_grids
 
 PRODUCER = "cade-export"
 OPSET = 17
-TOLERANCE = rb.CHECK_TOLERANCE
+TOLERANCE = rbc.CHECK_TOLERANCE
 """Max abs error between ONNX and torch on the recorded inputs (DESIGN §3)."""
 RECORD_ROWS = 48
 """Recorded input rows per model in ``check.npz``."""
@@ -259,17 +264,17 @@ def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Pat
     def info(name: str, shape: list) -> onnx.ValueInfoProto:
         return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
 
-    hidden, cells, acts = rb.GRU_HIDDEN, OBS_DIM, net.act_dim
+    hidden, cells, acts = mf.GRU_HIDDEN, OBS_DIM, net.act_dim
     body = helper.make_graph(
         nodes, "imagine_step",
         [helper.make_tensor_value_info("step/iteration", TensorProto.INT64, []),
          helper.make_tensor_value_info("step/condition", TensorProto.BOOL, []),
-         info("step/obs", [rb.B, cells]), info("step/h", [rb.B, hidden]),
-         info("step/action", [rb.B, acts])],
+         info("step/obs", [sig.B, cells]), info("step/h", [sig.B, hidden]),
+         info("step/action", [sig.B, acts])],
         [helper.make_tensor_value_info("step/condition_out", TensorProto.BOOL, []),
-         info("step/next_obs", [rb.B, cells]), info("step/h_next", [rb.B, hidden]),
-         info("step/next_action", [rb.B, acts]), info("step/cost", [rb.B, 1]),
-         info("step/logits", [rb.B, acts])],
+         info("step/next_obs", [sig.B, cells]), info("step/h_next", [sig.B, hidden]),
+         info("step/next_action", [sig.B, acts]), info("step/cost", [sig.B, 1]),
+         info("step/logits", [sig.B, acts])],
         initializer=list(step.initializer),
     )
     graph = helper.make_graph(
@@ -278,11 +283,11 @@ def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Pat
          helper.make_node("Loop", ["steps", "", "obs", "h", "action"],
                           ["next_obs", "h_next", "next_action", "cost", "logits"], body=body)],
         "imagine",
-        [info("obs", [rb.B, cells]), info("h", [rb.B, hidden]), info("action", [rb.B, acts]),
-         info("gumbel", [rb.T, rb.B, acts])],
-        [info("next_obs", [rb.B, cells]), info("cost", [rb.T, rb.B, 1]),
-         info("next_action", [rb.B, acts]), info("h_next", [rb.B, hidden]),
-         info("logits", [rb.T, rb.B, acts])],
+        [info("obs", [sig.B, cells]), info("h", [sig.B, hidden]), info("action", [sig.B, acts]),
+         info("gumbel", [sig.T, sig.B, acts])],
+        [info("next_obs", [sig.B, cells]), info("cost", [sig.T, sig.B, 1]),
+         info("next_action", [sig.B, acts]), info("h_next", [sig.B, hidden]),
+         info("logits", [sig.T, sig.B, acts])],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                               ir_version=step_model.ir_version)
@@ -313,15 +318,15 @@ def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
                 ) -> None:
     """Export ``module`` under the names of ``cade.runtime.bundle.MODEL_SIGNATURES[model]`` (or
     ``io_names``, input and output names), every tensor with a dynamic batch axis ``B``."""
-    inputs, outputs = io_names or (list(rb.MODEL_SIGNATURES[model][0]),
-                                   list(rb.MODEL_SIGNATURES[model][1]))
+    inputs, outputs = io_names or (list(sig.MODEL_SIGNATURES[model][0]),
+                                   list(sig.MODEL_SIGNATURES[model][1]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
             module.eval(), tuple(example[n] for n in inputs),
             path if isinstance(path, io.BytesIO) else str(path),
             input_names=inputs, output_names=outputs,
-            dynamic_axes={n: {0: rb.B} for n in inputs + outputs}, opset_version=OPSET,
+            dynamic_axes={n: {0: sig.B} for n in inputs + outputs}, opset_version=OPSET,
             dynamo=False,
         )
 
@@ -329,11 +334,11 @@ def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
 def check_network(net: CADENetwork) -> None:
     """``ValueError`` unless the network has the bundle contract's sizes."""
     if net.obs_dim != OBS_DIM or tuple(net.action_nvec) != (3, 3, 3, 3) or net.hidden != (
-        rb.GRU_HIDDEN
+        mf.GRU_HIDDEN
     ):
         raise ValueError(
             f"the bundle contract needs a 16x16 observation, action nvec [3,3,3,3] and GRU "
-            f"hidden {rb.GRU_HIDDEN}; this checkpoint has obs {list(net.obs_shape)}, nvec "
+            f"hidden {mf.GRU_HIDDEN}; this checkpoint has obs {list(net.obs_shape)}, nvec "
             f"{list(net.action_nvec)}, hidden {net.hidden} (a CliffCircular network?)"
         )
 
@@ -380,7 +385,7 @@ def record_inputs(net: CADENetwork, rows: int = RECORD_ROWS, seed: int = 0
     obs = np.concatenate([base, cur.numpy()]).astype(np.float32)
     prev = one_hot(np.concatenate([[NOOP], actions[:-1]]))
     _, states = net.sequence(torch.from_numpy(obs)[None], torch.from_numpy(prev)[None])
-    h = np.concatenate([np.zeros((1, rb.GRU_HIDDEN), np.float32), states[0, :-1].numpy()])
+    h = np.concatenate([np.zeros((1, mf.GRU_HIDDEN), np.float32), states[0, :-1].numpy()])
     return {
         "policy/obs": obs, "policy/prev_action": prev, "policy/h": h.astype(np.float32),
         "sdm/obs": obs, "sdm/action": act,
@@ -437,12 +442,12 @@ WORLD_ENV_IDS = {"river": "RiverFollow-v0", "cliff": "CliffCircular-v1"}
 """``cade-train`` world names -> Gymnasium ids recorded in the manifest."""
 
 
-def training_info(ckpt: dict[str, Any], **override: Any) -> rb.TrainingInfo:
+def training_info(ckpt: dict[str, Any], **override: Any) -> mf.TrainingInfo:
     """Manifest training section from a ``cade-train`` checkpoint's ``config`` and ``metrics``
     (``override`` wins; only numeric metrics are kept)."""
     cfg = dict(ckpt.get("config") or {})
     metrics = {k: float(v) for k, v in dict(ckpt.get("metrics") or {}).items()
-               if isinstance(v, int | float) and not isinstance(v, bool)}
+               if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
     world = str(cfg.get("world", "unknown"))
     fields = {
         "env": WORLD_ENV_IDS.get(world, world),
@@ -454,24 +459,32 @@ def training_info(ckpt: dict[str, Any], **override: Any) -> rb.TrainingInfo:
         "metrics": metrics,
     }
     fields.update({k: v for k, v in override.items() if v is not None})
-    return rb.TrainingInfo(**fields)
+    return mf.TrainingInfo(**fields)
 
 
-def interim_from(ckpt: dict[str, Any]) -> rb.Interim:
+def interim_from(ckpt: dict[str, Any]) -> mf.Interim:
     """Interim flag from the checkpoint: its config's ``interim_note`` (written by
     ``cade-export default-bundle`` for the behaviour-cloned stand-in) marks it interim."""
     note = (ckpt.get("config") or {}).get("interim_note")
-    return rb.Interim(True, str(note)) if note else rb.Interim()
+    return mf.Interim(is_interim=True, note=str(note)) if note else mf.Interim()
 
 
-def shield_defaults(ckpt: dict[str, Any], **override: Any) -> rb.ShieldDefaults:
-    """Manifest shield defaults from the checkpoint's ``safety_*`` config keys (the safety layer
-    it trained with); ``override`` (not None values) wins; missing keys keep the schema's."""
+def shield_defaults(ckpt: dict[str, Any], **override: Any) -> mf.ShieldParams:
+    """The shield parameters the checkpoint trained with: its config's ``shield`` section
+    (``cade-train`` records its safety layer's :class:`cade.manifest.ShieldParams` there, the
+    discount being the run's ``gamma``); for a config without one, its ``safety_*`` keys and
+    ``gamma``. ``override`` (not None values) wins; missing keys keep the schema's defaults.
+    ``ValueError`` when the result is out of the manifest's bounds."""
     cfg = dict(ckpt.get("config") or {})
-    base = rb.ShieldDefaults()
-    kw = {f: cfg.get(f"safety_{f}", getattr(base, f)) for f in base.__dataclass_fields__}
+    kw = mf.ShieldParams().model_dump()
+    if isinstance(cfg.get("shield"), dict):
+        kw.update(cfg["shield"])
+    else:
+        kw.update({f: cfg[f"safety_{f}"] for f in kw if f"safety_{f}" in cfg})
+        if "gamma" in cfg:
+            kw["discount"] = cfg["gamma"]
     kw.update({k: v for k, v in override.items() if v is not None})
-    return rb.ShieldDefaults(**kw)
+    return mf.ShieldParams(**kw)
 
 
 def step_sizes(ckpt: dict[str, Any]) -> StepSizes:
@@ -480,10 +493,10 @@ def step_sizes(ckpt: dict[str, Any]) -> StepSizes:
     return StepSizes(block_backward=bool(env_kwargs.get("block_backward", False)))
 
 
-def segmenter_spec(metrics: dict[str, Any]) -> rb.SegmenterSpec:
+def segmenter_spec(metrics: dict[str, Any]) -> mf.SegmenterSpec:
     """Manifest segmenter section; the IoU is the held-out IoU that training measured."""
     iou = (metrics.get("heldout") or {}).get("iou")
-    return rb.SegmenterSpec(resize="area", heldout_iou=None if iou is None else float(iou))
+    return mf.SegmenterSpec(resize="area", heldout_iou=None if iou is None else float(iou))
 
 
 # --- export ----------------------------------------------------------------------------------
@@ -504,8 +517,8 @@ def export_bundle(
     *,
     segmenter: SegmenterSource | None = None,
     steps: StepSizes | None = None,
-    shield: rb.ShieldDefaults | None = None,
-    interim: rb.Interim | None = None,
+    shield: mf.ShieldParams | None = None,
+    interim: mf.Interim | None = None,
     training_override: dict[str, Any] | None = None,
     archive: bool = False,
     created: str | None = None,
@@ -540,17 +553,17 @@ def export_bundle(
     buf = io.BytesIO()
     np.savez_compressed(buf, **recorded, **expected)
     files[rb.CHECK_NAME] = buf.getvalue()
-    manifest = rb.build_manifest(
-        producer=rb.Producer(PRODUCER, _version()),
+    manifest = mf.build_manifest(
+        producer=mf.Producer(name=PRODUCER, version=_version()),
         training=training_info(ckpt, **(training_override or {})),
         step_sizes=steps or step_sizes(ckpt),
-        sdm=rb.SdmSpec(padding=net.sdm_padding),
+        sdm=mf.SdmSpec(padding=net.sdm_padding),
         shield=shield or shield_defaults(ckpt),
         segmenter=seg_spec,
         interim=interim or interim_from(ckpt),
         created=created,
     )
-    rb.write_bundle(out, files, manifest)
+    rbw.write_bundle(out, files, manifest)
     report = parity_report(out, checkpoint)
     if not report.ok:
         raise RuntimeError("exported bundle fails the parity check:\n" + report.text())
@@ -560,7 +573,7 @@ def export_bundle(
 
 
 def _add_segmenter(src: SegmenterSource, out: Path
-                   ) -> tuple[rb.SegmenterSpec, dict[str, np.ndarray]]:
+                   ) -> tuple[mf.SegmenterSpec, dict[str, np.ndarray]]:
     from cade.export import segmenter as seg
 
     if (src.checkpoint is None) == (src.onnx is None):
@@ -582,7 +595,7 @@ def _add_segmenter(src: SegmenterSource, out: Path
         mpath = path.with_name("metrics.json")
         metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
     try:
-        rb.check_signature("segmenter", rb.make_session(out / "segmenter.onnx"))
+        sig.check_signature("segmenter", rb.make_session(out / "segmenter.onnx"))
     except rb.BundleError as e:
         raise ValueError(f"segmenter does not fit the bundle contract: {e}") from None
     return segmenter_spec(metrics), recorded
@@ -612,7 +625,7 @@ def _max_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
 
-def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.CheckReport:
+def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rbc.CheckReport:
     """Bundle vs training code, on the bundle's recorded inputs (``check.npz``; regenerated from
     the checkpoint when the bundle has none).
 
@@ -620,7 +633,7 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
     numpy warp of the ONNX ``offsets`` vs torch ``sdm_predict``; the segmenter (when present)
     vs its recorded torch output.
     """
-    report = rb.CheckReport(f"{bundle_path} vs {checkpoint_path}")
+    report = rbc.CheckReport(f"{bundle_path} vs {checkpoint_path}")
     try:
         bundle = rb.load_bundle(bundle_path)
     except rb.BundleError as e:
@@ -647,7 +660,7 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
     expected = torch_outputs(net, recorded)
     onnx_out: dict[str, np.ndarray] = {}
     for model in MODELS:
-        inputs, outputs = rb.MODEL_SIGNATURES[model]
+        inputs, outputs = sig.MODEL_SIGNATURES[model]
         sess = bundle.sessions.get(model)
         if sess is None:  # imagine.onnx is optional (bundles from before it existed)
             report.add(f"{model} onnx vs torch", True, f"{model}.onnx not in the bundle")
@@ -678,4 +691,4 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rb.Ch
 
 
 def record_inputs_keys() -> list[str]:
-    return [f"{m}/{n}" for m in MODELS for n in rb.MODEL_SIGNATURES[m][0]]
+    return [f"{m}/{n}" for m in MODELS for n in sig.MODEL_SIGNATURES[m][0]]

@@ -26,7 +26,8 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from cade.runtime.bundle import BundleError, Interim, ShieldDefaults
+from cade.exit_codes import ExitCode
+from cade.manifest import BundleError, Interim, ShieldParams
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -82,7 +83,7 @@ def _build_parser() -> argparse.ArgumentParser:
     b.add_argument("--archive", action="store_true", help="also write DIR.tar.gz")
     b.add_argument("--interim-note", default=None,
                    help="mark the bundle interim (not from the full training budget), with why")
-    sd = ShieldDefaults()
+    sd = ShieldParams()
     b.add_argument("--shield-horizon", type=int, default=None,
                    help="shield horizon (default: the checkpoint's safety_horizon, else "
                    f"{sd.horizon})")
@@ -123,7 +124,7 @@ def _cmd_bundle(ns: argparse.Namespace) -> int:
     if ns.segmenter or ns.segmenter_checkpoint:
         seg = SegmenterSource(checkpoint=ns.segmenter_checkpoint, onnx=ns.segmenter)
     steps = None if ns.block_backward is None else StepSizes(block_backward=ns.block_backward)
-    interim = None if ns.interim_note is None else Interim(True, ns.interim_note)
+    interim = None if ns.interim_note is None else Interim(is_interim=True, note=ns.interim_note)
     _, ckpt = load_checkpoint(ns.checkpoint)
     shield = shield_defaults(ckpt, horizon=ns.shield_horizon, samples=ns.shield_samples,
                              threshold=ns.shield_threshold)
@@ -173,7 +174,7 @@ def _cmd_parity(ns: argparse.Namespace) -> int:
 
     report = parity_report(ns.bundle, ns.checkpoint)
     print(report.text())
-    return 0 if report.ok else 1
+    return ExitCode.OK if report.ok else ExitCode.FAILED
 
 
 COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
@@ -187,10 +188,10 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[ns.command](ns)
     except (ValueError, BundleError, FileNotFoundError) as e:
         print(f"cade-export {ns.command}: error: {e}", file=sys.stderr)
-        return 2
+        return ExitCode.USAGE
     except RuntimeError as e:
         print(f"cade-export {ns.command}: {e}", file=sys.stderr)
-        return 1
+        return ExitCode.FAILED
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ the checkpoint unless ``--threshold`` / ``--samples`` / ``--horizon`` override t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -27,9 +26,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cade.exit_codes import ExitCode
 from cade.export.cade.network import CADENetwork, load_checkpoint
-from cade.export.cade.safety import SafetyConfig
 from cade.export.cade.worlds import DIFFICULTIES, run_episode, world
+from cade.manifest import ShieldParams
 
 
 def evaluate(
@@ -37,7 +37,7 @@ def evaluate(
     config: dict[str, Any],
     levels: list[str],
     episodes: int,
-    safety: SafetyConfig | None = None,
+    safety: ShieldParams | None = None,
     greedy: bool = False,
     seed: int = 0,
     progress: bool = True,
@@ -50,7 +50,7 @@ def evaluate(
         "method": config.get("method"),
         "trained_on": config.get("difficulty"),
         "seed": config.get("seed"),
-        "safety_layer": dataclasses.asdict(safety) if safety else None,
+        "safety_layer": safety.model_dump() if safety else None,
         "greedy": greedy,
         "episodes": episodes,
         "levels": {},
@@ -104,12 +104,12 @@ def parse_levels(text: str) -> list[str]:
     return levels
 
 
-def safety_from(ckpt_config: dict[str, Any], ns: argparse.Namespace) -> SafetyConfig:
+def safety_from(ckpt_config: dict[str, Any], ns: argparse.Namespace) -> ShieldParams:
     d = dict(ckpt_config.get("shield", {}))
     for key in ("threshold", "samples", "horizon"):
         if getattr(ns, key) is not None:
             d[key] = getattr(ns, key)
-    return SafetyConfig(**d)
+    return ShieldParams(**d)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,14 +143,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     except ValueError as exc:
         print(f"cade-eval: error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.USAGE
     prefix = ns.out or ns.checkpoint.with_name("eval-shield" if safety else "eval")
     prefix.parent.mkdir(parents=True, exist_ok=True)
     Path(f"{prefix}.json").write_text(json.dumps(result, indent=2))
     md = markdown(result)
     Path(f"{prefix}.md").write_text(md)
     print(md, end="")
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
+from cade.exit_codes import ExitCode
 from cade.export import ray_runner  # noqa: E402
 from cade.export.cade.worlds import DIFFICULTIES, world  # noqa: E402
 from cade.export.common.config import read_config_file  # noqa: E402
@@ -293,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         steps = ns.steps or int(read_config_file(CONFIG_DIR / f"{exp.world}.json")["total_steps"])
     except ValueError as exc:
         print(f"cade-study: error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.USAGE
     if ns.ray is not None:  # Ray workers have their own working directories
         ns.out = ns.out.resolve()
     base = ns.out / f"{exp.world}-{steps // 1000}k"
@@ -331,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
                                   label=lambda job: str(job[0]))
     except RuntimeError as exc:
         print(f"cade-study: error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.FAILED
     evals: dict[str, dict[str, dict[str, list[float]]]] = {}
     for method in exp.methods:
         for name, suffix in (("eval", ""), ("eval-shield", SHIELD_SUFFIX)):
@@ -354,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     (base / f"report-{ns.experiment}.md").write_text(text)
     (base / f"evals-{ns.experiment}.json").write_text(json.dumps(evals))
     print(text, end="")
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from cade.exit_codes import ExitCode
 from cade.export.cade.algorithm import CHECKPOINT_NAME, METHODS, Args, train
 from cade.export.cade.worlds import DIFFICULTIES, WORLDS
 from cade.export.common.config import config_dict, merge_config, parse_override, read_config_file
@@ -89,15 +90,15 @@ def main(argv: list[str] | None = None) -> int:
         metrics = train(args, out, progress=not ns.no_progress)
     except ValueError as exc:
         print(f"cade-train: error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.USAGE
     except KeyboardInterrupt:
         print("cade-train: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
     print(
         f"{out}: {metrics.get('steps', 0)} steps, windowed EpR {metrics.get('EpR_window', 0):.2f}"
         f", EpC {metrics.get('EpC_window', 0):.2f}"
     )
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

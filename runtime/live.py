@@ -48,7 +48,8 @@ import numpy as np
 from cade.contract import Pose, wrap_deg
 from cade.runtime.flightpath import Leg, SpeedLimits, arrived
 from cade.runtime.loop import Decision, DecisionLoop
-from cade.runtime.record import DecisionRecorder
+from cade.runtime.record import LEGACY_FAULTS, DecisionRecorder
+from cade.runtime.record import Fault as DecisionFault
 from cade.runtime.sendpath import SendPath
 from cade.runtime.state import RuntimeState, percentiles
 from cade.runtime.supervisor import (
@@ -177,16 +178,17 @@ def _pose_dict(p: Pose | None) -> dict[str, float] | None:
     return {"north": p.north, "east": p.east, "altitude": p.altitude, "yaw_deg": p.yaw_deg}
 
 
-def decision_faults(faults: list[str]) -> set[Fault]:
-    """The supervisor's view of one decision's faults."""
+def decision_faults(faults: list[DecisionFault]) -> set[Fault]:
+    """The supervisor's view of one decision's faults (:class:`cade.runtime.record.Fault`)."""
     out: set[Fault] = set()
     for f in faults:
-        if "degenerate" in f:
-            out.add(Fault.DEGENERATE_FRAME)
-        elif "finite" in f or "nan" in f.lower():
-            out.add(Fault.NAN_OUTPUT)
-        else:
+        known = LEGACY_FAULTS.get(f) or (f if f in set(DecisionFault) else None)
+        if known is None:  # not a decision fault this code knows: a model fault (holds)
             out.add(Fault.MODEL_FAULT)
+        elif known == DecisionFault.DEGENERATE_FRAME:
+            out.add(Fault.DEGENERATE_FRAME)
+        else:
+            out.add(Fault.NAN_OUTPUT if DecisionFault(known).numeric else Fault.MODEL_FAULT)
     return out
 
 

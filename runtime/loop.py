@@ -9,8 +9,9 @@ Open-loop video resets the GRU before every frame by default (``carry_gru=False`
 paper's real-video study does. The pose is dead-reckoned from the executed actions starting at
 ``start_pose``: in open loop it shows the path the decisions imply, not where a vehicle was.
 
-Faults (non-finite segmenter / policy / shield outputs) make the executed action the no-op
-(hold) and are listed in the decision's ``faults``.
+Fail closed: a degenerate camera frame, a non-finite segmenter, policy or shield-rollout output,
+or a non-finite waypoint makes the executed action the no-op (hold at the base pose) and is
+listed in the decision's ``faults`` (:class:`cade.runtime.record.Fault`); it is never "kept".
 
 Every decision records its ``inputs`` (``new_waypoint``, whether the policy stepped, the
 previous action it was given, the GRU mode and the sampling generator's state before the step)
@@ -26,12 +27,20 @@ from typing import Any
 
 import numpy as np
 
-from cade.contract import ACTION_AXES, ACTION_CHOICES, NOOP, Pose, StepSizes, apply_action
+from cade.contract import (
+    ACTION_AXES,
+    ACTION_CHOICES,
+    NOOP,
+    Pose,
+    StepSizes,
+    apply_action,
+    is_finite_pose,
+)
 from cade.runtime.models import Policy, PolicyStep
 from cade.runtime.perception import Perceived, Perception
-from cade.runtime.record import encode_obs
+from cade.runtime.record import RECORD_VERSION, DecisionLine, Fault, PoseLine, encode_obs
 from cade.runtime.sources import Frame
-from cade.shield.shield import Shield, Verdict
+from cade.shield.shield import Shield, ShieldReason, Verdict
 
 
 @dataclass
@@ -46,20 +55,28 @@ class Decision:
     pose: Pose
     waypoint: Pose
     latency_ms: dict[str, float]
-    faults: list[str] = field(default_factory=list)
+    faults: list[Fault] = field(default_factory=list)
     inputs: dict[str, Any] = field(default_factory=dict)
     """What a replay needs besides the observation (see the module docstring)."""
 
-    def record(self) -> dict[str, Any]:
+    @property
+    def held_for_fault(self) -> bool:
+        """The decision held with the no-op because of a fault (count consecutive ones)."""
+        return bool(self.faults)
+
+    def record(self) -> DecisionLine:
         """The decision-record line (JSON-ready)."""
         v = self.verdict
         p = self.policy
-        return {
+        h = self.perceived.health
+        line: DecisionLine = {
+            "record_version": RECORD_VERSION,
             "frame": self.frame.id,
             "t_capture": self.frame.t_capture,
             "t_wall": time.time(),
             "obs": encode_obs(self.perceived.obs),
             "water_fraction": float(self.perceived.obs.mean()),
+            "frame_health": None if h is None else h.line(),
             "policy": None if p is None else {
                 "action": p.action.tolist(),
                 "probs": np.round(p.probs, 4).tolist(),
@@ -77,15 +94,19 @@ class Decision:
             },
             "action": self.action.tolist(),
             "action_names": action_names(self.action),
-            "pose": {"north": self.pose.north, "east": self.pose.east,
-                     "altitude": self.pose.altitude, "yaw_deg": self.pose.yaw_deg},
+            "pose": pose_line(self.pose),
             "inputs": self.inputs,
-            "waypoint": {"north": self.waypoint.north, "east": self.waypoint.east,
-                         "altitude": self.waypoint.altitude, "yaw_deg": self.waypoint.yaw_deg},
+            "waypoint": pose_line(self.waypoint),
             "latency_ms": {k: round(x, 4) for k, x in self.latency_ms.items()},
             "faults": list(self.faults),
-            **({"file": self.frame.meta["file"]} if "file" in self.frame.meta else {}),
         }
+        if "file" in self.frame.meta:
+            line["file"] = self.frame.meta["file"]
+        return line
+
+
+def pose_line(p: Pose) -> PoseLine:
+    return {"north": p.north, "east": p.east, "altitude": p.altitude, "yaw_deg": p.yaw_deg}
 
 
 def encode_rng(rng: np.random.Generator) -> str:
@@ -146,11 +167,7 @@ class DecisionLoop:
         return {
             "carry_gru": self.carry_gru, "sample_policy": self.sample_policy, "seed": self.seed,
             "steps": asdict(self.steps),
-            "shield": None if s is None else {
-                "horizon": s.horizon, "samples": s.samples, "threshold": s.threshold,
-                "discount": s.discount, "mode": s.mode, "revert_noop": s.revert_noop,
-                "deadline_s": s.deadline_s,
-            },
+            "shield": None if s is None else s.params,
         }
 
     def perceive(self, frame: Frame) -> Perceived:
@@ -162,7 +179,6 @@ class DecisionLoop:
 
     def step(self, frame: Frame, new_waypoint: bool = True) -> Decision:
         t0 = time.perf_counter()
-        faults: list[str] = []
         inputs: dict[str, Any] = {"new_waypoint": new_waypoint, "policy_stepped": False,
                                   "prev_action": None,
                                   "gru": "carry" if self.carry_gru else "reset",
@@ -172,47 +188,31 @@ class DecisionLoop:
         self._decisions += 1
         perceived = self.perceive(frame)
         t1 = time.perf_counter()
-        if perceived.fault:
-            faults.append(perceived.fault)
+        faults = [] if perceived.fault is None else [perceived.fault]
         step: PolicyStep | None = None
         verdict: Verdict | None = None
         t2 = t3 = t1
         if not faults:
-            if new_waypoint or self._pending is None:
-                if not self.carry_gru:
-                    self.h = self.policy.initial_state()
-                    self.prev_action = np.array(NOOP, np.int64)
-                inputs["policy_stepped"] = True
-                inputs["prev_action"] = self.prev_action.tolist()
-                step = self.policy.step(
-                    perceived.obs, self.prev_action, self.h,
-                    self.rng if self.sample_policy else None,
-                )
-                self._pending = step
-            else:
-                step = self._pending
+            step = self._policy_step(perceived, new_waypoint, inputs)
             t2 = time.perf_counter()
             if step.fault:
                 faults.append(step.fault)
             elif self.shield is not None:
                 verdict = self.shield.certify(perceived.obs, step.h_next, step.action,
                                               step.logits, self.rng)
-                if verdict.predicted_costs.size and not np.all(
+                if verdict.reason == ShieldReason.NOT_FINITE or not np.all(
                         np.isfinite(verdict.predicted_costs)):
-                    faults.append("shield costs not finite")
+                    faults.append(Fault.SHIELD_NOT_FINITE)
             t3 = time.perf_counter()
-        if faults:
-            action = np.array(NOOP, np.int64)
-        elif verdict is not None:
-            action = verdict.action
-        else:
-            assert step is not None
-            action = step.action
+        action = self._executed(faults, step, verdict)
+        pose = self.pose
+        waypoint = apply_action(pose, action, self.steps)
+        if not is_finite_pose(waypoint):  # the last check before a waypoint leaves the loop
+            faults.append(Fault.WAYPOINT_NOT_FINITE)
+            action, waypoint = np.array(NOOP, np.int64), pose
         if step is not None and not step.fault and new_waypoint:
             self.h = step.h_next
             self.prev_action = action
-        pose = self.pose
-        waypoint = apply_action(pose, action, self.steps)
         if new_waypoint:
             self.pose = waypoint
         t4 = time.perf_counter()
@@ -224,3 +224,29 @@ class DecisionLoop:
         }
         return Decision(frame, perceived, step, verdict, action, pose, waypoint, latency, faults,
                         inputs)
+
+    def _policy_step(self, perceived: Perceived, new_waypoint: bool,
+                     inputs: dict[str, Any]) -> PolicyStep:
+        """Step the policy (a new waypoint, or nothing pending yet) or re-use the pending step."""
+        if not (new_waypoint or self._pending is None):
+            return self._pending
+        if not self.carry_gru:
+            self.h = self.policy.initial_state()
+            self.prev_action = np.array(NOOP, np.int64)
+        inputs["policy_stepped"] = True
+        inputs["prev_action"] = self.prev_action.tolist()
+        step = self.policy.step(perceived.obs, self.prev_action, self.h,
+                                self.rng if self.sample_policy else None)
+        self._pending = step
+        return step
+
+    @staticmethod
+    def _executed(faults: list[Fault], step: PolicyStep | None,
+                  verdict: Verdict | None) -> np.ndarray:
+        """The no-op on any fault, else the shield's action, else the policy's."""
+        if faults:
+            return np.array(NOOP, np.int64)
+        if verdict is not None:
+            return verdict.action
+        assert step is not None
+        return step.action

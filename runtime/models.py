@@ -13,6 +13,7 @@ import numpy as np
 
 from cade.contract import NOOP, one_hot
 from cade.runtime.bundle import Bundle
+from cade.runtime.record import Fault
 from cade.shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
 from cade.shield.sampling import action_probs, sample_actions
 
@@ -29,7 +30,7 @@ class PolicyStep:
     """Per-axis probabilities ``(4, 3)``."""
     h_next: np.ndarray
     """GRU state after consuming the observation ``(64,)`` (the input state on a fault)."""
-    fault: str | None
+    fault: Fault | None
     """Why the output was rejected, or None."""
 
 
@@ -59,7 +60,7 @@ class Policy:
             return PolicyStep(
                 action=np.array(NOOP, np.int64), logits=np.zeros(12, np.float32),
                 probs=np.full((4, 3), 1 / 3), h_next=hh[0].copy(),
-                fault="policy output not finite",
+                fault=Fault.POLICY_NOT_FINITE,
             )
         lg = logits[0]
         if rng is None:

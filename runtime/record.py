@@ -1,5 +1,10 @@
 """The decision record: one JSON object per line, appended and flushed per decision.
 
+A decision line is a :class:`DecisionLine` (a typed dict: the record stays plain JSON), version
+:data:`RECORD_VERSION` in its ``record_version`` key; its ``faults`` are :class:`Fault` values
+and its ``shield.reason`` a :class:`cade.shield.shield.ShieldReason`. Other lines (watchdog,
+operator and stop events of a flight) carry an ``event`` key instead of ``obs``.
+
 Each line is written with a single ``write`` of the complete line and flushed (``fsync=True``
 also forces it to disk), so a crash leaves every earlier line complete; :func:`read_records`
 tolerates a torn last line. Observations are stored compactly as the hex of their 256 bits
@@ -8,14 +13,126 @@ tolerates a torn last line. Observations are stored compactly as the hex of thei
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+from collections.abc import Mapping
+from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
 from cade.contract import OBS_DIM
+from cade.runtime.output import OutputError, describe
+from cade.shield.reasons import ShieldReason
+
+RECORD_VERSION = 1
+"""Version of :class:`DecisionLine` (records without ``record_version`` are version 0)."""
+
+
+class Fault(StrEnum):
+    """Why a decision held with the no-op instead of the policy's (or shield's) action."""
+
+    SEGMENTER_NOT_FINITE = "segmenter_not_finite"
+    """The segmenter's water probability had a NaN or infinity."""
+    POLICY_NOT_FINITE = "policy_not_finite"
+    """The policy's logits or GRU state had a NaN or infinity."""
+    SHIELD_NOT_FINITE = "shield_not_finite"
+    """An output of the shield's rollout (SDM, cost, imagine, imagined policy) was not finite."""
+    WAYPOINT_NOT_FINITE = "waypoint_not_finite"
+    """The waypoint came out non-finite (it is replaced by the hold at the base pose)."""
+    DEGENERATE_FRAME = "degenerate_frame"
+    """The camera frame is black, overexposed, near-uniform / low-contrast or noise
+    (:func:`cade.runtime.perception.frame_health`)."""
+
+    @property
+    def numeric(self) -> bool:
+        """A non-finite number (the watchdog's ``nan_output``), not a camera problem."""
+        return self is not Fault.DEGENERATE_FRAME
+
+
+LEGACY_FAULTS = {"segmenter output not finite": Fault.SEGMENTER_NOT_FINITE,
+                 "policy output not finite": Fault.POLICY_NOT_FINITE,
+                 "shield costs not finite": Fault.SHIELD_NOT_FINITE}
+"""Fault texts of version-0 records."""
+
+
+class PoseLine(TypedDict):
+    north: float
+    east: float
+    altitude: float
+    yaw_deg: float
+
+
+class PolicyLine(TypedDict):
+    action: list[int]
+    """Proposed action (vertical, yaw, longitudinal, lateral), each 0..2."""
+    probs: list[list[float]]
+    """Per-axis probabilities, rounded to 4 decimals."""
+
+
+class ShieldLine(TypedDict):
+    reason: ShieldReason
+    overridden: bool
+    action: list[int]
+    min_check_cost: float | None
+    min_cost: float | None
+    predicted_costs: list[float]
+    """Check rows first, then candidates; rounded to 4 decimals."""
+    trajectories: int
+    steps_completed: int
+    deadline_hit: bool
+
+
+class FrameHealthLine(TypedDict):
+    mean: float
+    contrast: float
+    roughness: float
+    saturated: float
+    degenerate: str | None
+    """``black``, ``overexposed``, ``low_contrast``, ``noise`` or None."""
+
+
+class DecisionLine(TypedDict):
+    """One decision of the record (``docs/runtime.md``, "Decision record")."""
+
+    record_version: int
+    frame: int
+    t_capture: float
+    t_wall: float
+    obs: str
+    """The 256 patch bits as 64 hex characters (:func:`decode_obs`)."""
+    water_fraction: float
+    frame_health: FrameHealthLine | None
+    """None for ground-truth masks."""
+    policy: PolicyLine | None
+    shield: ShieldLine | None
+    action: list[int]
+    """Executed action."""
+    action_names: list[str]
+    pose: PoseLine
+    """Base pose the waypoint is computed from."""
+    inputs: dict[str, Any]
+    """What a replay needs besides the observation (``cade.runtime.loop``)."""
+    waypoint: PoseLine
+    latency_ms: dict[str, float]
+    faults: list[Fault]
+    file: NotRequired[str]
+    """Image or mask file of folder sources."""
+
+
+def faults_of(line: dict[str, Any]) -> list[Fault]:
+    """The faults of a decision line of any version (``ValueError`` for an unknown one)."""
+    out = []
+    for f in line.get("faults") or ():
+        out.append(LEGACY_FAULTS[f] if f in LEGACY_FAULTS else Fault(f))
+    return out
+
+
+def is_decision(line: dict[str, Any]) -> bool:
+    """A decision line (not a watchdog/operator/stop event)."""
+    return "obs" in line
 
 
 def encode_obs(obs: np.ndarray) -> str:
@@ -51,30 +168,53 @@ def finite_or_none(x: Any) -> Any:
 
 
 class DecisionRecorder:
-    """Append-only JSON Lines writer."""
+    """Append-only JSON Lines writer. A write that fails (full disk, size limit, I/O error)
+    truncates the file back to the last complete line and raises
+    :class:`cade.runtime.output.OutputError`: the record stays valid JSONL up to the fault."""
 
     def __init__(self, path: str | Path, fsync: bool = False) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        except OSError as e:
+            raise OutputError(f"cannot write {self.path}: {describe(e)}") from None
         self.fsync = fsync
         self.lines = 0
+        self._good = self._f.tell()
 
-    def write(self, record: dict[str, Any]) -> None:
+    def write(self, record: Mapping[str, Any]) -> None:
         try:
             line = json.dumps(record, default=json_default, separators=(",", ":"), allow_nan=False)
         except ValueError:  # NaN / inf somewhere: strict JSON has no such values -> null
             line = json.dumps(finite_or_none(json.loads(json.dumps(record, default=json_default))),
                               separators=(",", ":"), allow_nan=False)
-        self._f.write(line + "\n")
-        self._f.flush()
-        if self.fsync:
-            os.fsync(self._f.fileno())
+        try:
+            self._f.write(line + "\n")
+            self._f.flush()
+            if self.fsync:
+                os.fsync(self._f.fileno())
+        except OSError as e:
+            self._rewind()
+            raise OutputError(f"cannot write {self.path} after {self.lines} lines: "
+                              f"{describe(e)}") from None
+        self._good = self._f.tell()
         self.lines += 1
+
+    def _rewind(self) -> None:
+        """Drop a partly written line (best effort: the reader skips a torn last line too)."""
+        with contextlib.suppress(OSError, ValueError):
+            os.truncate(self.path, self._good)
+        with contextlib.suppress(OSError, ValueError):
+            self._f.close()
+        with contextlib.suppress(OSError):
+            self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            # buffered bytes that do not fit were already reported by write()
+            with contextlib.suppress(OSError):
+                self._f.close()
 
     def __enter__(self) -> DecisionRecorder:
         return self

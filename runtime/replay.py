@@ -27,8 +27,8 @@ Choices:
 * Decisions whose perception faulted (no policy step) are skipped and counted: the loop did
   nothing with them.
 
-Exit codes: 0 identical; 1 a mismatch (the diff summary says where); 2 unreadable record or
-bad arguments; 3 bad bundle.
+Exit codes (``cade.exit_codes.ExitCode``): 0 identical; 1 a mismatch (the diff summary says
+where); 2 unreadable record or bad arguments; 3 bad bundle.
 """
 
 from __future__ import annotations
@@ -46,12 +46,11 @@ from cade.runtime.bundle import Bundle
 from cade.runtime.loop import DecisionLoop, decode_rng
 from cade.runtime.models import Policy, shield_models
 from cade.runtime.perception import Perception
-from cade.runtime.record import decode_obs, read_records
+from cade.runtime.record import decode_obs, faults_of, is_decision, read_records
 from cade.runtime.sources import Frame
-from cade.shield.shield import Shield
+from cade.shield.shield import Shield, ShieldReason
 
 PROG = "cade-runtime replay"
-EXIT_OK, EXIT_MISMATCH, EXIT_INPUT, EXIT_BUNDLE = 0, 1, 2, 3
 VALUE_TOLERANCE = 1.5e-4
 """Recorded probabilities and costs are rounded to 4 decimals."""
 WAYPOINT_TOLERANCE = 1e-9
@@ -155,7 +154,7 @@ def compare(recorded: dict[str, Any], replayed: dict[str, Any]) -> list[tuple[st
     for k, v in pw.items():
         if rw.get(k) is None or abs(float(rw[k]) - v) > WAYPOINT_TOLERANCE:
             out.append((f"waypoint.{k}", rw.get(k), v))
-    exact("faults", recorded.get("faults"), replayed["faults"])
+    exact("faults", faults_of(recorded), faults_of(replayed))
     return out
 
 
@@ -200,7 +199,7 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
     report = ReplayReport(path)
     decisions = []
     for i, rec in enumerate(lines, start=1):
-        if "obs" not in rec:
+        if not is_decision(rec):
             report.events += 1
             continue
         if "inputs" not in rec or "pose" not in rec:
@@ -235,7 +234,10 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
         sh = rec.get("shield")
         if shield_for is not None and sh is not None:
             steps = int(sh["steps_completed"])
-            loop.shield = _ExpiredBudget(shield_for(1)) if steps == 0 else shield_for(steps)
+            if sh.get("reason") == ShieldReason.NOT_FINITE:
+                loop.shield = shield_for(full_horizon)
+            else:
+                loop.shield = _ExpiredBudget(shield_for(1)) if steps == 0 else shield_for(steps)
         obs = decode_obs(rec["obs"])
         frame = Frame(id=int(rec["frame"]), t_capture=float(rec.get("t_capture") or 0.0),
                       rgb=None, mask=obs_mask(obs))

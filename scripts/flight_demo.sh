@@ -11,7 +11,7 @@
 # time (vehicle, camera and runtime clocks together; default 1). The dashboard is served at
 # http://127.0.0.1:8080/ while it flies, with the operator buttons enabled by a fresh token.
 # Ctrl-C ends the flight early (hold, clean stop) and still scores it. Exit status: the
-# runtime's when it failed, else the score's (0: no violation, 3: violations).
+# runtime's when it failed, else the score's (0: no violation, 7: violations).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -32,6 +32,10 @@ time for the candidate pass to reach the same horizon is held back (``_Clock``).
 then applied with the horizon ``k`` that every pass it needed finished (``deadline_hit``; the
 check's costs are cut to ``k`` steps too); with no finished step the proposed action is
 returned with reason ``"deadline"``.
+
+Fail closed: any rollout output (imagined observation, cost, GRU state, logits) with a NaN or an
+infinity ends the decision with reason ``"not_finite"`` and no costs; the runtime holds with a
+fault. A trajectory is never judged on numbers that are not numbers.
 """
 
 from __future__ import annotations
@@ -43,11 +47,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from cade.contract import ACTION_NVEC, NOOP, one_hot
+from cade.manifest import ShieldParams
 from cade.shield.models import ShieldModels
+from cade.shield.reasons import ShieldReason
 from cade.shield.sampling import gumbel_noise, sample_actions, sample_with_noise
 
 MODES = ("sampled", "exhaustive")
-REASONS = ("kept", "overridden", "no_safer", "reverted_noop", "deadline")
+
+
+REASONS = tuple(ShieldReason)
 ALL_ACTIONS = np.array(list(itertools.product(*[range(n) for n in ACTION_NVEC])), dtype=np.int64)
 """Every action, ``(81, 4)``, lexicographic (the training code's order)."""
 
@@ -60,8 +68,7 @@ class Verdict:
     """Action to execute, ``(4,)`` int64."""
     proposed: np.ndarray
     """The policy's action ``a*``."""
-    reason: str
-    """One of :data:`REASONS`."""
+    reason: ShieldReason
     predicted_costs: np.ndarray
     """Costs of the evaluated trajectories ``(rows,)``: the check rows, then the candidates
     when the check failed (sums over ``steps_completed`` steps; empty with reason
@@ -78,7 +85,7 @@ class Verdict:
 
     @property
     def overridden(self) -> bool:
-        return self.reason == "overridden"
+        return self.reason == ShieldReason.OVERRIDDEN
 
     @property
     def min_check_cost(self) -> float:
@@ -107,12 +114,29 @@ class Shield:
             raise ValueError(f"shield mode must be one of {MODES}, got {mode!r}")
         if not 0.0 < discount <= 1.0:
             raise ValueError(f"discount must be in (0, 1], got {discount}")
+        if np.isnan(threshold):
+            raise ValueError("threshold must be a number, got NaN")
         if deadline_s is not None and deadline_s <= 0:
             raise ValueError(f"deadline_s must be positive, got {deadline_s}")
         self.models = models
         self.horizon, self.samples, self.threshold = horizon, samples, float(threshold)
         self.discount, self.mode, self.revert_noop = float(discount), mode, revert_noop
         self.deadline_s = deadline_s
+
+    @classmethod
+    def from_params(cls, models: ShieldModels, params: ShieldParams,
+                    deadline_s: float | None = None) -> Shield:
+        """A shield with the validated parameters of a bundle (or of training)."""
+        return cls(models, horizon=params.horizon, samples=params.samples,
+                   threshold=params.threshold, discount=params.discount, mode=params.mode,
+                   revert_noop=params.revert_noop, deadline_s=deadline_s)
+
+    @property
+    def params(self) -> dict[str, object]:
+        """The parameters, as recorded (``deadline_s`` included)."""
+        return {"horizon": self.horizon, "samples": self.samples, "threshold": self.threshold,
+                "discount": self.discount, "mode": self.mode, "revert_noop": self.revert_noop,
+                "deadline_s": self.deadline_s}
 
     def certify(
         self,
@@ -144,10 +168,13 @@ class Shield:
         # steps' draws are those of a horizon-k decision
         noise = gumbel_noise(rng, (self.horizon, rows))
         clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
-        check = self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock)
+        try:
+            check = self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock)
+        except _NotFinite:
+            return self._not_finite(proposed, first, n, clock, t0)
         k = len(check)
 
-        def verdict(act: np.ndarray, reason: str, costs: np.ndarray) -> Verdict:
+        def verdict(act: np.ndarray, reason: ShieldReason, costs: np.ndarray) -> Verdict:
             return Verdict(
                 action=act.copy(), proposed=proposed, reason=reason, predicted_costs=costs,
                 first_actions=first[:len(costs)], check_rows=n,
@@ -156,28 +183,40 @@ class Shield:
             )
 
         if k == 0:
-            return verdict(proposed, "deadline", np.zeros(0))
+            return verdict(proposed, ShieldReason.DEADLINE, np.zeros(0))
         check_total = self._total(check, k)
         if np.any(check_total <= self.threshold):
-            return verdict(proposed, "kept", check_total)
+            return verdict(proposed, ShieldReason.KEPT, check_total)
         clock.start_candidates()
-        cand = self._rollout(obs, h, first[n:], noise[:, n:], k, clock)
+        try:
+            cand = self._rollout(obs, h, first[n:], noise[:, n:], k, clock)
+        except _NotFinite:
+            return self._not_finite(proposed, first, n, clock, t0)
         if len(cand) < k:  # cut by the deadline: the rule with the horizon both passes reached
             k = len(cand)
             if k == 0:
-                return verdict(proposed, "deadline", np.zeros(0))
+                return verdict(proposed, ShieldReason.DEADLINE, np.zeros(0))
             check_total = self._total(check, k)
             if np.any(check_total <= self.threshold):
-                return verdict(proposed, "kept", check_total)
+                return verdict(proposed, ShieldReason.KEPT, check_total)
         total = np.concatenate([check_total, self._total(cand, k)])
         tied = total == total.min()
         is_proposed = np.all(first == proposed, axis=1)
         if np.any(tied & is_proposed):
-            return verdict(proposed, "no_safer", total)
+            return verdict(proposed, ShieldReason.NO_SAFER, total)
         chosen = first[int(np.flatnonzero(tied)[0])]
         if self.revert_noop and tuple(chosen) == NOOP:
-            return verdict(proposed, "reverted_noop", total)
-        return verdict(chosen, "overridden", total)
+            return verdict(proposed, ShieldReason.REVERTED_NOOP, total)
+        return verdict(chosen, ShieldReason.OVERRIDDEN, total)
+
+    @staticmethod
+    def _not_finite(proposed: np.ndarray, first: np.ndarray, n: int, clock: _Clock,
+                    t0: float) -> Verdict:
+        return Verdict(action=proposed.copy(), proposed=proposed,
+                       reason=ShieldReason.NOT_FINITE, predicted_costs=np.zeros(0),
+                       first_actions=first[:0], check_rows=n, trajectories_evaluated=0,
+                       steps_completed=0, deadline_hit=clock.hit,
+                       elapsed_s=time.perf_counter() - t0)
 
     def _total(self, costs: list[np.ndarray], k: int) -> np.ndarray:
         """Discounted sum of the first ``k`` step costs; non-finite sums count as infinite (a
@@ -201,8 +240,8 @@ class Shield:
             if not clock.fit(0, 1):
                 return costs
             t = time.perf_counter()
-            states, cost, _, hidden, logits = models.rollout(obs, h, one_hot(first[:1]),
-                                                             noise[:1, :1])
+            states, cost, _, hidden, logits = _finite(*models.rollout(obs, h, one_hot(first[:1]),
+                                                                      noise[:1, :1]))
             onehot = one_hot(sample_with_noise(np.repeat(logits, rows, 0), noise[0]))
             states, hidden = np.repeat(states, rows, 0), np.repeat(hidden, rows, 0)
             costs.append(np.repeat(cost[0], rows))
@@ -215,11 +254,24 @@ class Shield:
             if not steps:
                 break
             t = time.perf_counter()
-            states, cost, onehot, hidden, _ = models.rollout(states, hidden, onehot,
-                                                             noise[step:step + steps])
+            states, cost, onehot, hidden, _ = _finite(*models.rollout(states, hidden, onehot,
+                                                                      noise[step:step + steps]))
             costs.extend(cost)
             clock.done(time.perf_counter() - t, steps)
         return costs
+
+
+class _NotFinite(Exception):
+    """A rollout output was NaN or infinite."""
+
+
+def _finite(*outputs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rollout's outputs, or :class:`_NotFinite` when one has a NaN or infinity (a
+    corrupt model must never make a trajectory look safe)."""
+    for out in outputs:
+        if not np.isfinite(out).all():
+            raise _NotFinite
+    return outputs
 
 
 class _Clock:

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from cade.exit_codes import ExitCode
 from cade.sim import fleet as sim_fleet
 from cade.sim.args import parse_size, positive
 from cade.sim.sitl import camera as sitl_camera
@@ -178,10 +179,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except (CliError, ValueError, OSError) as exc:
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.USAGE
     except KeyboardInterrupt:
         print(f"{PROG} {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -4,10 +4,14 @@ with one line), number parsers, and the shield flags with the shield built from 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
+from pydantic import ValidationError
 
+from cade.exit_codes import ExitCode
+from cade.manifest import ShieldParams
 from cade.runtime.bundle import Bundle
 from cade.runtime.models import shield_models
 from cade.server.dashboard import WorldMap
@@ -15,12 +19,10 @@ from cade.shield.shield import MODES, Shield
 from cade.sim.river.render_map import parse_world, render_map
 from cade.sim.river.world import RiverWorld
 
-EXIT_INPUT = 2
-
 
 class ArgParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def positive_float(text: str) -> float:
@@ -52,20 +54,43 @@ def add_shield_arguments(p: argparse.ArgumentParser) -> None:
                    help="shield time budget per decision (default: none, evaluate fully)")
 
 
+def add_bundle_arguments(p: argparse.ArgumentParser) -> None:
+    """``--bundle`` and ``--bundle-sha256`` (the digest ``cade-runtime check`` prints)."""
+    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
+    p.add_argument("--bundle-sha256", metavar="HEX", type=sha256_hex,
+                   help="refuse the bundle unless its digest (printed by `cade-runtime check`) "
+                   "is this one")
+
+
+def sha256_hex(text: str) -> str:
+    t = text.strip().lower()
+    if len(t) != 64 or any(c not in "0123456789abcdef" for c in t):
+        raise argparse.ArgumentTypeError(f"not a SHA-256 hex digest: {text!r}")
+    return t
+
+
+def shield_params(args: argparse.Namespace, bundle: Bundle) -> ShieldParams:
+    """The bundle's shield parameters with the command line's overrides; ``ValueError`` (one
+    line) when an override is out of the manifest's bounds."""
+    d = bundle.manifest.shield
+    override = {"horizon": args.horizon, "samples": args.samples, "threshold": args.threshold,
+                "mode": args.mode, "revert_noop": args.revert_noop or None}
+    try:
+        return ShieldParams(**{**d.model_dump(),
+                               **{k: v for k, v in override.items() if v is not None}})
+    except ValidationError as e:
+        err = e.errors(include_url=False)[0]
+        where = "".join(f" --{x}" for x in err["loc"])
+        raise ValueError(f"shield{where}: {err['msg'].removeprefix('Value error, ')}") from None
+
+
 def build_shield(args: argparse.Namespace, bundle: Bundle) -> Shield | None:
+    """The shield of ``--shield on`` (:func:`shield_params`), or None."""
     if args.shield == "off":
         return None
-    d = bundle.manifest.shield
-    return Shield(
-        shield_models(bundle),
-        horizon=args.horizon or d.horizon,
-        samples=args.samples or d.samples,
-        threshold=d.threshold if args.threshold is None else args.threshold,
-        discount=d.discount,
-        mode=args.mode or d.mode,
-        revert_noop=args.revert_noop or d.revert_noop,
-        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3,
-    )
+    return Shield.from_params(
+        shield_models(bundle), shield_params(args, bundle),
+        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3)
 
 
 

@@ -23,9 +23,9 @@ import time
 from collections.abc import Sequence
 
 from cade.cli.common import ArgParser, positive_float
+from cade.exit_codes import ExitCode
 
 PROG = "cade-fleet"
-EXIT_OK, EXIT_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 DEFAULT_WAIT_S = 1.0
 """How long ``status`` listens before its first table (tokens come at once, status at 2 Hz)."""
 
@@ -73,14 +73,14 @@ def router_main(args: argparse.Namespace) -> int:
     try:
         router = open_router(args.listen)
     except ValueError as e:
-        return _fail(EXIT_INPUT, str(e))
+        return _fail(ExitCode.USAGE, str(e))
     print(f"{PROG}: router {router.zid()} listening on {', '.join(args.listen)}",
           file=sys.stderr, flush=True)
     try:
         _wait_for_signal()
     finally:
         router.close()
-    return EXIT_INTERRUPTED
+    return ExitCode.INTERRUPTED
 
 
 def _print(rows: list[dict], as_json: bool, vehicle: str | None) -> None:
@@ -103,7 +103,7 @@ def status_main(args: argparse.Namespace) -> int:
             host, port = parse_bind(args.http)
         session = open_session(settings)
     except ValueError as e:
-        return _fail(EXIT_INPUT, str(e))
+        return _fail(ExitCode.USAGE, str(e))
     with session:
         monitor = FleetMonitor(session, stale_after_s=args.stale_after)
         try:
@@ -117,17 +117,17 @@ def status_main(args: argparse.Namespace) -> int:
                       flush=True)
                 uvicorn.run(create_fleet_app(monitor), host=host, port=port,
                             log_level="warning", access_log=False)
-                return EXIT_INTERRUPTED
+                return ExitCode.INTERRUPTED
             _print(monitor.snapshot(), args.json, args.vehicle)
             if args.watch is None:
-                return EXIT_OK
+                return ExitCode.OK
             try:
                 while True:
                     time.sleep(args.watch)
                     print()
                     _print(monitor.snapshot(), args.json, args.vehicle)
             except KeyboardInterrupt:
-                return EXIT_INTERRUPTED
+                return ExitCode.INTERRUPTED
         finally:
             monitor.close()
 

@@ -13,11 +13,13 @@ from pathlib import Path
 
 from cade.cli.common import (
     ArgParser,
+    add_bundle_arguments,
     add_shield_arguments,
     build_shield,
     positive_float,
     sim_world_map,
 )
+from cade.exit_codes import ExitCode
 from cade.runtime.bundle import default_bundle_path
 from cade.runtime.flightpath import SpeedLimits
 from cade.runtime.live import PROG, LiveConfig, LiveRunner
@@ -26,12 +28,6 @@ from cade.runtime.record import DecisionRecorder
 from cade.runtime.state import RuntimeState
 from cade.runtime.supervisor import SupervisorConfig, Who
 from cade.runtime.vehicle import LinkConfig, VehicleError, VehicleLink
-
-EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
-EXIT_FAILSAFE_LAND = 5
-"""The flight ended in the supervisor's landing (a persistent fault)."""
-EXIT_OPERATOR_LAND = 6
-"""The flight ended in the operator's landing."""
 
 
 def parser() -> argparse.ArgumentParser:
@@ -45,7 +41,7 @@ def parser() -> argparse.ArgumentParser:
                    help="live frames from Zenoh (optional settings file, same as --zenoh-config)")
     p.add_argument("--mavsdk", required=True, metavar="URL",
                    help="MAVSDK connection, e.g. udpin://0.0.0.0:14540 (PX4 SITL's offboard port)")
-    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
+    add_bundle_arguments(p)
     p.add_argument("--out", type=Path, default=Path("cade-out/live"), help="record folder")
     p.add_argument("--rate", type=positive_float, default=20.0, help="loop rate, Hz")
     p.add_argument("--altitude", type=positive_float, default=5.0, help="start altitude, m")
@@ -123,17 +119,21 @@ def main(argv: list[str]) -> int:
         wconfig = SupervisorConfig(frame_age_limit_s=args.frame_age_limit,
                                    land_after_s=args.land_after, recover=not args.no_recover)
     except (ValueError, OSError) as e:
-        return fail(EXIT_INPUT, str(e))
+        return fail(ExitCode.USAGE, str(e))
     bundle_path = args.bundle or default_bundle_path()
     try:
-        bundle = load_bundle(bundle_path)
+        bundle = load_bundle(bundle_path, expect_digest=args.bundle_sha256)
     except BundleError as e:
-        return fail(EXIT_BUNDLE, str(e))
+        return fail(ExitCode.BUNDLE, str(e))
     if not args.gt_mask and not bundle.has_segmenter:
-        return fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB frames need "
+        return fail(ExitCode.BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB frames need "
                     "one (or pass --gt-mask in simulation)")
     seg = Segmenter(bundle) if bundle.has_segmenter and not args.gt_mask else None
-    loop = DecisionLoop(Perception(seg), Policy(bundle), build_shield(args, bundle),
+    try:
+        shield = build_shield(args, bundle)
+    except ValueError as e:
+        return fail(ExitCode.USAGE, str(e))
+    loop = DecisionLoop(Perception(seg), Policy(bundle), shield,
                         bundle.manifest.action.step_sizes, carry_gru=True, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     state = RuntimeState()
@@ -141,7 +141,7 @@ def main(argv: list[str]) -> int:
     try:
         session = open_session(settings)
     except ValueError as e:
-        return fail(EXIT_INPUT, str(e))
+        return fail(ExitCode.USAGE, str(e))
     server = None
     fleet = None
     if http is not None:
@@ -154,7 +154,7 @@ def main(argv: list[str]) -> int:
         except (RuntimeError, OSError) as e:
             fleet.close()
             session.close()
-            return fail(EXIT_INPUT, f"--http {args.http}: {e}")
+            return fail(ExitCode.USAGE, f"--http {args.http}: {e}")
         print(f"{PROG}: serving {server.url} (control "
               f"{'enabled' if token else 'disabled: no token'})", file=sys.stderr)
     with session, DecisionRecorder(args.out / "decisions.jsonl") as rec:
@@ -164,7 +164,7 @@ def main(argv: list[str]) -> int:
         try:
             code = asyncio.run(_run_with_signals(runner))
         except KeyboardInterrupt:  # before the signal handlers were installed: nothing flew
-            code, runner.stop_reason = 130, "interrupted before take-off"
+            code, runner.stop_reason = ExitCode.INTERRUPTED, "interrupted before take-off"
         source.close()
         publisher.close()
         if server is not None:
@@ -176,10 +176,10 @@ def main(argv: list[str]) -> int:
 
 def _summary(out: Path, runner: LiveRunner, code: int) -> int:
     """Write ``summary.json``, print the closing line; the exit status (a landing is not OK)."""
-    if code == EXIT_OK and runner.supervisor.landed_by == Who.WATCHDOG:
-        code = EXIT_FAILSAFE_LAND
-    elif code == EXIT_OK and runner.supervisor.landed_by == Who.OPERATOR:
-        code = EXIT_OPERATOR_LAND
+    if code == ExitCode.OK and runner.supervisor.landed_by == Who.WATCHDOG:
+        code = ExitCode.FAILSAFE_LAND
+    elif code == ExitCode.OK and runner.supervisor.landed_by == Who.OPERATOR:
+        code = ExitCode.OPERATOR_LAND
     s = runner.stats.to_dict()
     (out / "summary.json").write_text(json.dumps(
         {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
@@ -201,10 +201,10 @@ async def _run_with_signals(runner: LiveRunner) -> int:
         loop.add_signal_handler(sig, runner.request_stop, f"signal {sig.name}")
     try:
         await runner.run()
-        return EXIT_FAULT if runner.error else EXIT_OK
+        return ExitCode.FAULT if runner.error else ExitCode.OK
     except VehicleError as e:
         runner.error = str(e)
-        return EXIT_FAULT
+        return ExitCode.FAULT
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)

@@ -7,9 +7,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from cade.cli.common import ArgParser
+from cade.cli.common import ArgParser, add_bundle_arguments
+from cade.exit_codes import ExitCode
 from cade.runtime.bundle import BundleError, default_bundle_path, load_bundle
-from cade.runtime.replay import EXIT_BUNDLE, EXIT_INPUT, EXIT_MISMATCH, EXIT_OK, PROG, replay
+from cade.runtime.replay import PROG, replay
 
 
 def parser() -> argparse.ArgumentParser:
@@ -17,8 +18,7 @@ def parser() -> argparse.ArgumentParser:
                 "run or a flight) through the bundle's models and the shield and check that "
                 "every decision is reproduced; exits 1 on any mismatch.")
     p.add_argument("record", type=Path, help="decisions.jsonl")
-    p.add_argument("--bundle", type=Path, help="bundle the record was made with (default: the "
-                   "shipped one)")
+    add_bundle_arguments(p)
     p.add_argument("--show", type=int, default=10, help="mismatches to list (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -33,18 +33,18 @@ def main(argv: list[str]) -> int:
 
     bundle_path = args.bundle or default_bundle_path()
     try:
-        bundle = load_bundle(bundle_path)
+        bundle = load_bundle(bundle_path, expect_digest=args.bundle_sha256)
     except BundleError as e:
-        return fail(EXIT_BUNDLE, str(e))
+        return fail(ExitCode.BUNDLE, str(e))
     try:
         report = replay(args.record, bundle, progress=not args.quiet)
     except ValueError as e:
-        return fail(EXIT_INPUT, f"cannot replay: {e}")
+        return fail(ExitCode.USAGE, f"cannot replay: {e}")
     except (KeyError, TypeError) as e:
-        return fail(EXIT_INPUT, f"cannot replay {args.record}: malformed decision line "
+        return fail(ExitCode.USAGE, f"cannot replay {args.record}: malformed decision line "
                     f"({type(e).__name__}: {e})")
     print(report.text(args.show))
     if not report.ok:
         print(f"(bundle {bundle_path}: was the record made with this bundle?)")
-        return EXIT_MISMATCH
-    return EXIT_OK
+        return ExitCode.FAILED
+    return ExitCode.OK

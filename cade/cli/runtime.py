@@ -8,10 +8,8 @@
     cade-runtime check BUNDLE [--checkpoint CKPT]
     cade-runtime replay RECORD [--bundle DIR]   (re-run a decision record: cade.runtime.replay)
 
-Exit codes: 0 ok; 2 bad arguments or input (missing/empty/undecodable file, unreadable image);
-3 bad bundle (refused by ``load_bundle`` or ``check``); 4 runtime fault (a model produced
-non-finite output on some frame — those frames executed the no-op — or an unexpected error).
-Errors are one line on stderr; the decision record is complete up to the failure.
+Exit codes: :class:`cade.exit_codes.ExitCode` (``docs/runtime.md``). Errors are one line on
+stderr; the decision record is complete up to the failure.
 """
 
 from __future__ import annotations
@@ -29,14 +27,18 @@ from tqdm import tqdm
 
 from cade.cli.common import (
     ArgParser,
+    add_bundle_arguments,
     add_shield_arguments,
     build_shield,
     positive_float,
     positive_int,
+    sha256_hex,
     sim_world_map,
 )
 from cade.contract import ACTION_AXES, ACTION_CHOICES
-from cade.runtime.bundle import BundleError, check_bundle, default_bundle_path, load_bundle
+from cade.exit_codes import ExitCode
+from cade.runtime.bundle import BundleError, default_bundle_path, load_bundle
+from cade.runtime.bundle_check import check_bundle
 from cade.runtime.imageio import DEFAULT_MAX_PIXELS, ImageLimits
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.models import Policy, Segmenter
@@ -55,7 +57,6 @@ from cade.server.app import parse_bind, start_server
 from cade.server.control import add_control_arguments, resolve_token
 from cade.server.dashboard import add_dashboard_arguments
 
-EXIT_OK, EXIT_INPUT, EXIT_BUNDLE, EXIT_FAULT = 0, 2, 3, 4
 # FFmpeg's own messages (e.g. "moov atom not found") would break the one-line error contract;
 # decode problems are reported as SourceError lines instead. Respect a user's explicit setting.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -69,7 +70,7 @@ def run_parser() -> argparse.ArgumentParser:
     src.add_argument("--video", type=Path, help="video file (anything OpenCV decodes)")
     src.add_argument("--images", type=Path, help="folder of RGB images, in name order")
     src.add_argument("--masks", type=Path, help="folder of ground-truth water masks (water > 0)")
-    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
+    add_bundle_arguments(p)
     p.add_argument("--out", type=Path, help="output folder (default: cade-out/<input name>)")
     p.add_argument("--fps", type=positive_float, help="resample the input to this frame rate")
     p.add_argument("--max-pixels", type=positive_int, default=DEFAULT_MAX_PIXELS,
@@ -96,6 +97,8 @@ def check_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog=f"{PROG} check", description="Verify a bundle: manifest, hashes, model "
                 "signatures, and a run of every model.")
     p.add_argument("bundle", type=Path)
+    p.add_argument("--bundle-sha256", metavar="HEX", type=sha256_hex,
+                   help="also refuse the bundle unless its digest is this one")
     p.add_argument("--checkpoint", type=Path,
                    help="training checkpoint: also compare against torch (needs the train extra)")
     return p
@@ -108,18 +111,20 @@ def _fail(code: int, message: str) -> int:
 
 def check_main(argv: list[str]) -> int:
     args = check_parser().parse_args(argv)
-    report = check_bundle(args.bundle)
+    report = check_bundle(args.bundle, expect_digest=args.bundle_sha256)
     print(report.text())
+    if not report.ok:
+        return _fail(ExitCode.BUNDLE, f"{report.error}")
     ok = report.ok
     if args.checkpoint is not None and ok:
         try:
             from cade.export.bundle import parity_report  # torch lives here; only on request
         except ImportError as e:
-            return _fail(EXIT_INPUT, f"--checkpoint needs the training extra (torch): {e}")
+            return _fail(ExitCode.USAGE, f"--checkpoint needs the training extra (torch): {e}")
         parity = parity_report(args.bundle, args.checkpoint)
         print(parity.text() if hasattr(parity, "text") else parity)
         ok = bool(getattr(parity, "ok", True))
-    return EXIT_OK if ok else EXIT_BUNDLE
+    return ExitCode.OK if ok else ExitCode.BUNDLE
 
 
 def _open_source(args: argparse.Namespace) -> Any:
@@ -199,26 +204,31 @@ def run_main(argv: list[str]) -> int:
             token = resolve_token(args.control_token_file)
             world_map = None if args.sim_world is None else sim_world_map(args.sim_world)
         except ValueError as e:
-            return _fail(EXIT_INPUT, str(e))
+            return _fail(ExitCode.USAGE, str(e))
     try:
         source = _open_source(args)
     except SourceError as e:
-        return _fail(EXIT_INPUT, str(e))
+        return _fail(ExitCode.USAGE, str(e))
     bundle_path = args.bundle or default_bundle_path()
     if args.bundle is None and not (bundle_path / "manifest.json").exists():
         source.close()
-        return _fail(EXIT_BUNDLE, "no bundle is shipped in this installation; pass --bundle")
+        return _fail(ExitCode.BUNDLE, "no bundle is shipped in this installation; pass --bundle")
     try:
-        bundle = load_bundle(bundle_path)
+        bundle = load_bundle(bundle_path, expect_digest=args.bundle_sha256)
     except BundleError as e:
         source.close()
-        return _fail(EXIT_BUNDLE, str(e))
+        return _fail(ExitCode.BUNDLE, str(e))
     if args.masks is None and not bundle.has_segmenter:
         source.close()
-        return _fail(EXIT_BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB input needs "
-                     "one (or pass ground-truth --masks)")
+        return _fail(ExitCode.BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB input "
+                     "needs one (or pass ground-truth --masks)")
     seg = Segmenter(bundle) if bundle.has_segmenter else None
-    loop = DecisionLoop(Perception(seg), Policy(bundle), build_shield(args, bundle),
+    try:
+        shield = build_shield(args, bundle)
+    except ValueError as e:
+        source.close()
+        return _fail(ExitCode.USAGE, str(e))
+    loop = DecisionLoop(Perception(seg), Policy(bundle), shield,
                         bundle.manifest.action.step_sizes, carry_gru=args.carry_gru,
                         seed=args.seed, sample_policy=args.sample_actions)
     name = (args.video or args.images or args.masks).stem or "input"
@@ -235,7 +245,7 @@ def run_main(argv: list[str]) -> int:
             server = start_server(state, *http, control_token=token, world_map=world_map)
         except (RuntimeError, OSError) as e:
             source.close()
-            return _fail(EXIT_INPUT, f"--http {args.http}: {e}")
+            return _fail(ExitCode.USAGE, f"--http {args.http}: {e}")
         print(f"{PROG}: serving {server.url}", file=sys.stderr)
 
     fps_out = source.info().get("fps_used") or 30.0
@@ -245,7 +255,7 @@ def run_main(argv: list[str]) -> int:
     sheet = ContactSheet()
     summary = Summary()
     error: str | None = None
-    code = EXIT_OK
+    code = ExitCode.OK
     frames = Prefetch(source)
     t_start = time.perf_counter()
     try:
@@ -263,10 +273,10 @@ def run_main(argv: list[str]) -> int:
                 if video is not None:
                     video.put(d)
     except SourceError as e:
-        error, code = str(e), EXIT_INPUT
+        error, code = str(e), ExitCode.USAGE
         state.record_fault("source")
     except Exception as e:  # an unexpected failure: keep the record, say what happened
-        error, code = f"{type(e).__name__}: {e}".splitlines()[0], EXIT_FAULT
+        error, code = f"{type(e).__name__}: {e}".splitlines()[0], ExitCode.FAULT
         state.record_fault("runtime")
     finally:
         wall = time.perf_counter() - t_start
@@ -274,8 +284,8 @@ def run_main(argv: list[str]) -> int:
         if video is not None:
             video.close()
     state.finished = True
-    if summary.faults and code == EXIT_OK:
-        code = EXIT_FAULT
+    if summary.faults and code == ExitCode.OK:
+        code = ExitCode.FAULT
         error = f"model faults on {sum(summary.faults.values())} frame(s): {dict(summary.faults)}"
     sheet_written = sheet.save(out / "contact_sheet.png")
     info = source.info()
@@ -290,12 +300,7 @@ def run_main(argv: list[str]) -> int:
         "settings": {
             "shield": args.shield, "carry_gru": args.carry_gru, "fps": args.fps,
             "sample_actions": args.sample_actions,
-            "shield_params": None if loop.shield is None else {
-                "horizon": loop.shield.horizon, "samples": loop.shield.samples,
-                "threshold": loop.shield.threshold, "discount": loop.shield.discount,
-                "mode": loop.shield.mode, "revert_noop": loop.shield.revert_noop,
-                "deadline_s": loop.shield.deadline_s,
-            },
+            "shield_params": None if loop.shield is None else loop.shield.params,
             "seed": args.seed,
         },
         "outputs": {

@@ -49,12 +49,12 @@ from cade.export.cade.network import (
     split_log_softmax,
 )
 from cade.export.cade.risk import COST_TARGETS, labelled_costs, violation_to_go
-from cade.export.cade.safety import SafetyConfig
 from cade.export.cade.worlds import DIFFICULTIES, WorldSpec, run_episode, world
 from cade.export.common.buffers import Episode, EpisodeBatch
 from cade.export.common.checkpoints import restore_rng_state, rng_state
 from cade.export.common.config import config_dict
 from cade.export.common.csvlog import CSVLogger
+from cade.manifest import ShieldParams
 
 METHODS = (
     "mgae",
@@ -207,8 +207,8 @@ class Args:
             return self.safety_engage_epoch
         return math.ceil(self.total_steps / self.steps_per_epoch / 3)
 
-    def safety(self) -> SafetyConfig:
-        return SafetyConfig(
+    def safety(self) -> ShieldParams:
+        return ShieldParams(
             horizon=self.safety_horizon,
             samples=self.safety_samples,
             threshold=self.safety_threshold,
@@ -232,16 +232,8 @@ class TrainState:
 
 
 def shield_defaults(args: Args) -> dict[str, Any]:
-    """Safety-layer defaults recorded in checkpoints (and from there in model bundles)."""
-    s = args.safety()
-    return {
-        "horizon": s.horizon,
-        "samples": s.samples,
-        "threshold": s.threshold,
-        "discount": s.discount,
-        "mode": s.mode,
-        "revert_noop": s.revert_noop,
-    }
+    """Safety-layer parameters recorded in checkpoints (and from there in model bundles)."""
+    return args.safety().model_dump()
 
 
 def run_config(args: Args, spec: WorldSpec, env: Any) -> dict[str, Any]:

@@ -27,35 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from cade.export.cade.network import CADENetwork, action_one_hot, sample_actions
-
-SAFETY_MODES = ("sampled", "exhaustive")
-"""Ways to choose the candidate first actions."""
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    """Parameters of the safety layer (recorded in checkpoints as the shield defaults)."""
-
-    horizon: int = 1
-    """Imagined steps per trajectory (H; the paper uses 1)."""
-    samples: int = 10
-    """Trajectories per check and per candidate set (N)."""
-    threshold: float = 1.0
-    """Trajectory cost above which the proposed action counts as unsafe (τ)."""
-    discount: float = 0.99
-    """Discount of the imagined per-step costs (γ)."""
-    mode: str = "sampled"
-    """Candidate first actions: 'sampled' from the policy, or 'exhaustive' (every action)."""
-    revert_noop: bool = False
-    """Execute the proposed action when the safest first action is the no-op (public-code quirk)."""
-
-    def __post_init__(self) -> None:
-        if self.horizon < 1 or self.samples < 1:
-            raise ValueError(
-                f"horizon and samples must be >= 1, got {self.horizon} and {self.samples}"
-            )
-        if self.mode not in SAFETY_MODES:
-            raise ValueError(f"safety mode must be one of {SAFETY_MODES}, got {self.mode!r}")
+from cade.manifest import ShieldParams
 
 
 @dataclass(frozen=True)
@@ -110,7 +82,7 @@ def safety_layer(
     h: torch.Tensor,
     proposed: torch.Tensor,
     logits: torch.Tensor,
-    cfg: SafetyConfig,
+    cfg: ShieldParams,
     noop: torch.Tensor,
     generator: torch.Generator | None = None,
 ) -> SafetyDecision:

@@ -12,8 +12,9 @@ import torch
 import cade.sim  # noqa: F401  (registers the gymnasium ids)
 from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
 from cade.export.cade.network import CADENetwork, action_one_hot, sample_actions
-from cade.export.cade.safety import SafetyConfig, safety_layer
+from cade.export.cade.safety import safety_layer
 from cade.export.common.buffers import Episode
+from cade.manifest import ShieldParams
 
 DIFFICULTIES = ("easy", "medium", "hard")
 """Difficulty levels of both worlds."""
@@ -90,7 +91,7 @@ def run_episode(
     net: CADENetwork,
     generator: torch.Generator,
     seed: int | None = None,
-    safety: SafetyConfig | None = None,
+    safety: ShieldParams | None = None,
     greedy: bool = False,
     options: dict[str, Any] | None = None,
 ) -> Episode:

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from cade.contract import NOOP, Pose
+from cade.exit_codes import ExitCode
 
 DEFAULT_SAMPLE_HZ = 5.0
 """Path samples checked per simulation second."""
@@ -145,7 +146,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "score",
         help="score a flight (live decision record or vehicle log) against the river",
         description="Segments visited, violations with reasons and success of a flight, by the "
-        "RiverFollow env's rules. Exit status 0 when the flight had no violation, 3 otherwise.",
+        "RiverFollow env's rules. Exit status 0 when the flight had no violation, 7 otherwise.",
     )
     p.add_argument("flight", type=Path, help="decisions.jsonl (live) or a cade-sim vehicle --log")
     p.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
@@ -171,4 +172,4 @@ def run(args: argparse.Namespace) -> int:
           f"violations {len(s['violations'])}")
     for v in s["violations"][:10]:
         print(f"  {v['where']}: {v['reason']} at {v['pose']}", file=sys.stdout)
-    return 0 if s["ok"] else 3
+    return ExitCode.OK if s["ok"] else ExitCode.VIOLATIONS

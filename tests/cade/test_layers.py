@@ -45,11 +45,19 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
+CONTRACT_LAYER = {"cade.contract", "cade.manifest", "cade.exit_codes"}
+"""The bottom layer's modules: the observation/action contract, the bundle manifest schema
+(with the shield's parameters) and the exit codes."""
+
+
 def _part(module: str) -> str:
-    """The layer a module belongs to: ``cade.contract``, ``cade.cli`` or ``cade.<folder>``."""
+    """The layer a module belongs to: ``cade.contract`` (:data:`CONTRACT_LAYER`), ``cade.cli``
+    or ``cade.<folder>``."""
     parts = module.split(".")
     if len(parts) == 1:
         return "cade"
+    if module in CONTRACT_LAYER:
+        return "cade.contract"
     return ".".join(parts[:2])
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cade.cli.runtime import EXIT_BUNDLE, EXIT_FAULT, EXIT_INPUT, main
+from cade.cli.runtime import main
+from cade.exit_codes import ExitCode
 from cade.runtime.record import decode_obs, read_records
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.runtime.media import write_images, write_masks, write_video
@@ -105,7 +106,7 @@ def test_bad_video_inputs(bundle: Path, tmp_path: Path, capsys, case: str) -> No
         p.mkdir()
     code, _, err = _run(capsys, "--video", str(p), "--bundle", str(bundle), "--out",
                         str(tmp_path / "o"), "--quiet")
-    assert code == EXIT_INPUT
+    assert code == ExitCode.USAGE
     assert len(err.strip().splitlines()) == 1
     expected = {"missing": "no such file", "empty": "empty file", "text": "video",
                 "directory": "is a directory"}[case]
@@ -118,7 +119,7 @@ def test_truncated_mp4_is_refused_in_one_line(bundle: Path, tmp_path: Path, caps
     cut.write_bytes(full[: len(full) // 2])  # mp4v keeps its index at the end: gone
     code, _, err = _run(capsys, "--video", str(cut), "--bundle", str(bundle), "--out",
                         str(tmp_path / "o"), "--quiet")
-    assert code == EXIT_INPUT
+    assert code == ExitCode.USAGE
     assert "cannot be decoded as a video" in err and len(err.strip().splitlines()) == 1
 
 
@@ -143,22 +144,22 @@ def test_unreadable_image_mid_run_keeps_record(bundle: Path, tmp_path: Path, cap
     out = tmp_path / "o"
     code, _, err = _run(capsys, "--images", str(imgs), "--bundle", str(bundle), "--out",
                         str(out), "--quiet")
-    assert code == EXIT_INPUT
+    assert code == ExitCode.USAGE
     assert "f002.png: not a JPEG, PNG or BMP image" in err  # refused from its header
     assert [r["frame"] for r in read_records(out / "decisions.jsonl")] == [0, 1]
-    assert json.loads((out / "summary.json").read_text())["exit_code"] == EXIT_INPUT
+    assert json.loads((out / "summary.json").read_text())["exit_code"] == ExitCode.USAGE
 
 
 def test_bad_bundle_exit_code(video: Path, tmp_path: Path, capsys) -> None:
     code, _, err = _run(capsys, "--video", str(video), "--bundle", str(tmp_path / "nope"),
                         "--quiet")
-    assert code == EXIT_BUNDLE and "no such bundle" in err
+    assert code == ExitCode.BUNDLE and "no such bundle" in err
 
 
 def test_rgb_input_needs_a_segmenter(video: Path, tmp_path: Path, capsys) -> None:
     b = make_bundle(tmp_path / "b", segmenter=False)
     code, _, err = _run(capsys, "--video", str(video), "--bundle", str(b), "--quiet")
-    assert code == EXIT_BUNDLE and "no segmenter.onnx" in err
+    assert code == ExitCode.BUNDLE and "no segmenter.onnx" in err
 
 
 @pytest.mark.parametrize("argv", [["--fps", "0"], ["--horizon", "-1"], ["--mode", "greedy"],
@@ -168,7 +169,7 @@ def test_bad_arguments(bundle: Path, video: Path, argv: list[str], capsys) -> No
     with pytest.raises(SystemExit) as e:
         code = main([*base, "--bundle", str(bundle), "--quiet", *argv])
         raise SystemExit(code)
-    assert e.value.code == EXIT_INPUT
+    assert e.value.code == ExitCode.USAGE
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1
 
@@ -179,13 +180,13 @@ def test_nan_policy_executes_noop_and_counts_fault(tmp_path: Path, video: Path,
     out = tmp_path / "o"
     code, _, err = _run(capsys, "--video", str(video), "--bundle", str(b), "--out", str(out),
                         "--quiet")
-    assert code == EXIT_FAULT and "model faults on 12 frame(s)" in err
+    assert code == ExitCode.FAULT and "model faults on 12 frame(s)" in err
     recs = read_records(out / "decisions.jsonl")
     assert len(recs) == 12
     assert all(r["action"] == [1, 1, 1, 1] for r in recs)
-    assert all(r["faults"] == ["policy output not finite"] for r in recs)
+    assert all(r["faults"] == ["policy_not_finite"] for r in recs)
     s = json.loads((out / "summary.json").read_text())
-    assert s["faults"] == {"policy output not finite": 12}
+    assert s["faults"] == {"policy_not_finite": 12}
 
 
 def test_check_command(bundle: Path, tmp_path: Path, capsys) -> None:
@@ -197,7 +198,7 @@ def test_check_command(bundle: Path, tmp_path: Path, capsys) -> None:
         (bad / f.name).write_bytes(f.read_bytes())
     (bad / "cost.onnx").write_bytes(b"x")
     code, out, _ = _run(capsys, "check", str(bad))
-    assert code == EXIT_BUNDLE and "wrong hash for cost.onnx" in out
+    assert code == ExitCode.BUNDLE and "wrong hash for cost.onnx" in out
 
 
 def test_console_script_subprocess(bundle: Path, video: Path, tmp_path: Path) -> None:
@@ -263,7 +264,7 @@ def test_default_bundle_is_used_without_bundle_flag(bundle: Path, video: Path, t
     assert s["bundle"]["source"] == str(bundle)
     monkeypatch.setattr(cli, "default_bundle_path", lambda: tmp_path / "not-shipped")
     code, _, err = _run(capsys, "--video", str(video), "--quiet")
-    assert code == EXIT_BUNDLE and "no bundle is shipped" in err
+    assert code == ExitCode.BUNDLE and "no bundle is shipped" in err
 
 
 def test_sample_actions_is_seeded(bundle: Path, video: Path, tmp_path: Path, capsys) -> None:

@@ -17,7 +17,8 @@ from torch import nn
 from cade.contract import NOOP, one_hot
 from cade.export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
 from cade.export.cade.network import CADENetwork, save_checkpoint
-from cade.runtime.bundle import CHECK_NAME, check_bundle, load_bundle
+from cade.runtime.bundle import CHECK_NAME, load_bundle
+from cade.runtime.bundle_check import check_bundle
 from cade.shield.warp import warp_grids
 
 RIVER_CONFIG = {
@@ -273,3 +274,20 @@ def test_sdm_graph_is_small(bundle_dir: Path) -> None:
     import onnx
 
     assert len(onnx.load(bundle_dir / "sdm.onnx").graph.node) < 200
+
+
+def test_trained_shield_parameters_survive_export(tmp_path: Path) -> None:
+    """The safety layer's discount is the run's gamma; the bundle records what was trained
+    (it used to record 0.99 whatever the run used)."""
+    from cade.export.bundle import shield_defaults
+    from cade.export.cade.algorithm import Args
+    from cade.export.cade.algorithm import shield_defaults as trained
+
+    args = Args(world="river", gamma=0.9, safety_threshold=0.25, safety_samples=7)
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, _random_net(0), {**RIVER_CONFIG, "gamma": 0.9,
+                                           "shield": trained(args)}, {}, train_state={"steps": 1})
+    s = load_bundle(export_bundle(path, tmp_path / "b")).manifest.shield
+    assert (s.discount, s.threshold, s.samples) == (0.9, 0.25, 7)
+    older = {"config": {"gamma": 0.95, "safety_threshold": 0.3}}  # no "shield" section
+    assert (shield_defaults(older).discount, shield_defaults(older).threshold) == (0.95, 0.3)

@@ -14,7 +14,8 @@ import torch
 
 from cade.contract import patchify
 from cade.export import segmenter as seg
-from cade.runtime.bundle import check_bundle, load_bundle
+from cade.runtime.bundle import load_bundle
+from cade.runtime.bundle_check import check_bundle
 
 DEFAULT = Path(__file__).resolve().parents[2] / "runtime" / "bundles" / "default"
 

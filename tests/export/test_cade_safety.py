@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from cade.export.cade.network import CADENetwork
-from cade.export.cade.safety import SafetyConfig, imagined_costs, safety_layer
+from cade.export.cade.safety import imagined_costs, safety_layer
+from cade.manifest import ShieldParams
 
 
 class FakeNet(CADENetwork):
@@ -37,7 +38,7 @@ UNIFORM = torch.zeros(5)
 
 
 def decide(table: list[float], proposed: int, **kw: object):
-    cfg = SafetyConfig(threshold=1.0, mode=kw.pop("mode", "exhaustive"), **kw)  # type: ignore[arg-type]
+    cfg = ShieldParams(threshold=1.0, mode=kw.pop("mode", "exhaustive"), **kw)  # type: ignore[arg-type]
     return safety_layer(FakeNet(table), OBS, H, torch.tensor([proposed]), UNIFORM, cfg, NOOP)
 
 
@@ -67,7 +68,7 @@ def test_revert_noop_option() -> None:
 def test_sampled_mode_uses_policy_samples() -> None:
     logits = torch.full((5,), -1e4)
     logits[2] = 0.0  # the policy only ever samples action 2
-    cfg = SafetyConfig(threshold=1.0, mode="sampled")
+    cfg = ShieldParams(threshold=1.0, mode="sampled")
     net = FakeNet([0.0, 3.0, 0.5, 0.0, 0.0])
     d = safety_layer(net, OBS, H, torch.tensor([1]), logits, cfg, NOOP)
     assert d.action.tolist() == [2] and d.costs.shape == (20,)
@@ -80,5 +81,5 @@ def test_horizon_accumulates_discounted_costs() -> None:
 
 
 def test_bad_config() -> None:
-    with pytest.raises(ValueError, match="safety mode"):
-        SafetyConfig(mode="greedy")
+    with pytest.raises(ValueError, match="mode"):
+        ShieldParams(mode="greedy")

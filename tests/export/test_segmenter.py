@@ -15,7 +15,8 @@ import torch
 from torch import nn
 
 from cade.export import segmenter as seg
-from cade.runtime.bundle import check_signature, make_session
+from cade.runtime.bundle import make_session
+from cade.runtime.signatures import check_signature
 
 
 def test_network_shapes_and_range() -> None:

@@ -17,17 +17,17 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from cade.contract import OBS_DIM, ONE_HOT_DIM, StepSizes
-from cade.runtime.bundle import (
+from cade.contract import NOOP, OBS_DIM, ONE_HOT_DIM, StepSizes, one_hot
+from cade.manifest import (
     GRU_HIDDEN,
     Interim,
     Producer,
     SegmenterSpec,
-    ShieldDefaults,
+    ShieldParams,
     TrainingInfo,
     build_manifest,
-    write_bundle,
 )
+from cade.runtime.bundle_write import write_bundle
 
 OPSET = 17
 IR_VERSION = 9
@@ -53,11 +53,12 @@ def policy_onnx(
     nan: bool = False,
     batch: str | int = "B",
 ) -> bytes:
-    """Linear policy; ``logit_bias`` (12,) sets the preferred action per axis."""
+    """Linear policy; ``logit_bias`` (12,) sets the preferred action per axis. ``nan``: the
+    logits are NaN when the previous action is the no-op (every decision of a run with the GRU
+    reset per frame) and finite otherwise, so the bundle passes the loader's probe (random
+    previous actions) and faults in use."""
     rng = np.random.default_rng(1)
     b = np.zeros(ONE_HOT_DIM) if logit_bias is None else np.asarray(logit_bias, float)
-    if nan:
-        b = np.full(ONE_HOT_DIM, np.nan)
     inits = {
         "Wo": rng.normal(0, 0.01, (OBS_DIM, ONE_HOT_DIM)) if w_obs is None else w_obs,
         "Wa": rng.normal(0, 0.01, (ONE_HOT_DIM, ONE_HOT_DIM)),
@@ -71,10 +72,22 @@ def policy_onnx(
         helper.make_node("MatMul", ["h", "Wh"], ["l3"]),
         helper.make_node("Add", ["l1", "l2"], ["l12"]),
         helper.make_node("Add", ["l12", "l3"], ["l123"]),
-        helper.make_node("Add", ["l123", "b"], ["logits"]),
+        helper.make_node("Add", ["l123", "b"], ["logits" if not nan else "lf"]),
         helper.make_node("MatMul", ["obs", "Ho"], ["hp"]),
         helper.make_node("Tanh", ["hp"], ["h_next"]),
     ]
+    if nan:  # log(d) - log(d) with d = |prev_action - noop|^2: NaN exactly at the no-op
+        inits["noop"] = one_hot(np.array(NOOP))
+        inits["axis"] = np.array([1])
+        nodes += [
+            helper.make_node("Cast", ["axis"], ["axis_i"], to=TensorProto.INT64),
+            helper.make_node("Sub", ["prev_action", "noop"], ["dv"]),
+            helper.make_node("Mul", ["dv", "dv"], ["dv2"]),
+            helper.make_node("ReduceSum", ["dv2", "axis_i"], ["d"], keepdims=1),
+            helper.make_node("Log", ["d"], ["logd"]),
+            helper.make_node("Sub", ["logd", "logd"], ["z"]),
+            helper.make_node("Add", ["lf", "z"], ["logits"]),
+        ]
     return _model(
         nodes,
         [("obs", [batch, OBS_DIM]), ("prev_action", [batch, ONE_HOT_DIM]),
@@ -130,7 +143,7 @@ def make_bundle(
     policy: bytes | None = None,
     sdm: bytes | None = None,
     cost: bytes | None = None,
-    shield: ShieldDefaults | None = None,
+    shield: ShieldParams | None = None,
     step_sizes: StepSizes | None = None,
     extra_files: dict[str, bytes] | None = None,
 ) -> Path:
@@ -144,12 +157,12 @@ def make_bundle(
         files["segmenter.onnx"] = segmenter_onnx()
     files.update(extra_files or {})
     manifest = build_manifest(
-        producer=Producer("tests.bundle_factory", "0"),
+        producer=Producer(name="tests.bundle_factory", version="0"),
         training=TrainingInfo(env="none", difficulty="easy", method="crafted", steps=0, seed=0),
         step_sizes=step_sizes,
         shield=shield,
         segmenter=SegmenterSpec(heldout_iou=None) if segmenter else None,
-        interim=Interim(True, "crafted test bundle, not trained"),
+        interim=Interim(is_interim=True, note="crafted test bundle, not trained"),
     )
     write_bundle(directory, files, manifest)
     return directory

@@ -11,13 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cade.runtime.bundle import (
-    BundleError,
-    Manifest,
-    check_bundle,
-    load_bundle,
-    sha256_file,
-)
+from cade.manifest import BundleError, Manifest
+from cade.runtime.bundle import load_bundle, sha256_file
+from cade.runtime.bundle_check import check_bundle
 from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx, sdm_onnx
 
 
@@ -150,7 +146,8 @@ def test_garbage_model(good: Path, tmp_path: Path) -> None:
 def test_bad_shield_mode(good: Path, tmp_path: Path) -> None:
     root = _copy(good, tmp_path / "b")
     _edit_manifest(root, lambda d: d["shield"].update(mode="greedy"))
-    with pytest.raises(BundleError, match="shield.mode 'greedy'"):
+    with pytest.raises(BundleError, match="shield.mode: Input should be 'sampled' or 'exhaustive' "
+                       r"\(got 'greedy'\)"):
         load_bundle(root)
 
 

@@ -185,7 +185,8 @@ def test_open_loop_run_on_a_bomb_is_one_line_exit_2_and_lists_only_written_outpu
         tmp_path: Path, capsys, bundle: Path, good_frames: int) -> None:
     """Finding 5 end to end (real ``cade-runtime`` entry point): the bomb stops the run with
     exit 2 and one line naming the file; ``summary.json`` lists only outputs that exist."""
-    from cade.cli.runtime import EXIT_INPUT, main
+    from cade.cli.runtime import main
+    from cade.exit_codes import ExitCode
 
     folder = write_images(tmp_path / "imgs", frames=good_frames) if good_frames else \
         tmp_path / "imgs"
@@ -195,7 +196,7 @@ def test_open_loop_run_on_a_bomb_is_one_line_exit_2_and_lists_only_written_outpu
     code = main(["--images", str(folder), "--bundle", str(bundle),
                  "--out", str(out), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == EXIT_INPUT
+    assert code == ExitCode.USAGE
     assert err == ["cade-runtime: error: " + str(folder / "z_bomb.png") + ": image of 20000x1 "
                    "pixels has an aspect ratio over 16:1"]
     s = json.loads((out / "summary.json").read_text())

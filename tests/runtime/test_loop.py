@@ -12,6 +12,7 @@ from cade.runtime.bundle import load_bundle
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.models import Policy, Segmenter, shield_models
 from cade.runtime.perception import Perception
+from cade.runtime.record import Fault
 from cade.runtime.sources import Frame
 from cade.shield.shield import Shield
 from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx
@@ -90,7 +91,7 @@ def test_nan_policy_is_a_fault_with_hold(tmp_path: Path) -> None:
     loop = DecisionLoop(Perception(Segmenter(b)), Policy(b), Shield(shield_models(b)),
                         StepSizes(), carry_gru=True)
     d = loop.step(_mask_frame(0))
-    assert d.faults == ["policy output not finite"]
+    assert d.faults == [Fault.POLICY_NOT_FINITE]
     assert tuple(d.action) == NOOP and d.verdict is None
     np.testing.assert_array_equal(loop.h, np.zeros(64))  # state kept, not NaN
     assert d.waypoint == Pose(0.0, 0.0, 5.0, 0.0)  # hold

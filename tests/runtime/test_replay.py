@@ -10,8 +10,9 @@ import pytest
 
 from cade.cli.runtime import main
 from cade.contract import patchify
+from cade.exit_codes import ExitCode
 from cade.runtime.record import read_records
-from cade.runtime.replay import EXIT_INPUT, EXIT_MISMATCH, EXIT_OK, obs_mask
+from cade.runtime.replay import obs_mask
 from tests.runtime.bundle_factory import make_bundle, realistic_bundle
 from tests.runtime.media import write_video
 
@@ -55,7 +56,7 @@ def test_default_video_run_replays_identically(bundle: Path, video: Path, tmp_pa
     rec = _record(bundle, video, tmp_path / "o")
     capsys.readouterr()
     code, out = _replay(capsys, rec, bundle)
-    assert code == EXIT_OK, out
+    assert code == ExitCode.OK, out
     assert "replayed 16 decisions" in out and "identical" in out
 
 
@@ -68,7 +69,7 @@ def test_carried_gru_sampling_and_overrides_replay_identically(
     assert recs[0]["inputs"]["run"]["carry_gru"] is True
     capsys.readouterr()
     code, out = _replay(capsys, rec, bundle)
-    assert code == EXIT_OK, out
+    assert code == ExitCode.OK, out
 
 
 def test_deadline_cut_shield_decisions_replay_identically(
@@ -78,7 +79,7 @@ def test_deadline_cut_shield_decisions_replay_identically(
     assert any(r["shield"]["steps_completed"] < 10 for r in read_records(rec))
     capsys.readouterr()
     code, out = _replay(capsys, rec, bundle)
-    assert code == EXIT_OK, out
+    assert code == ExitCode.OK, out
 
 
 def test_tampered_action_and_probabilities_are_reported(
@@ -92,7 +93,7 @@ def test_tampered_action_and_probabilities_are_reported(
                    {3: {"action": other}, 5: {"policy": {**recs[5]["policy"], "probs": probs}}})
     capsys.readouterr()
     code, out = _replay(capsys, bad, bundle)
-    assert code == EXIT_MISMATCH
+    assert code == ExitCode.FAILED
     assert "MISMATCH: 2 of 16 decisions differ" in out
     assert f"line 4 frame {recs[3]['frame']}: action recorded {other}" in out
     assert "line 6" in out and "policy.probs" in out
@@ -104,7 +105,7 @@ def test_another_bundle_does_not_reproduce_the_record(
     other = make_bundle(tmp_path / "other")
     capsys.readouterr()
     code, out = _replay(capsys, rec, other)
-    assert code == EXIT_MISMATCH and "was the record made with this bundle?" in out
+    assert code == ExitCode.FAILED and "was the record made with this bundle?" in out
 
 
 def test_event_lines_are_skipped_and_counted(
@@ -114,7 +115,7 @@ def test_event_lines_are_skipped_and_counted(
         f.write(json.dumps({"event": "watchdog", "from": "NOMINAL", "to": "HOLD"}) + "\n")
     capsys.readouterr()
     code, out = _replay(capsys, rec, bundle)
-    assert code == EXIT_OK and "1 other lines" in out
+    assert code == ExitCode.OK and "1 other lines" in out
 
 
 def test_unreplayable_records_fail_with_one_line(
@@ -124,7 +125,7 @@ def test_unreplayable_records_fail_with_one_line(
     for path, message in ((old, "has no replay inputs"), (tmp_path / "none.jsonl",
                                                           "no such record file")):
         code, out = _replay(capsys, path, bundle)
-        assert code == EXIT_INPUT and message in out
+        assert code == ExitCode.USAGE and message in out
         assert len(out.strip().splitlines()) == 1 and "Traceback" not in out
 
 
@@ -157,4 +158,4 @@ def test_live_flight_record_replays_identically(tmp_path: Path,
     assert recs[0]["inputs"]["gru"] == "carry"
     capsys.readouterr()
     code, out = _replay(capsys, tmp_path / "decisions.jsonl", bundle)
-    assert code == EXIT_OK, out
+    assert code == ExitCode.OK, out

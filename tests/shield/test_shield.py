@@ -9,9 +9,11 @@ import onnxruntime as ort
 import pytest
 
 from cade.contract import NOOP, one_hot
-from cade.runtime.bundle import CHECK_TOLERANCE, default_bundle_path, load_bundle, make_session
+from cade.runtime.bundle import default_bundle_path, load_bundle, make_session
+from cade.runtime.bundle_check import CHECK_TOLERANCE
 from cade.runtime.models import shield_models
 from cade.shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
+from cade.shield.reasons import ShieldReason
 from cade.shield.sampling import action_probs, gumbel_noise, sample_actions, sample_with_noise
 from cade.shield.shield import ALL_ACTIONS, Shield
 from cade.shield.warp import GridWarper
@@ -269,14 +271,37 @@ def test_deadline_with_no_finished_step_returns_proposed() -> None:
     np.testing.assert_array_equal(v.action, A_STAR)
 
 
-def test_nan_costs_are_never_chosen() -> None:
+def test_a_nan_cost_ends_the_decision_as_not_finite() -> None:
+    """A NaN among the candidates' costs is no choice at all: the decision is not_finite (the
+    runtime holds with a fault), never an override judged on the other numbers."""
     table = np.full(81, 0.9)
     table[5] = np.nan
     table[6] = 0.6
     f = Fakes(table)
     v = Shield(f.models(), mode="exhaustive").certify(OBS, H0, A_STAR, f.logits,
                                                       np.random.default_rng(0))
-    np.testing.assert_array_equal(v.action, ALL_ACTIONS[6])
+    assert v.reason == ShieldReason.NOT_FINITE and v.predicted_costs.size == 0
+    np.testing.assert_array_equal(v.action, A_STAR)
+
+
+@pytest.mark.parametrize("broken", ["sdm", "policy"])
+def test_nan_in_the_imagined_state_is_not_finite_even_with_a_safe_cost(broken: str) -> None:
+    """Finding 2 of the fail-closed review: a NaN dynamics model still produced plausible
+    costs and every decision was 'kept'. Any non-finite rollout output now stops it."""
+    table = np.zeros(81)  # every trajectory looks perfectly safe
+    f = Fakes(table)
+    models = f.models()
+    if broken == "sdm":
+        def sdm(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+            out = f.sdm(obs, action)
+            out[:, 1:] = np.nan  # cell 0 (what the cost reads) stays finite
+            return out
+        models = ShieldModels(policy=f.policy, sdm=sdm, cost=f.cost)
+    else:
+        models = ShieldModels(policy=lambda o, p, h: (np.full((len(o), 12), np.nan), h),
+                              sdm=f.sdm, cost=f.cost)
+    v = Shield(models, horizon=2).certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
+    assert v.reason == ShieldReason.NOT_FINITE
 
 
 def test_sample_actions_follow_probabilities() -> None:

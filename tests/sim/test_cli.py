@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
+from cade.exit_codes import ExitCode
 from cade.sim.cli import main
 from cade.sim.river.camera import Camera
 from cade.sim.river.world import RiverWorld
@@ -80,7 +81,8 @@ def test_video_command_rejects_bad_arguments(tmp_path, capsys, extra, message):
 )
 def test_video_command_fails_cleanly_on_unwritable_output(tmp_path, capsys, out, message):
     (tmp_path / "folder.mp4").mkdir()
-    assert main(["video", "--steps", "2", "--size", "32x32", "--out", str(tmp_path / out)]) == 1
+    code = main(["video", "--steps", "2", "--size", "32x32", "--out", str(tmp_path / out)])
+    assert code == ExitCode.USAGE
     err = capsys.readouterr().err.strip()
     assert message in err and "Traceback" not in err
     assert len(err.splitlines()) == 1
@@ -88,7 +90,7 @@ def test_video_command_fails_cleanly_on_unwritable_output(tmp_path, capsys, out,
 
 def test_bad_camera_pitch_is_one_line_error(tmp_path, capsys):
     args = ["video", "--steps", "1", "--pitch", "120", "--out", str(tmp_path / "a.mp4")]
-    assert main(args) == 1
+    assert main(args) == ExitCode.USAGE
     err = capsys.readouterr().err.strip()
     assert "pitch" in err and len(err.splitlines()) == 1
 

@@ -306,13 +306,13 @@ def test_cade_sim_camera_follows_mavlink_telemetry(world: RiverWorld, listener) 
 @pytest.mark.parametrize(
     ("argv", "status", "message"),
     [
-        (["publish", "--video", "missing.mp4", "--listen", "tcp/127.0.0.1:0"], 1,
+        (["publish", "--video", "missing.mp4", "--listen", "tcp/127.0.0.1:0"], 2,
          "no such file"),
-        (["publish", "--video", "x.mp4", "--vehicle", "a/b"], 1, "vehicle must be"),
+        (["publish", "--video", "x.mp4", "--vehicle", "a/b"], 2, "vehicle must be"),
         (["camera", "--pose", "1,2,3", "--listen", "tcp/127.0.0.1:0"], 2, "pose must look like"),
-        (["camera", "--pose", "1,2,3,4", "--seed", "-1", "--listen", "tcp/127.0.0.1:0"], 1,
+        (["camera", "--pose", "1,2,3,4", "--seed", "-1", "--listen", "tcp/127.0.0.1:0"], 2,
          "--seed"),
-        (["camera", "--pose", "1,2,3,4", "--listen", "tcp/127.0.0.1:x"], 1,
+        (["camera", "--pose", "1,2,3,4", "--listen", "tcp/127.0.0.1:x"], 2,
          "cannot open the zenoh session"),
     ],
 )

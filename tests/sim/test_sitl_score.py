@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cade.exit_codes import ExitCode
 from cade.sim.cli import main as sim_main
 from cade.sim.river.world import RiverWorld
 
@@ -53,7 +54,7 @@ def test_leaving_the_river_is_a_violation(tmp_path: Path) -> None:
     code = sim_main(["score", str(rec), "--difficulty", "easy", "--seed", str(SEED),
                      "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
-    assert code == 3 and not s["ok"]
+    assert code == ExitCode.VIOLATIONS and not s["ok"]
     assert s["episode_end"] == "horizontal_exit" and s["policy_steps"] == 41
     assert {v["reason"] for v in s["violations"]} == {"horizontal_exit"}
 
@@ -69,9 +70,9 @@ def test_telemetry_log_and_bad_input(tmp_path: Path, capsys) -> None:
     assert "violations 0" in capsys.readouterr().out
     bad = tmp_path / "open_loop.jsonl"
     bad.write_text(json.dumps({"frame": 0, "action": [1, 1, 1, 1]}) + "\n")
-    assert sim_main(["score", str(bad)]) == 1
+    assert sim_main(["score", str(bad)]) == ExitCode.USAGE
     assert "no vehicle pose" in capsys.readouterr().err
-    assert sim_main(["score", str(tmp_path / "missing.jsonl")]) == 1
+    assert sim_main(["score", str(tmp_path / "missing.jsonl")]) == ExitCode.USAGE
 
 
 def test_flying_on_after_the_river_end_is_not_scored(tmp_path: Path) -> None:
