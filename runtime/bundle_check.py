@@ -9,6 +9,7 @@ numpy warp to the SDM graph's own ``next_obs``. Every item is one line of the re
 from __future__ import annotations
 
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def _recorded(bundle: Bundle) -> dict[str, np.ndarray]:
     try:
         with np.load(bundle.root / CHECK_NAME, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise BundleError(f"{CHECK_NAME}: cannot read it: {e}") from None
 
 

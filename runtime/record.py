@@ -204,9 +204,9 @@ class DecisionRecorder:
     def _rewind(self) -> None:
         """Drop a partly written line (best effort: the reader skips a torn last line too)."""
         with contextlib.suppress(OSError, ValueError):
-            os.truncate(self.path, self._good)
+            self._f.close()  # may flush part of the failed line: truncated next
         with contextlib.suppress(OSError, ValueError):
-            self._f.close()
+            os.truncate(self.path, self._good)
         with contextlib.suppress(OSError):
             self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
 

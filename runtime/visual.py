@@ -182,5 +182,9 @@ class ContactSheet:
         width = max(r.shape[1] for r in chosen)
         padded = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0)), constant_values=255)
                   for r in chosen]
-        return bool(cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(padded, axis=0),
-                                                        cv2.COLOR_RGB2BGR)))
+        ok, png = cv2.imencode(".png", cv2.cvtColor(np.concatenate(padded, axis=0),
+                                                  cv2.COLOR_RGB2BGR))
+        if not ok:
+            return False
+        path.write_bytes(png.tobytes())  # by Python: a full disk is an OSError, not a libpng line
+        return True

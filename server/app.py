@@ -12,6 +12,8 @@ default; port 0 picks a free port.
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -48,13 +50,16 @@ def create_app(state: RuntimeState, control_token: str | None = None,
         yield
         log.info("cade server down")
 
-    app = FastAPI(title="cade runtime", lifespan=lifespan)
+    # no /docs, /redoc or /openapi.json: the interactive docs load their scripts from a CDN,
+    # and a vehicle's status server serves nothing it does not need
+    app = FastAPI(title="cade runtime", lifespan=lifespan, docs_url=None, redoc_url=None,
+                  openapi_url=None)
 
-    @app.get("/healthz")
+    @app.api_route("/healthz", methods=["GET", "HEAD"])
     def healthz() -> dict[str, object]:
         return {"alive": True, "uptime_s": time.time() - state.started}
 
-    @app.get("/readyz")
+    @app.api_route("/readyz", methods=["GET", "HEAD"])
     def readyz() -> JSONResponse:
         ok, checks = state.ready()
         return JSONResponse({"ready": ok, "checks": checks}, status_code=200 if ok else 503)
@@ -103,12 +108,20 @@ def start_server(state: RuntimeState, host: str = DEFAULT_HOST, port: int = 0,
                  world_map: WorldMap | None = None,
                  fleet: FleetMonitor | None = None) -> ServerHandle:
     """Serve ``create_app(state, control_token, world_map, fleet)`` from a daemon thread;
-    returns once the socket is bound."""
+    returns once the socket is bound. The socket is bound here first, so a port in use is one
+    ``OSError`` line (``address already in use``) and uvicorn logs nothing of its own."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        sock = socket.create_server((host, port), family=family)
+    except OSError as e:
+        reason = os.strerror(e.errno) if e.errno else str(e)
+        raise OSError(f"cannot listen on {host}:{port}: {reason.lower()}") from None
     app = create_app(state, control_token, world_map, fleet)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning",
                             access_log=False, lifespan="on")
     server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, name="http", daemon=True)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="http",
+                              daemon=True)
     thread.start()
     deadline = time.monotonic() + timeout_s
     while not server.started:

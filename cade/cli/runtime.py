@@ -17,13 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
+import cv2
 
 from cade.cli.common import (
     ArgParser,
@@ -37,11 +39,13 @@ from cade.cli.common import (
 )
 from cade.contract import ACTION_AXES, ACTION_CHOICES
 from cade.exit_codes import ExitCode
+from cade.progress import progress
 from cade.runtime.bundle import BundleError, default_bundle_path, load_bundle
 from cade.runtime.bundle_check import check_bundle
 from cade.runtime.imageio import DEFAULT_MAX_PIXELS, ImageLimits
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.models import Policy, Segmenter
+from cade.runtime.output import OutputError, describe, prepare_out_dir, write_atomic
 from cade.runtime.perception import Perception
 from cade.runtime.record import DecisionRecorder
 from cade.runtime.sources import (
@@ -197,6 +201,11 @@ def _print_summary(s: dict[str, Any]) -> None:
 
 def run_main(argv: list[str]) -> int:
     args = run_parser().parse_args(argv)
+    with StopOnSignal() as stop:
+        return _run(args, stop)
+
+
+def _run(args: argparse.Namespace, stop: StopOnSignal) -> int:
     http, token = None, None
     if args.http:
         try:
@@ -233,8 +242,13 @@ def run_main(argv: list[str]) -> int:
                         seed=args.seed, sample_policy=args.sample_actions)
     name = (args.video or args.images or args.masks).stem or "input"
     out = args.out or Path("cade-out") / name
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "decisions.jsonl").unlink(missing_ok=True)
+    try:
+        prepare_out_dir(out)
+        (out / "decisions.jsonl").unlink(missing_ok=True)
+    except (OutputError, OSError) as e:
+        source.close()
+        return _fail(ExitCode.OUTPUT, str(e) if isinstance(e, OutputError) else
+                     f"--out {out}: {describe(e)}")
 
     state = RuntimeState()
     state.set_bundle(bundle.info())
@@ -260,9 +274,11 @@ def run_main(argv: list[str]) -> int:
     t_start = time.perf_counter()
     try:
         with DecisionRecorder(out / "decisions.jsonl", fsync=args.fsync) as rec:
-            bar = tqdm(frames, total=source.expected_frames(), unit="frame", disable=args.quiet,
-                       desc=name, file=sys.stderr)
+            bar = progress(frames, total=source.expected_frames(), unit="frame",
+                           disable=args.quiet, desc=name)
             for frame in bar:
+                if stop.signum is not None:
+                    break
                 d = loop.step(frame)
                 line = d.record()
                 rec.write(line)
@@ -275,6 +291,9 @@ def run_main(argv: list[str]) -> int:
     except SourceError as e:
         error, code = str(e), ExitCode.USAGE
         state.record_fault("source")
+    except OutputError as e:
+        error, code = str(e), ExitCode.OUTPUT
+        state.record_fault("output")
     except Exception as e:  # an unexpected failure: keep the record, say what happened
         error, code = f"{type(e).__name__}: {e}".splitlines()[0], ExitCode.FAULT
         state.record_fault("runtime")
@@ -284,10 +303,14 @@ def run_main(argv: list[str]) -> int:
         if video is not None:
             video.close()
     state.finished = True
+    if stop.signum is not None and code == ExitCode.OK:
+        code = ExitCode.for_signal(stop.signum)
+        error = f"stopped by {signal.Signals(stop.signum).name} after {summary.frames} frame(s)"
     if summary.faults and code == ExitCode.OK:
         code = ExitCode.FAULT
-        error = f"model faults on {sum(summary.faults.values())} frame(s): {dict(summary.faults)}"
-    sheet_written = sheet.save(out / "contact_sheet.png")
+        error = f"faults on {sum(summary.faults.values())} frame(s), held with the no-op: " \
+            f"{dict(summary.faults)}"
+    sheet_written = _save_sheet(sheet, out / "contact_sheet.png")
     info = source.info()
     s = summary.to_dict()
     s.update({
@@ -317,13 +340,55 @@ def run_main(argv: list[str]) -> int:
     if info.get("truncated") and error is None:
         s["warning"] = (f"video ended after {info['decoded']} of "
                         f"{info['frame_count_reported']} reported frames (truncated?)")
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    summary_error = None
+    try:
+        write_atomic(out / "summary.json", json.dumps(s, indent=2) + "\n")
+    except OutputError as e:
+        summary_error = f"{e} (no summary.json)"
     _print_summary(s)
     if server is not None:
         server.stop()
     if error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
+    if summary_error:
+        print(f"{PROG}: error: {summary_error}", file=sys.stderr)
+        if code in (ExitCode.OK, ExitCode.FAULT):
+            code = ExitCode.OUTPUT
     return code
+
+
+def _save_sheet(sheet: ContactSheet, path: Path) -> bool:
+    """Write the contact sheet; whether it was written (a failure is not fatal)."""
+    try:
+        path.unlink(missing_ok=True)
+        return sheet.save(path)
+    except (OSError, cv2.error):
+        path.unlink(missing_ok=True)
+        return False
+
+
+class StopOnSignal:
+    """SIGINT / SIGTERM set :attr:`signum` (the loop stops at the next frame and the summary is
+    written); a second signal stops at once. Handlers are restored on exit."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -338,7 +403,10 @@ def main(argv: list[str] | None = None) -> int:
         from cade.cli.live import main as live_main
 
         return live_main(argv)
-    return run_main(argv)
+    try:
+        return run_main(argv)
+    except KeyboardInterrupt:  # a second Ctrl-C, or one before the handlers were installed
+        return _fail(ExitCode.INTERRUPTED, "interrupted")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,10 @@
 """The dashboard in headless Chromium: the page renders live values after its JS ran, keeps
 updating without a reload, and a screenshot is saved.
 
-Chromium is required (Debian's ``chromium`` package; ``.ci/run`` installs it): without it the
-test fails with a message saying so. The app is served by uvicorn on 127.0.0.1, port 0.
+Chromium is required (Debian's ``chromium`` package; ``scripts/chromium.sh`` installs it): without
+it the test fails with a message saying so, except under ``scripts/test.sh`` when Chromium could
+not be installed: then it is skipped with the reason. The app is served by uvicorn on
+127.0.0.1, port 0.
 
 Regenerate the committed figure (shipped bundle, sample river video)::
 
@@ -39,7 +41,13 @@ CHROMIUM_FLAGS = (
 """Without the background-networking flags Chromium tries to reach the internet."""
 
 
+SKIP_ENV = "CADE_SKIP_BROWSER_TEST"
+"""Set by ``scripts/test.sh`` (to the reason) when it could not install Chromium."""
+
+
 def chromium() -> str:
+    if os.environ.get(SKIP_ENV):
+        pytest.skip(os.environ[SKIP_ENV])
     found = os.environ.get(CHROMIUM_ENV) or shutil.which("chromium") or \
         shutil.which("chromium-browser")
     if not found:
