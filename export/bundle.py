@@ -316,7 +316,7 @@ IMAGINE_STEPS = 2
 def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
                 path: Path | io.BytesIO, io_names: tuple[list[str], list[str]] | None = None
                 ) -> None:
-    """Export ``module`` under the names of ``cade.runtime.bundle.MODEL_SIGNATURES[model]`` (or
+    """Export ``module`` under the names of ``cade.runtime.signatures.MODEL_SIGNATURES[model]`` (or
     ``io_names``, input and output names), every tensor with a dynamic batch axis ``B``."""
     inputs, outputs = io_names or (list(sig.MODEL_SIGNATURES[model][0]),
                                    list(sig.MODEL_SIGNATURES[model][1]))

@@ -7,7 +7,7 @@ the data (:func:`render_dataset`, :func:`load_folder`), the appearance augmentat
 (:func:`augment`), training (:func:`train`), evaluation (:func:`evaluate`) and export
 (:func:`export_onnx`).
 
-Contract (``cade.runtime.bundle.MODEL_SIGNATURES["segmenter"]``): input ``rgb[B,3,128,128]``
+Contract (``cade.runtime.signatures.MODEL_SIGNATURES["segmenter"]``): input ``rgb[B,3,128,128]``
 float32 in [0, 1] (the runtime resizes camera frames with OpenCV ``INTER_AREA``, no
 mean/std: the network normalises internally), output ``water_prob[B,1,128,128]`` in [0, 1];
 a pixel is water when its probability is > 0.5 (``cade.contract.water_mask``).
