@@ -45,9 +45,9 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-CONTRACT_LAYER = {"cade.contract", "cade.manifest", "cade.exit_codes"}
+CONTRACT_LAYER = {"cade.contract", "cade.manifest", "cade.exit_codes", "cade.progress"}
 """The bottom layer's modules: the observation/action contract, the bundle manifest schema
-(with the shield's parameters) and the exit codes."""
+(with the shield's parameters), the exit codes and the progress bars."""
 
 
 def _part(module: str) -> str:
