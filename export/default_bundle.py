@@ -46,7 +46,7 @@ from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
 from cade.export.bundle import SegmenterSource, export_bundle
 from cade.export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
 from cade.export.evaluate import evaluate
-from cade.runtime.bundle import Interim
+from cade.manifest import Interim
 from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
 
@@ -336,6 +336,6 @@ def build(args: DefaultBundleArgs) -> Path:
         note = torch.load(ckpt, map_location="cpu", weights_only=False)["config"].get(
             "interim_note")
         if note:
-            interim = Interim(True, f"{note} Then: {stages[-1]}.")
+            interim = Interim(is_interim=True, note=f"{note} Then: {stages[-1]}.")
     return export_bundle(ckpt, args.out, segmenter=source, training_override=override,
                          interim=interim)
