@@ -308,8 +308,8 @@ def _run(args: argparse.Namespace, stop: StopOnSignal) -> int:
         error = f"stopped by {signal.Signals(stop.signum).name} after {summary.frames} frame(s)"
     if summary.faults and code == ExitCode.OK:
         code = ExitCode.FAULT
-        error = f"faults on {sum(summary.faults.values())} frame(s), held with the no-op: " \
-            f"{dict(summary.faults)}"
+        counts = ", ".join(f"{k} x{v}" for k, v in summary.faults.items())
+        error = f"faults on {sum(summary.faults.values())} frame(s), held with the no-op: {counts}"
     sheet_written = _save_sheet(sheet, out / "contact_sheet.png")
     info = source.info()
     s = summary.to_dict()

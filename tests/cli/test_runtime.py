@@ -180,7 +180,8 @@ def test_nan_policy_executes_noop_and_counts_fault(tmp_path: Path, video: Path,
     out = tmp_path / "o"
     code, _, err = _run(capsys, "--video", str(video), "--bundle", str(b), "--out", str(out),
                         "--quiet")
-    assert code == ExitCode.FAULT and "model faults on 12 frame(s)" in err
+    assert code == ExitCode.FAULT
+    assert "faults on 12 frame(s), held with the no-op: policy_not_finite x12" in err
     recs = read_records(out / "decisions.jsonl")
     assert len(recs) == 12
     assert all(r["action"] == [1, 1, 1, 1] for r in recs)
