@@ -506,6 +506,8 @@ class FrameHeader:
             raise FrameFormatError(f"unknown encoding code {code}")
         if channels not in (1, 3) or width == 0 or height == 0:
             raise FrameFormatError(f"bad image shape {width}x{height}x{channels}")
+        if not math.isfinite(t):
+            raise FrameFormatError(f"capture time {t!r} is not a finite number")
         return cls(seq, t, _CODE_ENCODINGS[code], width, height, channels)
 
     @property

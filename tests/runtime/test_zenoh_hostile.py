@@ -154,6 +154,14 @@ def test_garbage_flood_does_not_starve_good_frames(sessions) -> None:
         pub.close()
 
 
+def test_non_finite_capture_time_is_refused() -> None:
+    head = bytearray(_header(64, 48))
+    for t in (float("nan"), float("inf")):
+        struct.pack_into("<d", head, 20, t)
+        with pytest.raises(z.FrameFormatError, match="not a finite number"):
+            z.FrameHeader.from_bytes(bytes(head))
+
+
 def test_sequence_counters_cannot_be_poisoned(sessions) -> None:
     """One forged frame with a huge sequence number added 2**63 to ``seq_gaps``; a jump over
     MAX_SEQ_GAP now counts once as ``seq_jumps``."""
