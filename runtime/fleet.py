@@ -129,6 +129,8 @@ class VehicleView:
             "connected": _get(s, "source", "vehicle", "connected"),
             "in_air": _get(s, "source", "vehicle", "in_air"),
             "frames_processed": s.get("frames_processed"),
+            "frames_received": _get(s, "source", "camera", "decoded"),
+            "frame_seq": _get(s, "source", "camera", "last_seq"),
             "frame_age_s": _get(s, "source", "camera", "frame_age_s"),
             "ticks": loop.get("ticks"), "deadline_misses": loop.get("deadline_misses"),
             "tick_ms_p99": _get(loop, "tick_ms", "p99"),

@@ -84,6 +84,8 @@ class Fleet:
     def __init__(self, opts: FleetOptions) -> None:
         self.opts = opts
         self.names = [f"uav{i}" for i in range(opts.vehicles)]
+        self.endpoints: dict[str, str] = {}
+        """Each runtime's listen endpoint (peer mode only): where a monitor connects."""
         self.commands = {name: self._commands(name) for name in self.names}
         self.procs: dict[str, dict[str, subprocess.Popen]] = {}
 
@@ -99,6 +101,8 @@ class Fleet:
         out = o.out / name
         mav, cam = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
         peer = None if o.router else f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+        if peer is not None:
+            self.endpoints[name] = peer
         river = ["--difficulty", o.difficulty, "--seed", str(o.seed)]
         return {
             "vehicle": [*SIM, "vehicle", "--connect", f"udpout:127.0.0.1:{mav}",

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,8 +25,11 @@ def local_ray() -> Iterator[Any]:
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv(ray_runner.SINGLE_NODE_ENV, "0")  # every Ray server on 127.0.0.1
         mp.setenv("RAY_USAGE_STATS_ENABLED", "0")
-        import ray
-
+        try:
+            import ray
+        except ImportError:
+            pytest.fail("the Ray tests need the cluster extra: scripts/bootstrap.sh "
+                        "train,dev,cluster (scripts/test.sh installs it)")
         ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
                  log_to_driver=False, logging_level="WARNING")
         try:
@@ -68,7 +73,8 @@ def test_lost_worker_is_retried_and_failures_reported(tmp_path: Path, local_ray:
         folder, n = job
         attempt = folder / f"attempt-{n}"
         if n == 0 and not attempt.exists():  # the first try of trial 0 loses its worker
-            attempt.write_text("lost")
+            child = subprocess.Popen(["sleep", "60"])  # as a trial's cade-train would be
+            attempt.write_text(str(child.pid))
             os._exit(1)
         if n == 2:
             raise RuntimeError(f"trial {n} failed; see its log")
@@ -78,7 +84,12 @@ def test_lost_worker_is_retried_and_failures_reported(tmp_path: Path, local_ray:
     with pytest.raises(RuntimeError, match=r"2\): trial 2 failed; see its log$"):
         ray_runner.run_trials(trial, jobs, "", retries=1, label=lambda j: f"({j[1]})")
     assert [(tmp_path / f"result-{n}").read_text() for n in (0, 1)] == ["0", "1"]
-    assert (tmp_path / "attempt-0").read_text() == "lost"
+    # Ray ends the lost worker's children: a retried trial never shares its folder with them
+    orphan = Path(f"/proc/{(tmp_path / 'attempt-0').read_text()}/stat")
+    deadline = time.monotonic() + 10
+    while orphan.exists() and orphan.read_text().split()[2] != "Z":
+        assert time.monotonic() < deadline, "the lost worker's child still runs"
+        time.sleep(0.1)
     out = capsys.readouterr().out
     assert "done: (0)" in out and "done: (1)" in out and "done: (2)" not in out
     with pytest.raises(RuntimeError, match="more than the cluster has"):

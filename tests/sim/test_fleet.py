@@ -63,7 +63,8 @@ def test_three_vehicles_through_a_router_and_one_killed(
         monitor.close()
         session.close()
         router.close()
-    print(f"uav1 gone after {gone_after_s * 1e3:.0f} ms")
+    with capsys.disabled():
+        print(f"\nfleet view: uav1 gone {gone_after_s * 1e3:.0f} ms after the kill")
     assert codes["uav0"] == 0 and codes["uav2"] == 0, codes
     for name in ("uav0", "uav2"):
         r = vehicle_result(tmp_path / name, FLIGHT_S)
