@@ -7,7 +7,8 @@ Every runtime of a fleet joins the same Zenoh router (client mode, ``--zenoh-mod
 token ``cade/<vehicle>/runtime`` that the runtime holds while it runs.
 
 * :func:`router_config` / :func:`open_router` — a Zenoh session in router mode (the Python API;
-  no ``zenohd`` needed), listening on the given endpoints, multicast scouting off.
+  no ``zenohd`` needed), listening on the given endpoints, multicast scouting off, with the
+  security settings (TLS, user/password, access control) of a settings file when given.
 * :class:`FleetMonitor` — the fleet view: every vehicle whose runtime token is (or was)
   declared, with its newest status. A runtime that goes away is seen at once when its process
   ends (the router drops its session and the token with it: a liveliness DELETE); a runtime
@@ -27,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from cade.runtime.zenoh_io import KEY_ROOT
+from cade.runtime.zenoh_io import KEY_ROOT, ZenohSettings
 
 DEFAULT_STALE_AFTER_S = 1.0
 """A live vehicle without a status for this long is marked stale (two status periods at the
@@ -38,27 +39,32 @@ STATUS_KEYS = f"{KEY_ROOT}/*/status"
 """Status publications of every runtime."""
 
 
-def router_config(listen: Sequence[str]) -> zenoh.Config:
-    """The ``zenoh.Config`` of a router listening on ``listen`` (e.g. ``tcp/127.0.0.1:7447``)."""
-    if not listen or isinstance(listen, str):
+def router_config(listen: Sequence[str] | None = None,
+                  settings: ZenohSettings | None = None) -> zenoh.Config:
+    """The ``zenoh.Config`` of a router listening on ``listen`` (e.g. ``tcp/127.0.0.1:7447``;
+    default: ``settings.listen``), with the rest of ``settings`` (TLS, user/password, access
+    control, the payload bound, connect endpoints to other routers; see
+    :class:`~cade.runtime.zenoh_io.ZenohSettings`); ValueError for bad settings."""
+    if isinstance(listen, str):
+        raise ValueError(f"listen must be a list of endpoints, got {listen!r}")
+    base = settings or ZenohSettings()
+    endpoints = tuple(listen) if listen else (base.listen or ())
+    if not endpoints:
         raise ValueError("a router needs at least one listen endpoint, e.g. tcp/127.0.0.1:7447")
-    for ep in listen:
-        if "/" not in ep or ep.startswith("/") or ep.endswith("/"):
-            raise ValueError(f"listen endpoint must look like tcp/127.0.0.1:7447, got {ep!r}")
-    c = zenoh.Config()
+    c = base.with_overrides(listen=endpoints).to_config()
     c.insert_json5("mode", json.dumps("router"))
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("scouting/multicast/enabled", "false")
     return c
 
 
-def open_router(listen: Sequence[str]) -> zenoh.Session:
+def open_router(listen: Sequence[str] | None = None,
+                settings: ZenohSettings | None = None) -> zenoh.Session:
     """A router session (close it to stop routing); ValueError when it cannot listen."""
+    config = router_config(listen, settings)
     try:
-        return zenoh.open(router_config(listen))
+        return zenoh.open(config)
     except zenoh.ZError as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"cannot start the zenoh router on {list(listen)}: {first}") from None
+        raise ValueError(f"cannot start the zenoh router: {first}") from None
 
 
 def _vehicle_of(key: str) -> str:

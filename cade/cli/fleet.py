@@ -1,6 +1,6 @@
 """``cade-fleet``: the Zenoh router of a fleet, and the fleet's status.
 
-    cade-fleet router --listen tcp/127.0.0.1:7447           (route until interrupted)
+    cade-fleet router --listen tcp/127.0.0.1:7447 [--zenoh-config FILE]   (until interrupted)
     cade-fleet status --zenoh-mode client --connect tcp/127.0.0.1:7447
                       [--watch SECONDS] [--json] [--http 127.0.0.1:8090] [--wait 1.0]
 
@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from cade.cli.common import ArgParser, positive_float
 from cade.exit_codes import ExitCode
@@ -37,8 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog=PROG, description="The Zenoh router of a fleet, and the fleet's status.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("router", help="run a Zenoh router (the fleet's hub) until interrupted")
-    r.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                        "default: the settings file's listen)")
+    r.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                   help="zenoh settings file (.json or .toml, as for the runtime): TLS, "
+                        "user/password, access control, listen endpoints")
     s = sub.add_parser("status", help="every live vehicle and its status")
     s.add_argument("--watch", type=positive_float, metavar="SECONDS",
                    help="print the table again every SECONDS until interrupted")
@@ -69,12 +74,16 @@ def _wait_for_signal() -> None:
 
 def router_main(args: argparse.Namespace) -> int:
     from cade.runtime.fleet import open_router
+    from cade.runtime.zenoh_io import ZenohSettings
 
     try:
-        router = open_router(args.listen)
+        settings = (ZenohSettings() if args.zenoh_config is None
+                    else ZenohSettings.from_file(args.zenoh_config))
+        router = open_router(args.listen, settings)
     except ValueError as e:
         return _fail(ExitCode.USAGE, str(e))
-    print(f"{PROG}: router {router.zid()} listening on {', '.join(args.listen)}",
+    where = args.listen or settings.listen or ()
+    print(f"{PROG}: router {router.zid()} listening on {', '.join(where)}",
           file=sys.stderr, flush=True)
     try:
         _wait_for_signal()

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -11,6 +15,8 @@ from cade.runtime import fleet
 from cade.runtime import zenoh_io as z
 
 WAIT_S = 5.0
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "configs" / "zenoh"
 
 
 @pytest.fixture()
@@ -39,6 +45,8 @@ def test_router_config_rejects_bad_endpoints() -> None:
         fleet.router_config(["127.0.0.1:7447"])
     with pytest.raises(ValueError, match="cannot start the zenoh router"):
         fleet.open_router(["tcp/203.0.113.1:1"])  # not an address of this machine
+    with pytest.raises(ValueError, match="at least one listen endpoint"):
+        fleet.open_router(None, z.ZenohSettings())
 
 
 def test_monitor_sees_live_stale_and_gone_vehicles(router: tuple[str, zenoh.Session]) -> None:
@@ -81,4 +89,37 @@ def test_monitor_sees_live_stale_and_gone_vehicles(router: tuple[str, zenoh.Sess
         early_pub.close()
         pub.close()
         for s in (rt_session, early_session, mon_session):
+            s.close()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificates")
+@pytest.mark.timeout(120)
+def test_router_with_tls_and_passwords_from_a_settings_file(tmp_path: Path) -> None:
+    """The router takes the security settings of the runtime's settings file (the shipped
+    example, certificates made by scripts/zenoh_secure_setup.sh): a TLS client with a known
+    user sees the fleet through it, a plain-TCP client cannot reach it."""
+    for f in EXAMPLE.glob("*.json"):
+        shutil.copy(f, tmp_path / f.name)
+    subprocess.run([str(ROOT / "scripts" / "zenoh_secure_setup.sh"), str(tmp_path), "1"],
+                   check=True, capture_output=True, timeout=60)
+    ep = f"tls/127.0.0.1:{z.free_tcp_port()}"
+    hub = replace(z.ZenohSettings.from_file(tmp_path / "runtime.json"), access_control=None)
+    router = fleet.open_router([ep], hub)
+    # a node the hub knows (here the example's camera identity) holds the vehicle's token
+    client = z.ZenohSettings.from_file(tmp_path / "camera.json").with_overrides(
+        mode="client", connect=(ep,))
+    rt_session = z.open_session(client)
+    mon_session = z.open_session(z.ZenohSettings.from_file(tmp_path / "monitor.json")
+                                 .with_overrides(mode="client", connect=(ep,)))
+    plain_port = int(ep.rsplit(":", 1)[1])
+    plain = z.open_session(z.ZenohSettings(listen=(), connect=(f"tcp/127.0.0.1:{plain_port}",)))
+    pub = z.DecisionPublisher(rt_session, client)
+    monitor = fleet.FleetMonitor(mon_session)
+    try:
+        assert monitor.wait_for(lambda rows: _state(rows, "uav0") == "stale", WAIT_S)
+        assert not z.wait_connected(plain, 1.0)
+    finally:
+        monitor.close()
+        pub.close()
+        for s in (plain, mon_session, rt_session, router):
             s.close()
