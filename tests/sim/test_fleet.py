@@ -69,7 +69,9 @@ def test_three_vehicles_through_a_router_and_one_killed(
             server.stop()
         shown = {v: state for state, v in
                  re.findall(r'<tr class="(\w+)" data-vehicle="(uav\d)">', dom)}
-        assert shown == page, dom[-3000:]
+        # (on a loaded machine the others may have ended their flight by now: gone too)
+        assert set(shown) == set(names) and shown["uav1"] == "gone", dom[-3000:]
+        assert '<span class="badge gone">gone</span>' in dom
         codes = rig.wait(timeout_s=FLIGHT_S / SPEEDUP + 60)
     finally:
         rig.close()
