@@ -1,11 +1,11 @@
 """Three stand-in vehicles, cameras and runtimes through one Zenoh router on loopback; one
-runtime is killed mid-flight and the fleet view (monitor, cade-fleet status, the page in
-headless Chromium) shows it gone within a second while the others fly on."""
+runtime is killed mid-flight and the fleet view (monitor, cade-fleet status, the page's JSON)
+shows it gone within a second while the others fly on. (The page itself in Chromium:
+tests/server/test_fleet.py.)"""
 
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 
@@ -15,11 +15,8 @@ from fastapi.testclient import TestClient
 from cade.cli.fleet import main as fleet_main
 from cade.runtime import fleet
 from cade.runtime import zenoh_io as z
-from cade.runtime.state import RuntimeState
-from cade.server.app import start_server
 from cade.server.fleet import create_fleet_app
 from cade.sim.fleet import Fleet, FleetOptions, vehicle_result
-from tests.server.test_dashboard_browser import run_chromium
 
 SPEEDUP = 2.0
 FLIGHT_S = 20.0
@@ -61,17 +58,6 @@ def test_three_vehicles_through_a_router_and_one_killed(
         with TestClient(create_fleet_app(monitor)) as c:
             page = {r["vehicle"]: r["state"] for r in c.get("/fleet.json").json()["vehicles"]}
         assert page == {"uav0": "live", "uav1": "gone", "uav2": "live"}
-        server = start_server(RuntimeState(), fleet=monitor)  # the dashboard's fleet page
-        try:
-            dom = run_chromium(f"{server.url}/fleet", tmp_path / "profile", "--dump-dom",
-                               budget_ms=2000)
-        finally:
-            server.stop()
-        shown = {v: state for state, v in
-                 re.findall(r'<tr class="(\w+)" data-vehicle="(uav\d)">', dom)}
-        # (on a loaded machine the others may have ended their flight by now: gone too)
-        assert set(shown) == set(names) and shown["uav1"] == "gone", dom[-3000:]
-        assert '<span class="badge gone">gone</span>' in dom
         codes = rig.wait(timeout_s=FLIGHT_S / SPEEDUP + 60)
     finally:
         rig.close()
