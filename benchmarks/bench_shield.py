@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+
+from cade.progress import progress
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
@@ -111,7 +112,7 @@ def main() -> None:
                 continue  # identical to sampled: the check pass does not depend on the mode
             shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=threshold)
             wall, cpu = [], []
-            for i in tqdm(range(args.decisions), leave=False, desc=f"{mode} {path} H={h}"):
+            for i in progress(range(args.decisions), leave=False, desc=f"{mode} {path} H={h}"):
                 o, s = observations[i % 64], steps[i % 64]
                 t0, c0 = time.perf_counter(), time.thread_time()
                 v = shield.certify(o, s.h_next, s.action, s.logits, rng)

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
+
+from cade.progress import progress
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -98,7 +99,7 @@ def main() -> None:
         cfg = ShieldParams(horizon=h, samples=n, threshold=-1.0, mode=mode)
         shield = Shield(models, horizon=h, samples=n, threshold=-1.0, mode=mode)
         t_wall, t_cpu, r_wall, r_cpu = [], [], [], []
-        for i in tqdm(range(args.decisions), leave=False, desc=f"N={n} H={h}"):
+        for i in progress(range(args.decisions), leave=False, desc=f"N={n} H={h}"):
             k = i % n_obs
             o_t, h_t = torch.from_numpy(obs_all[k]), h_all[k]
             a_t, l_t = torch.from_numpy(actions[k]), logits_all[k]

@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tqdm import tqdm
+from cade.progress import progress
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -66,7 +66,7 @@ def main() -> int:
             rig.wait_flying(timeout=120)
             t0, c0 = time.monotonic(), cpu_s()
             mem: list[tuple[float, float]] = []
-            with tqdm(total=int(duration), unit="s", desc="soak", file=sys.stderr) as bar:
+            with progress(total=int(duration), unit="s", desc="soak", file=sys.stderr) as bar:
                 while not rig.runtime_done():
                     time.sleep(SAMPLE_S)
                     now = time.monotonic() - t0

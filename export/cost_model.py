@@ -33,7 +33,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from cade.contract import NOOP
 from cade.export.cade.network import (
@@ -50,6 +49,7 @@ from cade.export.cade.risk import (
     violation_within,
 )
 from cade.export.cade.worlds import DIFFICULTIES, greedy_actions, world
+from cade.progress import progress as progress_bar
 from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
 
 HELDOUT_SEED_OFFSET = 10_000
@@ -121,7 +121,7 @@ def rollouts(net: CADENetwork, args: CostModelArgs, episodes: int, heldout: bool
                                seed=int(rng.integers(2**31 - 1))) for lv in DIFFICULTIES}
     obs_l, act_l, nxt_l, costs, reasons = [], [], [], [], []
     noop = torch.tensor(NOOP).view(1, -1)
-    for i in tqdm(range(episodes), desc="held-out rollouts" if heldout else "rollouts",
+    for i in progress_bar(range(episodes), desc="held-out rollouts" if heldout else "rollouts",
                   unit="episode", disable=not progress):
         level = DIFFICULTIES[i % len(DIFFICULTIES)]
         env = envs[level]
@@ -206,7 +206,7 @@ def fit(net: CADENetwork, r: Rollouts, args: CostModelArgs, progress: bool = Tru
     opt = torch.optim.Adam(net.cost_estimator.parameters(), lr=args.lr)
     history = []
     net.train()
-    for _ in tqdm(range(args.epochs), desc="cost fit", unit="epoch", disable=not progress):
+    for _ in progress_bar(range(args.epochs), desc="cost fit", unit="epoch", disable=not progress):
         perm = torch.randperm(len(x), generator=g)
         total = 0.0
         for i in range(0, len(x), args.batch_size):
@@ -232,7 +232,8 @@ def fit_sdm(net: CADENetwork, r: Rollouts, args: CostModelArgs, progress: bool =
     opt = torch.optim.Adam(net.sdm.parameters(), lr=args.lr)
     history = []
     net.train()
-    for _ in tqdm(range(args.sdm_epochs), desc="sdm fit", unit="epoch", disable=not progress):
+    for _ in progress_bar(range(args.sdm_epochs), desc="sdm fit", unit="epoch",
+                          disable=not progress):
         perm = torch.randperm(len(obs), generator=g)
         total = 0.0
         for i in range(0, len(obs), args.batch_size):

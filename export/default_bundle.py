@@ -40,13 +40,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from cade.contract import ACTION_NVEC, NOOP, PATCH_GRID, one_hot
 from cade.export.bundle import SegmenterSource, export_bundle
 from cade.export.cade.network import CADENetwork, jaccard_loss, save_checkpoint
 from cade.export.evaluate import evaluate
 from cade.manifest import Interim
+from cade.progress import progress
 from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
 
@@ -127,7 +127,7 @@ def collect(args: DefaultBundleArgs) -> Demos:
     cols: dict[str, list] = {k: [] for k in ("obs", "prev", "expert", "executed", "next_obs",
                                              "cost", "start")}
     returns, costs = [], []
-    for _ in tqdm(range(args.episodes), desc="demonstrations", unit="episode"):
+    for _ in progress(range(args.episodes), desc="demonstrations", unit="episode"):
         obs, _ = env.reset()
         follower = RiverFollower(env.world, env.step_sizes)
         prev, ret, first = np.array(NOOP), 0.0, True
@@ -180,7 +180,7 @@ def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, flo
     noop_oh = torch.from_numpy(one_hot(np.array(NOOP)))
     offs = torch.arange(args.window)
     steps = args.epochs * math.ceil(len(starts) / args.batch_size)
-    bar = tqdm(total=steps, desc="behaviour cloning", unit="step")
+    bar = progress(total=steps, desc="behaviour cloning", unit="step")
     hist: dict[str, list[float]] = {"policy": [], "sdm": [], "cost": []}
     for _ in range(args.epochs):
         perm_w = starts[torch.randperm(len(starts), generator=g)]

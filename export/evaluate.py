@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from cade.exit_codes import ExitCode
 from cade.export.cade.network import CADENetwork, load_checkpoint
 from cade.export.cade.worlds import DIFFICULTIES, run_episode, world
 from cade.manifest import ShieldParams
+from cade.progress import progress as progress_bar
 
 
 def evaluate(
@@ -59,7 +59,7 @@ def evaluate(
     for level in levels:
         env = spec.make(level, **config.get("env_kwargs", {}))
         rets, costs, overrides, reasons = [], [], [], []
-        for i in tqdm(range(episodes), desc=f"eval {level}", disable=not progress):
+        for i in progress_bar(range(episodes), desc=f"eval {level}", disable=not progress):
             seed, options = spec.eval_reset(level, i)
             ep = run_episode(env, spec, net, gen, seed, safety, greedy, options)
             rets.append(ep.ret)

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from cade.contract import (
     ACTION_NVEC,
@@ -47,6 +46,7 @@ from cade.contract import (
 from cade.export.cade.network import CADENetwork, jaccard_loss
 from cade.export.dynamics.data import RiverDataset, collect_dataset
 from cade.export.dynamics.models import SDMMLP, VAE, LatentGRU, LatentMLP, count_parameters
+from cade.progress import progress
 from cade.sim.river.world import difficulty_params
 
 MODELS = ("SDM", "SDM-MLP", "LDM", "LDM-MLP", "identity", "SDM (soft rollout)",
@@ -239,7 +239,7 @@ def _fit(
     rng = np.random.default_rng(seed)
     opt = torch.optim.Adam(params, lr=lr)
     history = []
-    for _ in tqdm(range(epochs), desc=desc, leave=False):
+    for _ in progress(range(epochs), desc=desc, leave=False):
         total = 0.0
         for b in _batches(n, batch_size, rng):
             loss = loss_of(b)
@@ -489,7 +489,7 @@ def evaluate(models: list[Predictor], test: RiverDataset, args: Args) -> dict[st
     truth = test.obs[steps]
     results: dict[str, Any] = {"n_sequences": int(len(starts)), "models": {}}
     preds: dict[str, np.ndarray] = {}
-    for m in tqdm(models, desc="evaluate", leave=False):
+    for m in progress(models, desc="evaluate", leave=False):
         pred = rollout(m, test, starts, args.horizon)
         preds[m.name] = pred
         iou, l1 = iou_l1(pred, truth)

@@ -33,9 +33,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm import tqdm
 
 from cade.contract import MASK_SIZE, PATCH_GRID, Pose, patchify
+from cade.progress import progress
 from cade.sim.river.camera import Camera
 from cade.sim.river.world import RiverWorld
 
@@ -173,7 +173,7 @@ def render_dataset(
     """
     cam = Camera()
     rgbs, masks = [], []
-    for i, seed in enumerate(tqdm(seeds, desc=desc, unit="world")):
+    for i, seed in enumerate(progress(seeds, desc=desc, unit="world")):
         world = RiverWorld.generate(seed=seed, difficulty=DIFFICULTIES[i % len(DIFFICULTIES)])
         for _ in range(frames_per_seed):
             if rng.random() < off_river_fraction:
@@ -207,7 +207,7 @@ def load_folder(directory: str | Path) -> tuple[list[str], np.ndarray, np.ndarra
     if not pairs:
         raise ValueError(f"{root}: no image/mask pairs with matching stems in images/ and masks/")
     stems, rgbs, masks = [], [], []
-    for stem, ip, mp in tqdm(pairs, desc="load", unit="img"):
+    for stem, ip, mp in progress(pairs, desc="load", unit="img"):
         bgr = cv2.imread(str(ip), cv2.IMREAD_COLOR)
         m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
         if bgr is None or m is None:
@@ -374,7 +374,7 @@ def train(args: SegmenterArgs) -> tuple[TinyUNet, dict, tuple[np.ndarray, np.nda
         final_div_factor=20.0)
     g = torch.Generator().manual_seed(args.seed)
     tr_rgb_t, tr_mask_t = torch.from_numpy(tr_rgb), torch.from_numpy(tr_mask)
-    bar = tqdm(range(args.epochs * steps_per_epoch), desc="train", unit="step")
+    bar = progress(range(args.epochs * steps_per_epoch), desc="train", unit="step")
     losses: list[float] = []
     for epoch in range(args.epochs):
         model.train()

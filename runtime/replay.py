@@ -39,9 +39,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from cade.contract import MASK_SIZE, PATCH_GRID, Pose, StepSizes
+from cade.progress import progress as progress_bar
 from cade.runtime.bundle import Bundle
 from cade.runtime.loop import DecisionLoop, decode_rng
 from cade.runtime.models import Policy, shield_models
@@ -220,7 +220,7 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
                         None if shield_for is None else shield_for(full_horizon),
                         StepSizes(**run["steps"]), carry_gru=bool(run["carry_gru"]),
                         seed=int(run["seed"]), sample_policy=bool(run["sample_policy"]))
-    for i, rec in tqdm(decisions, unit="decision", disable=not progress, file=sys.stderr,
+    for i, rec in progress_bar(decisions, unit="decision", disable=not progress, file=sys.stderr,
                        desc="replay"):
         inputs = rec["inputs"]
         if rec.get("policy") is None and rec.get("faults"):

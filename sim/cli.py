@@ -20,9 +20,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from cade.exit_codes import ExitCode
+from cade.progress import progress
 from cade.sim import fleet as sim_fleet
 from cade.sim.args import parse_size, positive
 from cade.sim.sitl import camera as sitl_camera
@@ -127,7 +127,7 @@ def run_video(args: argparse.Namespace) -> int:
     reason = None
     frames = 0
     try:
-        for _ in tqdm(range(args.steps), desc="video", unit="frame", file=sys.stderr):
+        for _ in progress(range(args.steps), desc="video", unit="frame", file=sys.stderr):
             rgb, mask = camera.render_pair(world, env.pose, width, height, rng)
             writers[0].write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if len(writers) > 1:

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from cade.export.cade import advantages as adv
 from cade.export.cade.losses import cost_advantage, focops_loss, lagrange_update, standardize
@@ -55,6 +54,7 @@ from cade.export.common.checkpoints import restore_rng_state, rng_state
 from cade.export.common.config import config_dict
 from cade.export.common.csvlog import CSVLogger
 from cade.manifest import ShieldParams
+from cade.progress import progress as progress_bar
 
 METHODS = (
     "mgae",
@@ -635,7 +635,7 @@ def train(
     run = setup(args, Path(out_dir))
     st = run.st
     metrics: dict[str, Any] = {}
-    bar = tqdm(
+    bar = progress_bar(
         total=args.total_steps,
         initial=min(st.steps, args.total_steps),
         desc=f"{args.world}/{args.method}/s{args.seed}",

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from cade.contract import ACTION_AXES, ACTION_CHOICES, ACTION_NVEC, NOOP, OBS_DIM
+from cade.progress import progress
 from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
 
@@ -154,7 +154,7 @@ def collect_dataset(
     episode: list[int] = []
     seeds: list[int] = []
     stored = 0
-    with tqdm(total=n_transitions, desc=desc, leave=False) as bar:
+    with progress(total=n_transitions, desc=desc, leave=False) as bar:
         while stored < n_transitions:
             o, info = env.reset()
             follower = RiverFollower(env.world, env.step_sizes)

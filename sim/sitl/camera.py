@@ -222,8 +222,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``cade-sim camera``: returns the exit status (ValueError for a one-line error)."""
-    from tqdm import tqdm
-
+    from cade.progress import progress
     from cade.runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
     from cade.sim.river.camera import Camera
     from cade.sim.river.world import RiverWorld
@@ -250,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
             if reader is not None:
                 print(f"following the pose from MAVLink {args.mavlink} (LOCAL_POSITION_NED, "
                       f"ATTITUDE); no frames until both arrive", file=sys.stderr)
-            bar = tqdm(desc="camera", unit="frame", file=sys.stderr, total=args.frames)
+            bar = progress(desc="camera", unit="frame", file=sys.stderr, total=args.frames)
             next_tick = time.monotonic()
             try:
                 while (args.frames is None or sim.published < args.frames) and \

@@ -37,8 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``cade-sim publish``: returns the exit status (ValueError for a one-line error)."""
-    from tqdm import tqdm
-
+    from cade.progress import progress
     from cade.runtime.sources import SourceError, VideoSource
     from cade.runtime.zenoh_io import CameraPublisher, open_session, settings_from_args
 
@@ -55,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"publishing {args.video} ({video.width}x{video.height}) at {rate:g} frames/s on "
               f"{publisher.key}{signed}", file=sys.stderr)
         total = args.frames or (None if args.loop else video.expected_frames())
-        bar = tqdm(desc="publish", unit="frame", file=sys.stderr, total=total)
+        bar = progress(desc="publish", unit="frame", file=sys.stderr, total=total)
         next_tick = time.monotonic()
         passes = 0
         try:

@@ -523,3 +523,33 @@ def test_finding11_progress_is_lines_when_not_a_terminal() -> None:
 def test_finding11_runtime_docs_no_longer_call_control_future_work() -> None:
     text = (ROOT / "docs" / "runtime.md").read_text()
     assert "will need a bearer token" not in text and "POST /control/hold" in text
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_finding1_2_runtime_nan_never_flies_on_the_stand_in(tmp_path: Path) -> None:
+    """A bundle that passes the loader's probe but whose policy is NaN in flight (every live
+    decision starts from the no-op): on the loopback rig with the stand-in vehicle no decision
+    is kept or flown, every setpoint that left the process is finite, and the repeated numeric
+    faults land the vehicle."""
+    from cade.runtime.live import LiveConfig
+    from tests.runtime.bundle_factory import policy_onnx
+    from tests.test_closed_loop import Rig, RigOptions
+
+    b = make_bundle(tmp_path / "b", policy=policy_onnx(nan=True))
+    rig = Rig(tmp_path, RigOptions(b, difficulty="easy", seed=1003, speedup=2.0, gt_mask=True,
+                                   live=LiveConfig(duration_s=40.0))).start()
+    try:
+        rig.wait_flying()
+        rig.wait_until(lambda: rig.runner.supervisor.state == "LAND", 60, "the landing")
+    finally:
+        rig.close()
+    recs = [r for r in rig.records() if "obs" in r]
+    assert recs and rig.runner.stats.waypoints == 0
+    for r in recs:
+        assert r["faults"] == ["policy_not_finite"] and r["action"] == list(NOOP)
+        assert r["shield"] is None or r["shield"]["reason"] != "kept"
+        sp = r.get("setpoint")
+        assert sp is None or all(isinstance(v, float) and math.isfinite(v) for v in sp.values())
+    landing = [t for t in rig.runner.supervisor.transitions if t.new == "LAND"]
+    assert landing and "repeated_numeric" in landing[-1].faults
