@@ -59,11 +59,6 @@ class Decision:
     inputs: dict[str, Any] = field(default_factory=dict)
     """What a replay needs besides the observation (see the module docstring)."""
 
-    @property
-    def held_for_fault(self) -> bool:
-        """The decision held with the no-op because of a fault (count consecutive ones)."""
-        return bool(self.faults)
-
     def record(self) -> DecisionLine:
         """The decision-record line (JSON-ready)."""
         v = self.verdict

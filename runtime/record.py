@@ -120,6 +120,18 @@ class DecisionLine(TypedDict):
     faults: list[Fault]
     file: NotRequired[str]
     """Image or mask file of folder sources."""
+    t_sim: NotRequired[float]
+    """Live flight: the loop's clock (simulation seconds)."""
+    new_waypoint: NotRequired[bool]
+    """Live flight: the policy stepped for a new waypoint (else a shield re-check)."""
+    retarget: NotRequired[bool]
+    """Live flight: the re-check picked another action and re-targeted the waypoint."""
+    setpoint: NotRequired[PoseLine | None]
+    """Live flight: the vehicle's commanded pose after the decision."""
+    vehicle: NotRequired[dict[str, Any]]
+    """Live flight: the vehicle's telemetry."""
+    watchdog: NotRequired[str]
+    """Live flight: the flight state (``NOMINAL``, ``HOLD``, ``LAND``)."""
 
 
 def faults_of(line: dict[str, Any]) -> list[Fault]:

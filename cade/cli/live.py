@@ -24,6 +24,7 @@ from cade.runtime.bundle import default_bundle_path
 from cade.runtime.flightpath import SpeedLimits
 from cade.runtime.live import PROG, LiveConfig, LiveRunner
 from cade.runtime.loop import DecisionLoop
+from cade.runtime.output import OutputError, prepare_out_dir, write_atomic
 from cade.runtime.record import DecisionRecorder
 from cade.runtime.state import RuntimeState
 from cade.runtime.supervisor import SupervisorConfig, Who
@@ -135,7 +136,10 @@ def main(argv: list[str]) -> int:
         return fail(ExitCode.USAGE, str(e))
     loop = DecisionLoop(Perception(seg), Policy(bundle), shield,
                         bundle.manifest.action.step_sizes, carry_gru=True, seed=args.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        prepare_out_dir(args.out)
+    except OutputError as e:
+        return fail(ExitCode.OUTPUT, str(e))
     state = RuntimeState()
     state.set_bundle(bundle.info())
     try:
@@ -181,11 +185,14 @@ def _summary(out: Path, runner: LiveRunner, code: int) -> int:
     elif code == ExitCode.OK and runner.supervisor.landed_by == Who.OPERATOR:
         code = ExitCode.OPERATOR_LAND
     s = runner.stats.to_dict()
-    (out / "summary.json").write_text(json.dumps(
-        {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
-         "exit_code": code, "flight_state": str(runner.flight_state),
-         "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
-         "watchdog": runner.supervisor.info()}, indent=2) + "\n")
+    try:
+        write_atomic(out / "summary.json", json.dumps(
+            {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
+             "exit_code": code, "flight_state": str(runner.flight_state),
+             "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
+             "watchdog": runner.supervisor.info()}, indent=2) + "\n")
+    except OutputError as e:
+        print(f"{PROG}: error: {e} (no summary.json)", file=sys.stderr)
     lat = s["tick_ms"]
     print(f"ticks {s['ticks']}  waypoints {s['waypoints']}  deadline misses "
           f"{s['deadline_misses']}  tick p99 {lat['p99'] or 0:.2f} ms  flight state "

@@ -10,6 +10,7 @@ from pathlib import Path
 from cade.cli.common import ArgParser, add_bundle_arguments
 from cade.exit_codes import ExitCode
 from cade.runtime.bundle import BundleError, default_bundle_path, load_bundle
+from cade.runtime.output import describe
 from cade.runtime.replay import PROG, replay
 
 
@@ -43,6 +44,8 @@ def main(argv: list[str]) -> int:
     except (KeyError, TypeError) as e:
         return fail(ExitCode.USAGE, f"cannot replay {args.record}: malformed decision line "
                     f"({type(e).__name__}: {e})")
+    except OSError as e:
+        return fail(ExitCode.USAGE, f"cannot read {args.record}: {describe(e)}")
     print(report.text(args.show))
     if not report.ok:
         print(f"(bundle {bundle_path}: was the record made with this bundle?)")
