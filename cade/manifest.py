@@ -228,6 +228,9 @@ class SegmenterSpec(_Section):
     """OpenCV interpolation used to resize camera frames: ``"area"`` or ``"linear"``."""
     heldout_iou: Annotated[float, Strict(), Field(ge=0.0, le=1.0)] | None = None
     """Water IoU on held-out images (None when not measured)."""
+    trained_on: Annotated[dict[str, Any], Field(max_length=32)] | None = None
+    """What the segmenter was trained on (renders; real data with its source and terms) and
+    where ``heldout_iou`` was measured (``cade-export segmenter``); None when not recorded."""
 
     @field_validator("input_size")
     @classmethod

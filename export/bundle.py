@@ -24,6 +24,7 @@ import itertools
 import json
 import math
 import tarfile
+import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -494,9 +495,16 @@ def step_sizes(ckpt: dict[str, Any]) -> StepSizes:
 
 
 def segmenter_spec(metrics: dict[str, Any]) -> mf.SegmenterSpec:
-    """Manifest segmenter section; the IoU is the held-out IoU that training measured."""
-    iou = (metrics.get("heldout") or {}).get("iou")
-    return mf.SegmenterSpec(resize="area", heldout_iou=None if iou is None else float(iou))
+    """Manifest segmenter section from the metrics ``cade-export segmenter`` wrote: what it was
+    trained on, and its mean pixel IoU on the real test split when it had one (else on the
+    held-out renders)."""
+    trained_on = metrics.get("trained_on")
+    for name in ("real_test", "heldout_renders"):
+        iou = (metrics.get(name) or {}).get("pixel_iou")
+        if iou is not None:
+            trained_on = {**(trained_on or {}), "heldout_iou_measured_on": name}
+            return mf.SegmenterSpec(resize="area", heldout_iou=float(iou), trained_on=trained_on)
+    return mf.SegmenterSpec(resize="area", heldout_iou=None, trained_on=trained_on)
 
 
 # --- export ----------------------------------------------------------------------------------
@@ -601,13 +609,40 @@ def _add_segmenter(src: SegmenterSource, out: Path
     return segmenter_spec(metrics), recorded
 
 
-def _segmenter_frames() -> np.ndarray:
-    """RiverFollow renders (fixed seeds) as recorded segmenter inputs."""
-    from cade.export.segmenter import HELDOUT_SEED_BASE, render_dataset
+def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Path:
+    """Put a (new) segmenter into an existing bundle directory, keeping every other model:
+    ``segmenter.onnx``, the manifest's segmenter section (what it was trained on, its IoU) and
+    the recorded segmenter inputs/outputs in ``check.npz`` are replaced, the hashes rewritten,
+    and the bundle checked (``RuntimeError`` if the check fails)."""
+    out = Path(bundle_dir)
+    bundle = rb.load_bundle(out)
+    with tempfile.TemporaryDirectory(prefix="cade-seg-") as tmp:
+        seg_spec, seg_recorded = _add_segmenter(segmenter, Path(tmp))
+        files: dict[str, bytes | str | Path] = {
+            name: (out / name).read_bytes() for name in bundle.manifest.files
+            if name not in (rb.CHECK_NAME, "segmenter.onnx")}
+        files["segmenter.onnx"] = (Path(tmp) / "segmenter.onnx").read_bytes()
+    if rb.CHECK_NAME in bundle.manifest.files:
+        with np.load(out / rb.CHECK_NAME) as z:
+            recorded = {k: z[k] for k in z.files if not k.startswith("segmenter/")}
+        recorded.update(seg_recorded)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **recorded)
+        files[rb.CHECK_NAME] = buf.getvalue()
+    manifest = bundle.manifest.model_copy(update={"segmenter": seg_spec})
+    rbw.write_bundle(out, files, manifest)
+    report = rbc.check_bundle(out)
+    if not report.ok:
+        raise RuntimeError("bundle with the new segmenter fails its check:\n" + report.text())
+    return out
 
-    rgb, _ = render_dataset([HELDOUT_SEED_BASE + 999], RECORD_SEGMENTER_FRAMES, 0.0, 0.0,
-                            np.random.default_rng(0), desc="record segmenter inputs")
-    return rgb
+
+def _segmenter_frames() -> np.ndarray:
+    """Realistic renders (render set 999) as recorded segmenter inputs ``[N,3,128,128]``."""
+    from cade.export.segmenter_data import render_chunk
+
+    rgb, _ = render_chunk(999, 0, RECORD_SEGMENTER_FRAMES)
+    return np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
 
 
 def make_archive(directory: Path) -> Path:

@@ -4,7 +4,11 @@ Sub-commands::
 
     cade-export bundle CHECKPOINT --out DIR [--segmenter SEG.onnx | --segmenter-checkpoint
                        SEG.pt] [--archive] [--interim-note TEXT] [shield options]
-    cade-export segmenter [--out runs/segmenter] [--data DIR] [training options]
+    cade-export segmenter [--out runs/segmenter] [--data DIR --split FILE] [--init SEG.pt]
+                          [training options]
+    cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx)
+    cade-export perception BUNDLE --data DIR --out OUT [--split FILE --part test]
+                           [--subset NAME=STEMS.txt ...]
     cade-export default-bundle [--out runtime/bundles/default] [--checkpoint CKPT] ...
     cade-export parity BUNDLE CHECKPOINT
     cade-export cost-model CHECKPOINT --out CKPT [--episodes 600] [--discount 0.7] ...
@@ -97,6 +101,27 @@ def _build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("segmenter", help="train the water segmenter and export segmenter.onnx")
     add_dataclass_args(s, SegmenterArgs)
 
+    r = sub.add_parser("set-segmenter", help="replace the segmenter of a bundle directory, "
+                       "keeping its other models")
+    r.add_argument("bundle", type=Path, help="bundle directory (rewritten in place)")
+    rs = r.add_mutually_exclusive_group(required=True)
+    rs.add_argument("--segmenter", type=Path, help="segmenter.onnx (its metrics.json sibling, "
+                    "if any, gives the IoU and what it was trained on)")
+    rs.add_argument("--segmenter-checkpoint", type=Path,
+                    help="segmenter.pt (cade-export segmenter), parity recorded")
+
+    e = sub.add_parser("perception", help="evaluate a bundle's segmenter (and the policy's "
+                       "decisions) on an image/mask folder")
+    e.add_argument("bundle", type=Path, help="bundle directory or archive")
+    e.add_argument("--data", type=Path, required=True,
+                   help="folder with images/<stem>.<jpg|png> and masks/<stem>.png (0/255)")
+    e.add_argument("--out", type=Path, required=True, help="output folder (table, picture)")
+    e.add_argument("--split", default=None, help="split file (JSON with train/test stems)")
+    e.add_argument("--part", default="test", choices=("train", "test"),
+                   help="which part of --split to evaluate (default: %(default)s)")
+    e.add_argument("--subset", action="append", default=[], metavar="NAME=FILE",
+                   help="also report the images listed (one stem a line) in FILE as NAME")
+
     d = sub.add_parser("default-bundle", help="(re)build the bundle shipped in runtime/bundles/"
                        "default (interim behaviour cloning unless --checkpoint is given)")
     add_dataclass_args(d, DefaultBundleArgs)
@@ -139,9 +164,38 @@ def _cmd_segmenter(ns: argparse.Namespace) -> int:
 
     args = SegmenterArgs(**{f.name: getattr(ns, f.name) for f in fields(SegmenterArgs)})
     metrics = run(args)
-    h = metrics["heldout"]
-    print(f"held-out water IoU {h['iou']:.3f} (pixel acc {h['pixel_accuracy']:.3f}, obs cells "
-          f"{h['obs_cell_accuracy']:.3f}, {h['images']} images); wrote {args.out}/segmenter.onnx")
+    for name in ("heldout_renders", "real_test"):
+        if name in metrics:
+            m = metrics[name]
+            print(f"{name}: mean pixel IoU {m['pixel_iou']:.3f}, patch IoU {m['patch_iou']:.3f} "
+                  f"({m['images']} images)")
+    print(f"wrote {args.out}/segmenter.onnx and {args.out}/segmenter.pt")
+    return 0
+
+
+def _cmd_set_segmenter(ns: argparse.Namespace) -> int:
+    from cade.export.bundle import SegmenterSource, replace_segmenter
+
+    path = replace_segmenter(ns.bundle, SegmenterSource(checkpoint=ns.segmenter_checkpoint,
+                                                        onnx=ns.segmenter))
+    print(f"wrote the segmenter into {path} (bundle check: ok)")
+    return 0
+
+
+def _cmd_perception(ns: argparse.Namespace) -> int:
+    from cade.export.perception_eval import run
+
+    subsets = {}
+    for item in ns.subset:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--subset {item!r}: expected NAME=FILE")
+        subsets[name] = path
+    summary = run(ns.bundle, ns.data, ns.out, ns.split, ns.part, subsets)
+    from cade.export.perception_eval import table
+
+    print(table(summary["rows"]), end="")
+    print(f"wrote {ns.out}/summary.md, per_image.csv, strips.png")
     return 0
 
 
@@ -178,6 +232,7 @@ def _cmd_parity(ns: argparse.Namespace) -> int:
 
 
 COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
+                            "perception": _cmd_perception, "set-segmenter": _cmd_set_segmenter,
                             "default-bundle": _cmd_default_bundle, "parity": _cmd_parity,
                             "cost-model": _cmd_cost_model}
 

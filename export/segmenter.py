@@ -1,21 +1,23 @@
-"""The water segmenter: a tiny encoder-decoder that turns a 128x128 RGB frame into a water
-probability map, trained on RiverFollow renders (or a folder of real image/mask pairs) and
-exported to ``segmenter.onnx`` for the runtime.
+"""The water segmenter: a small encoder-decoder that turns a 128x128 RGB frame into a water
+probability map, trained on realistic randomised renders (:mod:`cade.sim.river.scene`) and,
+optionally, fine-tuned on real image/mask folders mixed with the renders; exported to
+``segmenter.onnx`` for the runtime.
 
 Read top to bottom: :class:`SegmenterArgs` (every option), the network (:class:`TinyUNet`),
-the data (:func:`render_dataset`, :func:`load_folder`), the appearance augmentation
-(:func:`augment`), training (:func:`train`), evaluation (:func:`evaluate`) and export
-(:func:`export_onnx`).
+the augmentation (:func:`augment`, :func:`random_crop`), training (:func:`train`) and
+export (:func:`export_onnx`). Data loading lives in :mod:`cade.export.segmenter_data`, the
+evaluation of a bundle on a folder in :mod:`cade.export.perception_eval`.
 
 Contract (``cade.runtime.signatures.MODEL_SIGNATURES["segmenter"]``): input ``rgb[B,3,128,128]``
 float32 in [0, 1] (the runtime resizes camera frames with OpenCV ``INTER_AREA``, no
 mean/std: the network normalises internally), output ``water_prob[B,1,128,128]`` in [0, 1];
 a pixel is water when its probability is > 0.5 (``cade.contract.water_mask``).
 
-Speed: the network decodes only down to 32x32 (plus a 64x64 skip logit) and upsamples the
-logit map bilinearly; the observation is 16x16 patches, so finer decoding buys nothing the
-policy sees. With the default width (8) it runs in about 0.8 ms per frame in onnxruntime on
-one thread of this project's 2-core CPU.
+Network: four stride-2 stages (128 -> 8 pixels), a global-context vector added back at 8x8
+(whether the frame is sky-and-bank or river-ahead is a whole-frame question), a decoder to
+32x32 with skips, a 64x64 skip logit and bilinear upsampling of the logits; a row-position
+input channel lets it learn where in the frame water usually is. Its cost is measured by
+``benchmarks/bench_runtime.py``.
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ import json
 import math
 import time
 import warnings
-import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -34,20 +36,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cade.contract import MASK_SIZE, PATCH_GRID, Pose, patchify
-from cade.progress import progress
-from cade.sim.river.camera import Camera
-from cade.sim.river.world import RiverWorld
+from cade.contract import MASK_SIZE, patchify
+from cade.export import segmenter_data as data
+from cade.sim.river.scene import __name__ as SCENE_MODULE
 
-DIFFICULTIES = ("easy", "medium", "hard")
-TRAIN_SEED_BASE = 100_000
-"""Render seeds for training are ``TRAIN_SEED_BASE + i``."""
-HELDOUT_SEED_BASE = 200_000
-"""Held-out render seeds (never trained on) are ``HELDOUT_SEED_BASE + i``."""
-RENDER_SIZE = (192, 128)
-"""(width, height) of the RGB render before the runtime's INTER_AREA resize to 128x128: the
-3:2 aspect of the 720x480 videos the runtime sees, so training sees the same squash."""
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+ARCH = "tinyunet-ctx/2"
+"""Architecture tag stored in checkpoints (older checkpoints are refused by name)."""
 
 
 @dataclass
@@ -55,35 +49,48 @@ class SegmenterArgs:
     """Options of ``cade-export segmenter``."""
 
     out: str = "runs/segmenter"
-    """Output directory: ``segmenter.pt`` (checkpoint), ``segmenter.onnx``, ``metrics.json``,
-    ``preview.png``."""
+    """Output directory: ``segmenter.pt`` (checkpoint, also written every
+    ``checkpoint_every`` steps), ``segmenter.onnx``, ``metrics.json``, ``preview.png``,
+    ``train.log`` (one line per ``log_every`` steps)."""
+    renders: int = 12000
+    """Rendered training frames (render set ``render_seed``; 0: train on real data only)."""
+    render_seed: int = 0
+    """Seed of the training render set."""
+    heldout_renders: int = 1000
+    """Held-out rendered frames (render set ``render_seed + 1``) for the reported render IoU."""
+    render_cache: str = "runs/segmenter-renders"
+    """Folder of cached render chunks (shared between runs)."""
     data: str | None = None
-    """Folder of real image/mask pairs (``images/*.jpg`` + ``masks/*.png``, same stems; mask
-    pixel > 127 (or > 0 for 0/1 masks) is water). When given, the segmenter trains on it
-    instead of renders; a deterministic 15 % of the pairs is held out for the IoU."""
-    train_seeds: int = 48
-    """Number of river worlds (seeds) rendered for training (difficulties cycle)."""
-    heldout_seeds: int = 12
-    """Number of held-out river worlds (other seeds) rendered for the reported IoU."""
-    frames_per_seed: int = 40
-    """Frames rendered per training world (held-out worlds render half as many)."""
-    off_river_fraction: float = 0.35
-    """Fraction of frames from off-river or bank-facing poses (little or no water in view)."""
-    jpeg_fraction: float = 0.5
-    """Fraction of rendered frames passed through JPEG compression (video-like artefacts)."""
-    epochs: int = 6
-    """Passes over the training set."""
-    batch_size: int = 32
+    """Folder of real image/mask pairs (``images/<stem>.jpg`` + ``masks/<stem>.png``, masks
+    0/255 or 0/1, any size) to fine-tune on, mixed with the renders."""
+    split: str | None = None
+    """Split file (JSON with ``train`` and ``test`` stem lists) of ``data``: trains on its
+    ``train`` stems, reports IoU on its ``test`` stems. Without it a fixed 80/20 split by stem
+    (seed 0) is made and written to ``OUT/split.json``."""
+    data_source: str | None = None
+    """Where ``data`` comes from (recorded in the checkpoint and the bundle manifest)."""
+    data_terms: str | None = None
+    """The terms ``data`` may be used under (recorded likewise)."""
+    real_fraction: float = 0.5
+    """Fraction of each batch drawn from ``data`` (the rest from the renders)."""
+    init: str | None = None
+    """Checkpoint (``segmenter.pt``) to start from: fine-tuning a render-trained segmenter."""
+    steps: int = 3000
+    """Optimiser steps."""
+    batch_size: int = 24
     """Images per optimiser step."""
     lr: float = 3e-3
-    """Peak Adam learning rate (cosine decay to 5 % of it)."""
-    width: int = 8
-    """Channels of the first encoder stage (later stages use 2x and 4x)."""
+    """Peak Adam learning rate (10 % linear warm-up, cosine decay to 5 % of it)."""
+    width: int = 16
+    """Channels of the first encoder stage (later stages 2x, 3x, 4x)."""
     seed: int = 0
-    """Seed of the network initialisation, augmentation and pose sampling."""
+    """Seed of the network initialisation, augmentation and batch order."""
     threads: int = 1
-    """torch CPU threads for training (1: on a shared 2-core machine more threads only
-    contend)."""
+    """torch CPU threads (1: on a shared machine more threads only contend)."""
+    log_every: int = 50
+    """Steps between log lines."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (and held-out evaluations)."""
 
 
 # --- network ---------------------------------------------------------------------------------
@@ -96,31 +103,41 @@ def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class TinyUNet(nn.Module):
-    """Encoder 128 -> 64 -> 32 -> 16 pixels (``w``, ``2w``, ``4w`` channels), one decoder stage
-    back to 32 with a skip, a 64x64 skip logit, bilinear upsampling of the logits to 128."""
+    """Encoder 128 -> 64 -> 32 -> 16 -> 8 pixels (``w, 2w, 3w, 4w`` channels) with global
+    context at 8x8, decoder back to 32 with skips, a 64x64 skip logit, bilinear upsampling."""
 
-    def __init__(self, width: int = 8) -> None:
+    def __init__(self, width: int = 16) -> None:
         super().__init__()
         if width < 1:
             raise ValueError(f"width must be >= 1, got {width}")
         self.width = width
         w = width
-        self.enc1 = _conv_bn_relu(3, w, 2)
+        self.register_buffer(
+            "rows", torch.linspace(-1.0, 1.0, MASK_SIZE).view(1, 1, MASK_SIZE, 1)
+            .expand(1, 1, MASK_SIZE, MASK_SIZE).clone(), persistent=False)
+        self.enc1 = nn.Sequential(_conv_bn_relu(4, w, 2), _conv_bn_relu(w, w))
         self.enc2 = nn.Sequential(_conv_bn_relu(w, 2 * w, 2), _conv_bn_relu(2 * w, 2 * w))
-        self.enc3 = nn.Sequential(_conv_bn_relu(2 * w, 4 * w, 2), _conv_bn_relu(4 * w, 4 * w))
-        self.dec2 = _conv_bn_relu(4 * w + 2 * w, 2 * w)
+        self.enc3 = nn.Sequential(_conv_bn_relu(2 * w, 3 * w, 2), _conv_bn_relu(3 * w, 3 * w))
+        self.enc4 = nn.Sequential(_conv_bn_relu(3 * w, 4 * w, 2), _conv_bn_relu(4 * w, 4 * w))
+        self.context = nn.Sequential(nn.Conv2d(4 * w, 4 * w, 1), nn.ReLU(inplace=True))
+        self.dec3 = _conv_bn_relu(4 * w + 3 * w, 2 * w)
+        self.dec2 = _conv_bn_relu(2 * w + 2 * w, 2 * w)
         self.head32 = nn.Conv2d(2 * w, 1, 1)
         self.head64 = nn.Conv2d(w, 1, 1)
 
     def logits(self, rgb: torch.Tensor) -> torch.Tensor:
         """``rgb[B,3,128,128]`` in [0, 1] -> water logits ``[B,1,128,128]``."""
-        x = rgb * 2.0 - 1.0
+        x = torch.cat([rgb * 2.0 - 1.0, self.rows.expand(rgb.shape[0], -1, -1, -1)], dim=1)
         a = self.enc1(x)
         b = self.enc2(a)
         c = self.enc3(b)
-        up = F.interpolate(c, scale_factor=2.0, mode="bilinear", align_corners=False)
-        d = self.dec2(torch.cat([up, b], dim=1))
-        z = F.interpolate(self.head32(d), scale_factor=2.0, mode="bilinear", align_corners=False)
+        d = self.enc4(c)
+        d = d + self.context(d.mean(dim=(2, 3), keepdim=True))
+        up = F.interpolate(d, scale_factor=2.0, mode="bilinear", align_corners=False)
+        e = self.dec3(torch.cat([up, c], dim=1))
+        up = F.interpolate(e, scale_factor=2.0, mode="bilinear", align_corners=False)
+        f = self.dec2(torch.cat([up, b], dim=1))
+        z = F.interpolate(self.head32(f), scale_factor=2.0, mode="bilinear", align_corners=False)
         z = z + self.head64(a)
         return F.interpolate(z, scale_factor=2.0, mode="bilinear", align_corners=False)
 
@@ -129,101 +146,11 @@ class TinyUNet(nn.Module):
         return torch.sigmoid(self.logits(rgb))
 
 
-# --- data ------------------------------------------------------------------------------------
-
-
 def to_model_input(frame_rgb: np.ndarray) -> np.ndarray:
     """An RGB uint8 frame of any size -> ``[3,128,128]`` float32 in [0, 1], resized with
     ``INTER_AREA`` exactly as the runtime does (manifest ``segmenter.resize = "area"``)."""
     small = cv2.resize(frame_rgb, (MASK_SIZE, MASK_SIZE), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(small.transpose(2, 0, 1), dtype=np.float32) / 255.0
-
-
-def _jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise RuntimeError("OpenCV could not JPEG-encode a render")
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-
-
-def _off_river_pose(world: RiverWorld, rng: np.random.Generator) -> Pose:
-    """A pose off the river or facing a bank: a safe pose shifted sideways, turned, raised."""
-    p = world.random_safe_pose(rng)
-    turn = rng.uniform(45.0, 180.0) * rng.choice([-1.0, 1.0])
-    side = rng.uniform(-40.0, 40.0)
-    psi = math.radians(p.yaw_deg)
-    return Pose(
-        north=p.north - side * math.sin(psi),
-        east=p.east + side * math.cos(psi),
-        altitude=float(rng.uniform(1.0, 14.0)),
-        yaw_deg=((p.yaw_deg + turn + 180.0) % 360.0) - 180.0,
-    )
-
-
-def render_dataset(
-    seeds: list[int], frames_per_seed: int, off_river_fraction: float, jpeg_fraction: float,
-    rng: np.random.Generator, desc: str = "render",
-) -> tuple[np.ndarray, np.ndarray]:
-    """RiverFollow renders of the given world seeds (difficulty cycles easy/medium/hard).
-
-    Returns ``rgb[N,3,128,128]`` float32 in [0, 1] (rendered at :data:`RENDER_SIZE`, some
-    JPEG-compressed, then INTER_AREA-resized like the runtime) and ``mask[N,1,128,128]``
-    float32 in {0, 1} from ``Camera.render_mask``.
-    """
-    cam = Camera()
-    rgbs, masks = [], []
-    for i, seed in enumerate(progress(seeds, desc=desc, unit="world")):
-        world = RiverWorld.generate(seed=seed, difficulty=DIFFICULTIES[i % len(DIFFICULTIES)])
-        for _ in range(frames_per_seed):
-            if rng.random() < off_river_fraction:
-                pose = _off_river_pose(world, rng)
-            else:
-                pose = world.random_safe_pose(rng)
-            rgb = cam.render_rgb(world, pose, RENDER_SIZE[0], RENDER_SIZE[1], rng)
-            if rng.random() < jpeg_fraction:
-                rgb = _jpeg(rgb, int(rng.integers(25, 90)))
-            rgbs.append(to_model_input(rgb))
-            masks.append(cam.render_mask(world, pose, size=MASK_SIZE)[None].astype(np.float32))
-    return np.stack(rgbs), np.stack(masks)
-
-
-def load_folder(directory: str | Path) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Image/mask pairs from ``DIR/images/<stem>.<jpg|png|...>`` and ``DIR/masks/<stem>.png``.
-
-    Returns the stems, ``rgb[N,3,128,128]`` and ``mask[N,1,128,128]`` (as
-    :func:`render_dataset`); masks are resized with nearest-neighbour. Raises ``ValueError``
-    for a missing folder, no pairs, or an unreadable file.
-    """
-    root = Path(directory)
-    img_dir, mask_dir = root / "images", root / "masks"
-    for d in (img_dir, mask_dir):
-        if not d.is_dir():
-            raise ValueError(f"{root}: expected sub-folder {d.name}/ (layout: images/*.jpg, "
-                             "masks/*.png with the same file stems)")
-    masks_by_stem = {p.stem: p for p in mask_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
-    pairs = sorted((p.stem, p, masks_by_stem[p.stem]) for p in img_dir.iterdir()
-                   if p.suffix.lower() in IMAGE_SUFFIXES and p.stem in masks_by_stem)
-    if not pairs:
-        raise ValueError(f"{root}: no image/mask pairs with matching stems in images/ and masks/")
-    stems, rgbs, masks = [], [], []
-    for stem, ip, mp in progress(pairs, desc="load", unit="img"):
-        bgr = cv2.imread(str(ip), cv2.IMREAD_COLOR)
-        m = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
-        if bgr is None or m is None:
-            raise ValueError(f"{root}: cannot read {ip.name if bgr is None else mp.name}")
-        water = m > (127 if m.max() > 1 else 0)
-        m_small = cv2.resize(water.astype(np.uint8), (MASK_SIZE, MASK_SIZE),
-                             interpolation=cv2.INTER_NEAREST)
-        stems.append(stem)
-        rgbs.append(to_model_input(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
-        masks.append(m_small[None].astype(np.float32))
-    return stems, np.stack(rgbs), np.stack(masks)
-
-
-def heldout_split(stems: list[str], fraction: float = 0.15) -> np.ndarray:
-    """Deterministic held-out selection by a stable hash of each stem (``True`` = held out)."""
-    return np.array([zlib.crc32(s.encode()) % 1000 < fraction * 1000 for s in stems])
 
 
 # --- augmentation ----------------------------------------------------------------------------
@@ -243,9 +170,34 @@ def _blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     return y.reshape(b, c, h, w)
 
 
+def random_crop(rgb: torch.Tensor, mask: torch.Tensor, g: torch.Generator,
+                p: float = 0.6) -> tuple[torch.Tensor, torch.Tensor]:
+    """With probability ``p`` per image: a random zoom (crop of 55-100 % of each side, any
+    position) and roll (+-12 degrees), the mask resampled with the same warp (bilinear,
+    then > 0.5, so it stays binary and aligned)."""
+    b = rgb.shape[0]
+    on = torch.rand(b, generator=g) < p
+    s = torch.where(on, 0.55 + 0.45 * torch.rand(b, generator=g), torch.ones(b))
+    sy = torch.where(on, s * (0.85 + 0.3 * torch.rand(b, generator=g)), torch.ones(b)).clamp(
+        max=1.0)
+    ang = torch.where(on, (torch.rand(b, generator=g) - 0.5) * math.radians(24), torch.zeros(b))
+    tx = (1 - s) * (2 * torch.rand(b, generator=g) - 1)
+    ty = (1 - sy) * (2 * torch.rand(b, generator=g) - 1)
+    c, si = torch.cos(ang), torch.sin(ang)
+    theta = torch.stack([torch.stack([s * c, -sy * si, tx], 1),
+                         torch.stack([s * si, sy * c, ty], 1)], 1)
+    grid = F.affine_grid(theta, list(rgb.shape), align_corners=False)
+    out = F.grid_sample(rgb, grid, mode="bilinear", padding_mode="reflection",
+                        align_corners=False)
+    m = F.grid_sample(mask, grid, mode="bilinear", padding_mode="reflection",
+                      align_corners=False)
+    return out, (m > 0.5).to(mask.dtype)
+
+
 def augment(rgb: torch.Tensor, mask: torch.Tensor, g: torch.Generator
             ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Strong appearance augmentation (geometry only flips): horizontal flip, brightness,
+    """Strong appearance augmentation (geometry: flips, see :func:`random_crop` for zoom and
+    roll): horizontal flip, brightness,
     contrast, saturation, per-channel gain (colour cast), gamma, shadows (a darkened
     half-plane), specular glare blobs, blur and sensor noise. ``rgb`` in [0, 1]."""
     b, _, h, w = rgb.shape
@@ -286,7 +238,7 @@ def augment(rgb: torch.Tensor, mask: torch.Tensor, g: torch.Generator
     return x.clamp(0.0, 1.0), mask
 
 
-# --- training and evaluation -----------------------------------------------------------------
+# --- training ----------------------------------------------------------------------------------
 
 
 def soft_dice_loss(prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -295,129 +247,183 @@ def soft_dice_loss(prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (1.0 - (2 * inter + 1.0) / (total + 1.0)).mean()
 
 
-@torch.no_grad()
-def evaluate(model: TinyUNet, rgb: np.ndarray, mask: np.ndarray, batch: int = 64
-             ) -> dict[str, float]:
-    """Water IoU (pixels, pooled over the set), pixel accuracy, and the fraction of the 16x16
-    observation cells that equal those of the true mask (what the policy sees)."""
+def predict(model: TinyUNet, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
+    """Water probability ``[N,128,128]`` of ``rgb[N,128,128,3]`` uint8."""
     model.eval()
-    inter = union = correct = cells_equal = 0
-    for i in range(0, len(rgb), batch):
-        pred = model(torch.from_numpy(rgb[i:i + batch])).numpy() > 0.5
-        true = mask[i:i + batch] > 0.5
-        inter += int(np.sum(pred & true))
-        union += int(np.sum(pred | true))
-        correct += int(np.sum(pred == true))
-        cells_equal += int(np.sum(patchify(pred[:, 0]) == patchify(true[:, 0])))
-    n = len(rgb)
-    return {
-        "iou": inter / union if union else 1.0,
-        "pixel_accuracy": correct / (n * MASK_SIZE * MASK_SIZE),
-        "obs_cell_accuracy": cells_equal / (n * PATCH_GRID * PATCH_GRID),
-        "images": n,
-    }
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(rgb), batch):
+            x = torch.from_numpy(rgb[i:i + batch]).permute(0, 3, 1, 2).float() / 255.0
+            out.append(model(x)[:, 0].numpy())
+    return np.concatenate(out) if out else np.zeros((0, MASK_SIZE, MASK_SIZE), np.float32)
 
 
-def _cached_renders(args: SegmenterArgs, rng: np.random.Generator
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Training and held-out renders, cached in ``OUT/renders-<key>.npz`` (uint8) so that
-    re-training with other training options does not render again."""
-    key_fields = ("train_seeds", "heldout_seeds", "frames_per_seed", "off_river_fraction",
-                  "jpeg_fraction", "seed")
-    key = zlib.crc32(json.dumps([getattr(args, k) for k in key_fields]).encode())
-    cache = Path(args.out) / f"renders-{key:08x}.npz"
-    if cache.is_file():
-        with np.load(cache) as z:
-            return tuple(z[k].astype(np.float32) / (255.0 if k.endswith("rgb") else 1.0)
-                         for k in ("tr_rgb", "tr_mask", "va_rgb", "va_mask"))
-    tr_rgb, tr_mask = render_dataset(
-        [TRAIN_SEED_BASE + i for i in range(args.train_seeds)], args.frames_per_seed,
-        args.off_river_fraction, args.jpeg_fraction, rng, desc="render train")
-    va_rgb, va_mask = render_dataset(
-        [HELDOUT_SEED_BASE + i for i in range(args.heldout_seeds)],
-        max(1, args.frames_per_seed // 2), args.off_river_fraction, args.jpeg_fraction, rng,
-        desc="render held-out")
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(cache, tr_rgb=np.round(tr_rgb * 255).astype(np.uint8),
-             tr_mask=tr_mask.astype(np.uint8), va_rgb=np.round(va_rgb * 255).astype(np.uint8),
-             va_mask=va_mask.astype(np.uint8))
-    return tr_rgb, tr_mask, va_rgb, va_mask
+def mask_metrics(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    """Mean per-image pixel IoU and 16x16 patch IoU of bool masks ``[N,128,128]`` (an image
+    with no water in either counts 1)."""
+    def iou(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+        inter = (p & t).reshape(len(p), -1).sum(1)
+        union = (p | t).reshape(len(p), -1).sum(1)
+        return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    pp = patchify(pred) > 0.5
+    tp = patchify(true) > 0.5
+    return {"pixel_iou": float(iou(pred, true).mean()), "patch_iou": float(iou(pp, tp).mean()),
+            "images": len(pred)}
 
 
-def train(args: SegmenterArgs) -> tuple[TinyUNet, dict, tuple[np.ndarray, np.ndarray]]:
-    """Build the data set, train, evaluate on held-out data.
+def lr_factor(step: int, total: int, warmup: float = 0.1, final: float = 0.05) -> float:
+    """Learning-rate multiplier: linear warm-up over ``warmup`` of the steps, then cosine
+    decay to ``final``."""
+    w = max(1, round(total * warmup))
+    if step < w:
+        return (step + 1) / w
+    progress = (step - w) / max(1, total - w)
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
 
-    Returns the model (eval mode), the metrics and the held-out ``(rgb, mask)`` arrays."""
+
+def _to_tensors(rgb: np.ndarray, mask: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    return (torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255.0,
+            torch.from_numpy(mask)[:, None].float())
+
+
+@dataclass
+class _Data:
+    renders: tuple[np.ndarray, np.ndarray] | None
+    heldout_renders: tuple[np.ndarray, np.ndarray] | None
+    real: tuple[np.ndarray, np.ndarray] | None
+    real_test: tuple[np.ndarray, np.ndarray] | None
+    trained_on: dict[str, Any]
+
+
+def _load_data(args: SegmenterArgs, out: Path) -> _Data:
+    renders = heldout = real = real_test = None
+    trained_on: dict[str, Any] = {}
+    if args.renders > 0:
+        renders = data.cached_renders(args.render_cache, args.render_seed, args.renders,
+                                      "render train")
+        if args.heldout_renders > 0:
+            heldout = data.cached_renders(args.render_cache, args.render_seed + 1,
+                                          args.heldout_renders, "render held-out")
+        trained_on["renders"] = {"generator": SCENE_MODULE, "version": data.SCENE_VERSION,
+                                 "seed": args.render_seed, "frames": args.renders}
+    if args.data:
+        if args.split:
+            train_stems = data.read_split(args.split, "train")
+            test_stems = data.read_split(args.split, "test")
+            split_name = Path(args.split).name
+        else:
+            split = data.make_split([s for s, _, _ in data.folder_pairs(args.data)])
+            (out / "split.json").write_text(json.dumps(split, indent=1) + "\n")
+            train_stems, test_stems, split_name = split["train"], split["test"], "split.json"
+        if not train_stems:
+            raise ValueError(f"{args.split or args.data}: the split has no train stems")
+        _, rgb, mask = data.load_folder(args.data, train_stems, desc="load train")
+        real = (rgb, mask)
+        if test_stems:
+            _, rgb, mask = data.load_folder(args.data, test_stems, desc="load test")
+            real_test = (rgb, mask)
+        trained_on["real"] = {"folder": Path(args.data).resolve().name, "split": split_name,
+                              "train_images": len(train_stems),
+                              "source": args.data_source or "not stated",
+                              "terms": args.data_terms or "not stated"}
+    if renders is None and real is None:
+        raise ValueError("nothing to train on: give --renders > 0 or --data DIR")
+    if args.init:
+        _, init_metrics = load_checkpoint(args.init)
+        before = init_metrics.get("trained_on") or {}
+        trained_on = {**before, **trained_on, "init": Path(args.init).name}
+        if "real" in before and "real" in trained_on and before["real"] != trained_on["real"]:
+            trained_on["real_before"] = before["real"]
+    return _Data(renders, heldout, real, real_test, trained_on)
+
+
+def _evaluate(model: TinyUNet, d: _Data) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, pair in (("heldout_renders", d.heldout_renders), ("real_test", d.real_test)):
+        if pair is not None:
+            out[name] = mask_metrics(predict(model, pair[0]) > 0.5, pair[1] > 0)
+    return out
+
+
+def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, Any], _Data]:
+    """Build the data, train (logging and checkpointing to ``args.out``), evaluate.
+
+    Returns the model (eval mode), the metrics and the data."""
+    if not 0.0 <= args.real_fraction <= 1.0:
+        raise ValueError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
+    if args.steps < 1 or args.batch_size < 1:
+        raise ValueError("--steps and --batch-size must be >= 1")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
-    if args.data:
-        stems, rgb, mask = load_folder(args.data)
-        held = heldout_split(stems)
-        if held.all() or not held.any():
-            raise ValueError(f"{args.data}: need enough pairs for a train/held-out split "
-                             f"(got {len(stems)})")
-        tr_rgb, tr_mask, va_rgb, va_mask = rgb[~held], mask[~held], rgb[held], mask[held]
-        source = f"folder {Path(args.data).name} ({len(stems)} pairs)"
-    else:
-        tr_rgb, tr_mask, va_rgb, va_mask = _cached_renders(args, rng)
-        source = (f"RiverFollow renders, {args.train_seeds} train worlds x "
-                  f"{args.frames_per_seed} frames, seeds {TRAIN_SEED_BASE}+")
+    d = _load_data(args, out)
     t_data = time.perf_counter() - t0
-
-    model = TinyUNet(args.width)
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    steps_per_epoch = math.ceil(len(tr_rgb) / args.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch, pct_start=0.15,
-        final_div_factor=20.0)
-    g = torch.Generator().manual_seed(args.seed)
-    tr_rgb_t, tr_mask_t = torch.from_numpy(tr_rgb), torch.from_numpy(tr_mask)
-    bar = progress(range(args.epochs * steps_per_epoch), desc="train", unit="step")
-    losses: list[float] = []
-    for epoch in range(args.epochs):
+    if args.init:
+        model, _ = load_checkpoint(args.init)
         model.train()
-        perm = torch.randperm(len(tr_rgb), generator=g)
-        for i in range(steps_per_epoch):
-            idx = perm[i * args.batch_size:(i + 1) * args.batch_size]
-            x, y = augment(tr_rgb_t[idx], tr_mask_t[idx], g)
-            logits = model.logits(x)
-            loss = F.binary_cross_entropy_with_logits(logits, y) + soft_dice_loss(
-                torch.sigmoid(logits), y)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(float(loss))
-            bar.update()
-            bar.set_postfix(epoch=epoch, loss=f"{np.mean(losses[-20:]):.3f}")
-    bar.close()
-    heldout = evaluate(model, va_rgb, va_mask)
-    aug_rgb, aug_mask = augment(torch.from_numpy(va_rgb), torch.from_numpy(va_mask),
-                                torch.Generator().manual_seed(12345))
-    heldout_aug = evaluate(model, aug_rgb.numpy(), aug_mask.numpy())
+    else:
+        model = TinyUNet(args.width)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, args.steps))
+    g = torch.Generator().manual_seed(args.seed)
+    n_real = 0
+    if d.real is not None:
+        n_real = args.batch_size if d.renders is None else round(args.batch_size *
+                                                                  args.real_fraction)
+    n_render = args.batch_size - n_real
+    losses: list[float] = []
+    t_train = time.perf_counter()
+    metrics: dict[str, Any] = {}
+    for step in range(1, args.steps + 1):
+        model.train()
+        parts = []
+        for pair, n in ((d.renders, n_render), (d.real, n_real)):
+            if pair is not None and n > 0:
+                idx = torch.randint(len(pair[0]), (n,), generator=g).numpy()
+                parts.append(_to_tensors(pair[0][idx], pair[1][idx]))
+        x = torch.cat([p[0] for p in parts])
+        y = torch.cat([p[1] for p in parts])
+        x, y = random_crop(x, y, g)
+        x, y = augment(x, y, g)
+        logits = model.logits(x)
+        loss = F.binary_cross_entropy_with_logits(logits, y) + soft_dice_loss(
+            torch.sigmoid(logits), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss))
+        if step % args.log_every == 0 or step == args.steps:
+            rate = step / (time.perf_counter() - t_train)
+            log(f"step {step}/{args.steps} loss {np.mean(losses[-args.log_every:]):.4f} "
+                f"lr {sched.get_last_lr()[0]:.2e} {rate:.2f} steps/s")
+        if step % args.checkpoint_every == 0 or step == args.steps:
+            metrics = {"step": step, **_evaluate(model, d)}
+            log(f"step {step} eval {json.dumps(metrics)}")
+            save_checkpoint(model, {"trained_on": d.trained_on, **metrics}, out / "segmenter.pt")
     metrics = {
-        "source": source,
-        "heldout": heldout,
-        "heldout_augmented": heldout_aug,
-        "train_images": len(tr_rgb),
-        "final_loss": float(np.mean(losses[-20:])),
+        "trained_on": d.trained_on,
+        **metrics,
+        "final_loss": float(np.mean(losses[-args.log_every:])),
         "data_seconds": round(t_data, 1),
-        "train_seconds": round(time.perf_counter() - t0 - t_data, 1),
+        "train_seconds": round(time.perf_counter() - t_train, 1),
         "parameters": sum(p.numel() for p in model.parameters()),
         "args": asdict(args),
     }
     model.eval()
-    return model, metrics, (va_rgb, va_mask)
+    return model, metrics, d
 
 
 # --- checkpoint and export -------------------------------------------------------------------
 
 
 def save_checkpoint(model: TinyUNet, metrics: dict, path: str | Path) -> None:
-    torch.save({"width": model.width, "state_dict": model.state_dict(), "metrics": metrics},
-               path)
+    tmp = Path(path).with_suffix(".tmp")
+    torch.save({"arch": ARCH, "width": model.width, "state_dict": model.state_dict(),
+                "metrics": metrics}, tmp)
+    tmp.replace(path)
 
 
 def load_checkpoint(path: str | Path) -> tuple[TinyUNet, dict]:
@@ -428,6 +434,9 @@ def load_checkpoint(path: str | Path) -> tuple[TinyUNet, dict]:
         raise ValueError(f"{path}: cannot read segmenter checkpoint: {e}") from None
     if not isinstance(ck, dict) or "state_dict" not in ck or "width" not in ck:
         raise ValueError(f"{path}: not a segmenter checkpoint (written by cade-export segmenter)")
+    if ck.get("arch") != ARCH:
+        raise ValueError(f"{path}: segmenter checkpoint of architecture {ck.get('arch')!r}, "
+                         f"this version reads {ARCH!r} (retrain with cade-export segmenter)")
     model = TinyUNet(int(ck["width"]))
     model.load_state_dict(ck["state_dict"])
     return model.eval(), dict(ck.get("metrics", {}))
@@ -453,24 +462,29 @@ def export_onnx(model: TinyUNet, path: str | Path) -> None:
 def save_preview(model: TinyUNet, rgb: np.ndarray, mask: np.ndarray, path: str | Path,
                  n: int = 8) -> None:
     """A PNG grid: held-out frames (top), true mask (middle), predicted mask (bottom)."""
-    with torch.no_grad():
-        pred = model(torch.from_numpy(rgb[:n])).numpy()
+    pred = predict(model, rgb[:n]) > 0.5
+
     def row(imgs: np.ndarray) -> np.ndarray:
         return np.concatenate(list(imgs), axis=1)
-    top = row((rgb[:n].transpose(0, 2, 3, 1) * 255).astype(np.uint8))
-    mid = row(np.repeat((mask[:n, 0, :, :, None] * 255).astype(np.uint8), 3, axis=-1))
-    bot = row(np.repeat((pred[:, 0, :, :, None] * 255).astype(np.uint8), 3, axis=-1))
-    cv2.imwrite(str(path), cv2.cvtColor(np.concatenate([top, mid, bot], axis=0),
-                                        cv2.COLOR_RGB2BGR))
+    grey = lambda m: np.repeat((m[..., None] * 255).astype(np.uint8), 3, axis=-1)  # noqa: E731
+    grid = np.concatenate([row(rgb[:n]), row(grey(mask[:n] > 0)), row(grey(pred))], axis=0)
+    cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
 
 
 def run(args: SegmenterArgs) -> dict:
     """``cade-export segmenter``: train, then write checkpoint, ONNX, metrics and preview."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    model, metrics, (va_rgb, va_mask) = train(args)
+    with open(out / "train.log", "a") as logf:
+        def log(line: str) -> None:
+            print(line, flush=True)
+            logf.write(line + "\n")
+            logf.flush()
+        model, metrics, d = train(args, log)
     save_checkpoint(model, metrics, out / "segmenter.pt")
     export_onnx(model, out / "segmenter.onnx")
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    save_preview(model, va_rgb, va_mask, out / "preview.png")
+    preview = d.real_test or d.heldout_renders or d.real or d.renders
+    assert preview is not None
+    save_preview(model, preview[0], preview[1], out / "preview.png")
     return metrics

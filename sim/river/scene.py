@@ -222,7 +222,8 @@ class Scene:
             bank_width_m=float(w * rng.uniform(0.0, 0.35)),
             sandbar_threshold=float(rng.uniform(0.62, 1.0)),
             canopy_height_m=float(rng.uniform(6.0, 25.0) * (0.6 + 0.4 * min(w / 30, 2.0))),
-            canopy_threshold=float(rng.uniform(0.45, 0.75) if tree_lined else rng.uniform(0.6, 1.1)),
+            canopy_threshold=float(rng.uniform(0.45, 0.75) if tree_lined
+                                   else rng.uniform(0.6, 1.1)),
             canopy_bank_boost=float(rng.uniform(0.4, 0.9) if tree_lined else rng.uniform(0, 0.2)),
             canopy_cell_m=float(rng.uniform(3.0, 8.0)),
             urban=bool(rng.random() < URBAN_PROBABILITY),

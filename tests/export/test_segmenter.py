@@ -1,5 +1,6 @@
-"""The water segmenter: network contract, ONNX export, data loading, augmentation, metrics and
-the ``cade-export segmenter`` CLI on a small folder of image/mask pairs."""
+"""The water segmenter: network contract, ONNX export, data loading and validation, splits,
+augmentation, metrics, and ``cade-export segmenter`` / ``set-segmenter`` through the real CLI
+on a tiny folder (training, fine-tuning, provenance in the bundle manifest)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,12 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 from cade.export import segmenter as seg
-from cade.runtime.bundle import make_session
+from cade.export import segmenter_data as data
+from cade.runtime.bundle import load_bundle, make_session
 from cade.runtime.signatures import check_signature
+from tests.runtime.bundle_factory import make_bundle
 
 
 def test_network_shapes_and_range() -> None:
@@ -65,31 +67,68 @@ def _write_pairs(root: Path, n: int, rng: np.random.Generator) -> None:
 
 def test_load_folder_pairs_resizes_and_thresholds(tmp_path: Path) -> None:
     _write_pairs(tmp_path / "d", 4, np.random.default_rng(0))
-    (tmp_path / "d" / "images" / "orphan.jpg").write_bytes(b"")  # no mask: ignored
-    stems, rgb, mask = seg.load_folder(tmp_path / "d")
+    stems, rgb, mask = data.load_folder(tmp_path / "d")
     assert stems == ["f000", "f001", "f002", "f003"]
-    assert rgb.shape == (4, 3, 128, 128) and rgb.dtype == np.float32
-    assert rgb.min() >= 0.0 and rgb.max() <= 1.0
-    assert set(np.unique(mask)) == {0.0, 1.0}
-    # water pixels are blue in the image
-    blue = rgb[:, 2] > rgb[:, 1]
-    assert np.mean(blue[mask[:, 0] > 0]) > 0.9 and np.mean(blue[mask[:, 0] == 0]) < 0.1
+    assert rgb.shape == (4, 128, 128, 3) and rgb.dtype == np.uint8
+    assert mask.shape == (4, 128, 128) and set(np.unique(mask)) == {0, 1}
+    blue = rgb[..., 2].astype(int) > rgb[..., 1]  # water pixels are blue in the image
+    assert np.mean(blue[mask > 0]) > 0.9 and np.mean(blue[mask == 0]) < 0.1
+    assert data.load_folder(tmp_path / "d", ["f002"])[0] == ["f002"]
 
 
-def test_load_folder_errors(tmp_path: Path) -> None:
+def _one_pair(root: Path, mask: np.ndarray, image_hw: tuple[int, int] = (8, 12)) -> None:
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "masks").mkdir(exist_ok=True)
+    cv2.imwrite(str(root / "images" / "a.jpg"), np.zeros((*image_hw, 3), np.uint8))
+    cv2.imwrite(str(root / "masks" / "a.png"), mask)
+
+
+def test_folder_errors_name_the_file(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="images/"):
-        seg.load_folder(tmp_path)
+        data.folder_pairs(tmp_path)
     (tmp_path / "images").mkdir()
     (tmp_path / "masks").mkdir()
     with pytest.raises(ValueError, match="no image/mask pairs"):
-        seg.load_folder(tmp_path)
+        data.folder_pairs(tmp_path)
+    _one_pair(tmp_path / "lone", np.zeros((8, 12), np.uint8))
+    (tmp_path / "lone" / "images" / "b.jpg").write_bytes(b"x")
+    with pytest.raises(ValueError, match=r"b\.jpg: no partner"):
+        data.folder_pairs(tmp_path / "lone")
+    _one_pair(tmp_path / "size", np.zeros((9, 12), np.uint8))
+    with pytest.raises(ValueError, match=r"a\.png: mask is 12x9 but its image is 12x8"):
+        data.load_folder(tmp_path / "size")
+    grey = np.zeros((8, 12), np.uint8)
+    grey[0, 0] = 128
+    _one_pair(tmp_path / "grey", grey)
+    with pytest.raises(ValueError, match=r"a\.png: mask is not binary"):
+        data.load_folder(tmp_path / "grey")
+    ok = np.zeros((8, 12), np.uint8)
+    ok[4:] = 1  # 0/1 masks are fine
+    _one_pair(tmp_path / "ok", ok)
+    assert data.load_folder(tmp_path / "ok")[2].mean() == 0.5
 
 
-def test_heldout_split_is_deterministic() -> None:
-    stems = [f"img{i}" for i in range(200)]
-    a, b = seg.heldout_split(stems), seg.heldout_split(list(stems))
-    assert np.array_equal(a, b)
-    assert 0.05 < a.mean() < 0.3
+def test_split_is_fixed_by_stem_with_a_subset_kept_for_test(tmp_path: Path) -> None:
+    stems = [f"{i:05d}" for i in range(100)]
+    a = data.make_split(stems, test_first=["00003", "00097"])
+    assert a == data.make_split(list(reversed(stems)), test_first=["00097", "00003"])
+    assert len(a["test"]) == 20 and len(a["train"]) == 80
+    assert set(a["test"]) | set(a["train"]) == set(stems) and not set(a["test"]) & set(a["train"])
+    assert {"00003", "00097"} <= set(a["test"])
+    path = tmp_path / "split.json"
+    path.write_text(json.dumps(a))
+    assert data.read_split(path, "test") == a["test"]
+    with pytest.raises(ValueError, match="split.json"):
+        data.read_split(path, "validation")
+
+
+def test_render_cache_reuses_chunks(tmp_path: Path) -> None:
+    rgb, mask = data.cached_renders(tmp_path, 5, 3)
+    assert rgb.shape == (3, 128, 128, 3) and mask.shape == (3, 128, 128)
+    assert data.chunk_path(tmp_path, 5, 0, 3).is_file()
+    again = data.cached_renders(tmp_path, 5, 3)
+    assert np.array_equal(again[0], rgb) and np.array_equal(again[1], mask)
+    assert np.array_equal(data.render_chunk(5, 1, 1)[0][0], rgb[1])  # frame i is itself
 
 
 def test_augment_keeps_mask_aligned_and_changes_appearance() -> None:
@@ -104,60 +143,85 @@ def test_augment_keeps_mask_aligned_and_changes_appearance() -> None:
     assert float((x - rgb).abs().mean()) > 0.02
 
 
-class _Oracle(nn.Module):
-    def __init__(self, masks: np.ndarray, invert: bool = False) -> None:
-        super().__init__()
-        self.masks, self.invert, self.i = masks, invert, 0
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        m = self.masks[self.i:self.i + len(x)]
-        self.i += len(x)
-        return torch.from_numpy(1.0 - m if self.invert else m)
-
-
-def test_evaluate_metrics() -> None:
-    rng = np.random.default_rng(0)
-    mask = (rng.random((5, 1, 128, 128)) > 0.5).astype(np.float32)
-    rgb = np.zeros((5, 3, 128, 128), np.float32)
-    perfect = seg.evaluate(_Oracle(mask), rgb, mask, batch=2)
-    assert perfect["iou"] == 1.0 and perfect["pixel_accuracy"] == 1.0
-    assert perfect["obs_cell_accuracy"] == 1.0 and perfect["images"] == 5
-    wrong = seg.evaluate(_Oracle(mask, invert=True), rgb, mask, batch=2)
-    assert wrong["iou"] == 0.0 and wrong["pixel_accuracy"] == 0.0
+def test_random_crop_warps_image_and_mask_alike() -> None:
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.zeros(32, 3, 128, 128)
+    rgb[:, 2, 64:] = 1.0  # blue lower half ...
+    mask = torch.zeros(32, 1, 128, 128)
+    mask[:, :, 64:] = 1.0  # ... is water
+    x, y = seg.random_crop(rgb, mask, g, p=1.0)
+    assert set(torch.unique(y).tolist()) <= {0.0, 1.0}
+    agree = ((x[:, 2:3] > 0.5) == (y > 0.5)).float().mean()
+    assert float(agree) > 0.98
+    assert not torch.equal(y, mask)
 
 
-def test_render_dataset_matches_masks_and_includes_off_river_views() -> None:
-    rng = np.random.default_rng(0)
-    rgb, mask = seg.render_dataset([5], 6, 0.0, 0.5, rng, desc="test")
-    assert rgb.shape == (6, 3, 128, 128) and mask.shape == (6, 1, 128, 128)
-    on_river = mask.mean()
-    assert on_river > 0.2  # safe poses look at the river
-    _, mask_off = seg.render_dataset([5], 6, 1.0, 0.0, np.random.default_rng(1), desc="test")
-    assert mask_off.mean() < on_river
+def test_mask_metrics_on_hand_made_masks() -> None:
+    true = np.zeros((2, 128, 128), bool)
+    true[0, :64] = True  # top half
+    true[1, :, :64] = True  # left half
+    pred = np.zeros_like(true)
+    pred[:, :, :64] = True  # left half for both
+    m = seg.mask_metrics(pred, true)
+    assert m["pixel_iou"] == pytest.approx((1 / 3 + 1.0) / 2)
+    assert m["patch_iou"] == pytest.approx((1 / 3 + 1.0) / 2)
+    assert m["images"] == 2
+    assert seg.mask_metrics(np.zeros((1, 128, 128), bool), np.zeros((1, 128, 128), bool))[
+        "pixel_iou"] == 1.0
 
 
-def test_cli_trains_from_a_folder(tmp_path: Path) -> None:
-    _write_pairs(tmp_path / "data", 40, np.random.default_rng(1))
-    out = tmp_path / "seg"
-    r = subprocess.run(
-        [sys.executable, "-m", "cade.export.cli", "segmenter", "--data", str(tmp_path / "data"),
-         "--out", str(out), "--epochs", "12", "--batch-size", "8", "--width", "4",
-         "--lr", "0.01"],
-        capture_output=True, text=True, timeout=300)
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cade.export.cli", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_cli_trains_fine_tunes_and_the_bundle_records_the_real_data(tmp_path: Path) -> None:
+    _write_pairs(tmp_path / "data", 30, np.random.default_rng(1))
+    common = ["--data", str(tmp_path / "data"), "--batch-size", "8", "--width", "4",
+              "--lr", "0.01", "--render-cache", str(tmp_path / "cache"), "--log-every", "20",
+              "--data-source", "hand-made bands", "--data-terms", "test data"]
+    # real data only (no renders)
+    r = _cli("segmenter", "--out", str(tmp_path / "real"), "--renders", "0", "--steps", "60",
+             "--checkpoint-every", "30", *common)
     assert r.returncode == 0, r.stderr[-2000:]
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["source"].startswith("folder data")
-    assert metrics["heldout"]["images"] + metrics["train_images"] == 40
-    assert metrics["heldout"]["iou"] > 0.6, metrics["heldout"]
-    check_signature("segmenter", make_session(out / "segmenter.onnx"))
-    assert (out / "preview.png").is_file() and (out / "segmenter.pt").is_file()
-    model, saved = seg.load_checkpoint(out / "segmenter.pt")
-    assert model.width == 4 and saved["heldout"] == metrics["heldout"]
+    metrics = json.loads((tmp_path / "real" / "metrics.json").read_text())
+    split = json.loads((tmp_path / "real" / "split.json").read_text())
+    assert len(split["test"]) == 6 and len(split["train"]) == 24
+    assert metrics["real_test"]["images"] == 6
+    assert metrics["real_test"]["pixel_iou"] > 0.6, metrics["real_test"]
+    assert metrics["trained_on"]["real"]["source"] == "hand-made bands"
+    assert "renders" not in metrics["trained_on"]
+    assert "step 60/60 loss" in (tmp_path / "real" / "train.log").read_text()
+    check_signature("segmenter", make_session(tmp_path / "real" / "segmenter.onnx"))
+    # fine-tuning it with renders mixed in, from its checkpoint, with the split file
+    r = _cli("segmenter", "--out", str(tmp_path / "ft"), "--init",
+             str(tmp_path / "real" / "segmenter.pt"), "--split",
+             str(tmp_path / "real" / "split.json"), "--renders", "6", "--heldout-renders", "4",
+             "--steps", "20", "--real-fraction", "0.75", *common)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ft = json.loads((tmp_path / "ft" / "metrics.json").read_text())
+    assert ft["trained_on"]["renders"]["frames"] == 6
+    assert ft["trained_on"]["init"] == "segmenter.pt"
+    assert ft["trained_on"]["real"]["split"] == "split.json"
+    assert ft["heldout_renders"]["images"] == 4 and ft["real_test"]["images"] == 6
+    model, saved = seg.load_checkpoint(tmp_path / "ft" / "segmenter.pt")
+    assert model.width == 4 and saved["trained_on"] == ft["trained_on"]
+    # into a bundle: the manifest says what the segmenter was trained on
+    make_bundle(tmp_path / "bundle")
+    r = _cli("set-segmenter", str(tmp_path / "bundle"), "--segmenter-checkpoint",
+             str(tmp_path / "ft" / "segmenter.pt"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    spec = load_bundle(tmp_path / "bundle").manifest.segmenter
+    assert spec.trained_on["real"]["source"] == "hand-made bands"
+    assert spec.trained_on["real"]["terms"] == "test data"
+    assert spec.trained_on["heldout_iou_measured_on"] == "real_test"
+    assert spec.heldout_iou == pytest.approx(ft["real_test"]["pixel_iou"])
+    r = _cli("bundle", "--help")
+    assert "--segmenter-checkpoint" in r.stdout
 
 
 def test_cli_bad_folder_is_one_line_error(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "cade.export.cli", "segmenter", "--data",
-                        str(tmp_path), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
+    r = _cli("segmenter", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--renders", "0")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "images/" in r.stderr and r.stderr.strip().count("\n") == 0

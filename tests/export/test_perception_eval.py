@@ -1,0 +1,91 @@
+"""``cade-export perception``: IoU and baselines on hand-made masks, decision agreement, the
+written table and picture, and one-line errors for bad folders."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.runtime.bundle_factory import realistic_bundle
+
+BLUE, RED = (0, 0, 255), (255, 0, 0)  # RGB; the test segmenter calls blue water
+
+
+def _pair(root: Path, stem: str, image_left_blue: bool, mask: np.ndarray) -> None:
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "masks").mkdir(exist_ok=True)
+    img = np.zeros((128, 128, 3), np.uint8)
+    img[:] = RED
+    if image_left_blue:
+        img[:, :64] = BLUE
+    cv2.imwrite(str(root / "images" / f"{stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(root / "masks" / f"{stem}.png"), mask.astype(np.uint8) * 255)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cade.export.cli", "perception", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_iou_baselines_and_agreement_on_hand_made_masks(tmp_path: Path) -> None:
+    bundle = realistic_bundle(tmp_path / "bundle")
+    top, left = np.zeros((128, 128), bool), np.zeros((128, 128), bool)
+    top[:64] = True
+    left[:, :64] = True
+    data = tmp_path / "data"
+    _pair(data, "a", True, top)  # predicted left half, truth top half: IoU 1/3
+    _pair(data, "b", True, left)  # predicted = truth: IoU 1
+    (tmp_path / "only_b.txt").write_text("# a subset\nb\n")
+    r = _cli(str(bundle), "--data", str(data), "--out", str(tmp_path / "out"), "--subset",
+             f"b-only={tmp_path / 'only_b.txt'}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads((tmp_path / "out" / "summary.json").read_text())["rows"]
+    s = rows["all"]
+    assert s["images"] == 2
+    assert s["pixel_iou"] == pytest.approx((1 / 3 + 1) / 2)
+    assert s["patch_iou"] == pytest.approx((1 / 3 + 1) / 2)
+    assert s["lower_half_pixel_iou"] == pytest.approx((0 + 1 / 3) / 2)
+    assert s["all_water_pixel_iou"] == pytest.approx(0.5)
+    b = rows["b-only (all)"]
+    assert b["images"] == 1 and b["pixel_iou"] == 1.0 and b["action_agrees"] == 1.0
+    per_image = (tmp_path / "out" / "per_image.csv").read_text().splitlines()
+    assert per_image[0].startswith("stem,pixel_iou,patch_iou") and len(per_image) == 3
+    assert "| all | 2 | 0.667 | 0.667 |" in (tmp_path / "out" / "summary.md").read_text()
+    strips = cv2.imread(str(tmp_path / "out" / "strips.png"))
+    assert strips.shape[0] == 128 and strips.shape[1] >= 2 * 3 * 128
+    # only the test part of a split
+    (tmp_path / "split.json").write_text(json.dumps({"train": ["a"], "test": ["b"]}))
+    r = _cli(str(bundle), "--data", str(data), "--out", str(tmp_path / "out2"), "--split",
+             str(tmp_path / "split.json"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads((tmp_path / "out2" / "summary.json").read_text())["rows"]
+    assert rows["test split"]["images"] == 1 and rows["test split"]["pixel_iou"] == 1.0
+
+
+@pytest.mark.parametrize("problem", ["missing partner", "wrong size", "not binary"])
+def test_bad_folders_are_one_line_errors_naming_the_file(tmp_path: Path, problem: str) -> None:
+    bundle = realistic_bundle(tmp_path / "bundle")
+    data = tmp_path / "data"
+    mask = np.zeros((128, 128), np.uint8)
+    _pair(data, "a", True, mask > 0)
+    if problem == "missing partner":
+        (data / "masks" / "a.png").rename(data / "masks" / "z.png")
+        name = "a.png"
+    elif problem == "wrong size":
+        cv2.imwrite(str(data / "masks" / "a.png"), np.zeros((64, 128), np.uint8))
+        name = "a.png"
+    else:
+        mask[3, 3] = 77
+        cv2.imwrite(str(data / "masks" / "a.png"), mask)
+        name = "a.png"
+    r = _cli(str(bundle), "--data", str(data), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2, r.stderr
+    last = r.stderr.strip().splitlines()[-1]  # (after the progress bar, if it had started)
+    assert "Traceback" not in r.stderr and last.startswith("cade-export perception: error: ")
+    assert name in last
