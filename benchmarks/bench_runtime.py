@@ -3,9 +3,11 @@
     python benchmarks/bench_runtime.py [--bundle DIR] [--offsets-only] [--frames 600]
 
 Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (decode
-excluded), per frame. Throughput runs the real ``cade-runtime --video`` on a generated 720x480
+excluded), per frame; the segmenter alone (onnxruntime on a 128x128 frame) is timed too.
+Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
-Budgets (DESIGN §7): p99 <= 10 ms with the segmenter; >= 100 frames/s at 720x480.
+Budgets (DESIGN §7): p99 <= 10 ms with the segmenter, the segmenter itself <= 5 ms;
+>= 100 frames/s at 720x480.
 CPU time (this thread) is printed next to wall time: on a shared, loaded machine the wall
 figures include time spent descheduled. For the video runs the process CPU time per frame (all
 threads: decode, decisions, annotation, encoding) and the main thread's share are printed too:
@@ -25,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +37,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_shield import open_bundle  # noqa: E402
 
 from cade.cli.runtime import main as cli_main  # noqa: E402
+from cade.contract import MASK_SIZE  # noqa: E402
 from cade.runtime.loop import DecisionLoop  # noqa: E402
 from cade.runtime.models import Policy, Segmenter, shield_models  # noqa: E402
 from cade.runtime.perception import Perception  # noqa: E402
@@ -55,6 +59,8 @@ def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[flo
 
 LATENCY_BUDGET_MS = 10.0
 """Frame-to-waypoint p99 budget with the segmenter (DESIGN §7)."""
+SEGMENTER_BUDGET_MS = 5.0
+"""Segmenter-alone p99 budget."""
 THROUGHPUT_BUDGET_FPS = 100.0
 """Open-loop video throughput budget at 720x480 (DESIGN §7)."""
 
@@ -100,6 +106,16 @@ def main() -> None:
         print(f"  perception {pct([x['perception'] for x in lat])}")
         print(f"  policy     {pct([x['policy'] for x in lat])}")
         print(f"  shield     {pct([x['shield'] for x in lat])}")
+        seg = Segmenter(bundle)
+        seg_ms = []
+        for f in frames:
+            small = cv2.resize(f.rgb, (MASK_SIZE, MASK_SIZE), interpolation=cv2.INTER_AREA)
+            t0 = time.perf_counter()
+            seg(small)
+            seg_ms.append((time.perf_counter() - t0) * 1e3)
+        p99 = np.percentile(seg_ms[len(seg_ms) // 20:], 99)
+        print(f"segmenter alone   {pct(seg_ms)}  ({p99 / SEGMENTER_BUDGET_MS:.2f}x the "
+              f"{SEGMENTER_BUDGET_MS:g} ms budget)")
     masks = [Frame(f.id, f.t_capture, None, mask=(f.rgb[..., 2] > 150)) for f in frames]
     loop = DecisionLoop(Perception(None), Policy(bundle), shield, steps)
     lat, cpu = timed(loop, masks)

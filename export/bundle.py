@@ -504,7 +504,9 @@ def segmenter_spec(metrics: dict[str, Any]) -> mf.SegmenterSpec:
         if iou is not None:
             trained_on = {**(trained_on or {}), "heldout_iou_measured_on": name}
             return mf.SegmenterSpec(resize="area", heldout_iou=float(iou), trained_on=trained_on)
-    return mf.SegmenterSpec(resize="area", heldout_iou=None, trained_on=trained_on)
+    iou = (metrics.get("heldout") or {}).get("iou")  # metrics of older segmenter runs
+    return mf.SegmenterSpec(resize="area", heldout_iou=None if iou is None else float(iou),
+                            trained_on=trained_on)
 
 
 # --- export ----------------------------------------------------------------------------------

@@ -4,6 +4,8 @@ Sub-commands:
 
 * ``video``: the scripted follower flies a RiverFollow river; writes the camera's RGB
   video (mp4, codec ``mp4v``), optionally the matching water-mask video and a map.
+* ``scene-video``: a drone flight along a realistic river scene (``cade.sim.river.scene``),
+  the sample video's source; optionally the exact water-mask video.
 
 Add a sub-command by writing ``add_<name>_parser(subparsers)`` that registers its
 arguments and ``set_defaults(func=...)``, and listing it in :data:`SUBCOMMANDS`. A
@@ -152,10 +154,67 @@ def run_video(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- scene-video -----------------------------------------------------------------------------
+
+
+def add_scene_video_parser(sub: argparse._SubParsersAction) -> None:
+    from cade.sim.river import scene_video as sv
+
+    p = sub.add_parser(
+        "scene-video",
+        help="fly along a realistic river scene and write the camera video",
+        description="A forward-looking drone flight along a realistic, randomised river "
+        "scene (wide brown river, tree-lined banks, a truss bridge flown over); writes the RGB "
+        "video and optionally the exact water-mask video.",
+    )
+    p.add_argument("--seed", type=int, default=sv.SAMPLE_SEED,
+                   help=f"scene seed (default {sv.SAMPLE_SEED})")
+    p.add_argument("--size", type=parse_size, default=(720, 480), help="WxH (default 720x480)")
+    p.add_argument("--render-scale", type=positive(float), default=0.5,
+                   help="render at this fraction of --size, then upscale (default 0.5)")
+    p.add_argument("--fps", type=positive(float), default=15.0, help="frame rate (default 15)")
+    p.add_argument("--frames", type=positive(int), default=225, help="frames (default 225)")
+    p.add_argument("--altitude", type=positive(float), default=32.0,
+                   help="altitude over the water in m (default 32)")
+    p.add_argument("--pitch", type=float, default=22.0, help="camera pitch in degrees "
+                   "(default 22)")
+    p.add_argument("--hfov", type=positive(float), default=84.0,
+                   help="horizontal field of view in degrees (default 84)")
+    p.add_argument("--bitrate", type=positive(int), default=1200,
+                   help="target bit rate in kbit/s (default 1200)")
+    p.add_argument("--out", type=Path, required=True, help="RGB video (.mp4)")
+    p.add_argument("--mask-out", type=Path, help="also write the water-mask video (.mp4)")
+    p.set_defaults(func=run_scene_video)
+
+
+def run_scene_video(args: argparse.Namespace) -> int:
+    from cade.sim.river.scene_video import flight_frames
+
+    if args.seed < 0:
+        raise CliError(f"--seed must be a non-negative integer, got {args.seed}")
+    writers = [_open_writer(args.out, args.fps, args.size, args.bitrate)]
+    if args.mask_out is not None:
+        writers.append(_open_writer(args.mask_out, args.fps, args.size, args.bitrate))
+    frames = flight_frames(args.seed, args.size, args.frames, args.fps, args.altitude,
+                           args.pitch, args.hfov, args.render_scale)
+    try:
+        for rgb, mask in tqdm(frames, total=args.frames, desc="scene video", unit="frame",
+                              file=sys.stderr):
+            writers[0].write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if len(writers) > 1:
+                writers[1].write(np.repeat(mask[:, :, None].astype(np.uint8) * 255, 3, axis=2))
+    finally:
+        for w in writers:
+            w.release()
+    print(f"wrote {args.frames} frames ({args.frames / args.fps:.1f} s) to {args.out}")
+    return 0
+
+
 # --- entry point -------------------------------------------------------------------------------
 
 SUBCOMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     add_video_parser,
+    add_scene_video_parser,
     sitl_publish.add_parser,
     sitl_camera.add_parser,
     sitl_vehicle.add_parser,

@@ -14,6 +14,7 @@ import torch
 
 from cade.contract import patchify
 from cade.export import segmenter as seg
+from cade.export.segmenter_data import render_chunk
 from cade.runtime.bundle import load_bundle
 from cade.runtime.bundle_check import check_bundle
 
@@ -28,7 +29,11 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
     if m.interim.is_interim:
         assert "behaviour cloning" in m.interim.note
     assert m.segmenter is not None and m.segmenter.heldout_iou is not None
-    assert m.segmenter.heldout_iou > 0.8
+    trained_on = m.segmenter.trained_on
+    assert trained_on is not None and trained_on["renders"]["frames"] > 1000
+    if "real" in trained_on:  # real data names its source and terms
+        assert trained_on["real"]["source"] != "not stated"
+        assert trained_on["real"]["terms"] != "not stated"
     assert m.action.step_sizes.block_backward is True
     report = check_bundle(DEFAULT)  # replays the recorded torch outputs (check.npz)
     assert report.ok, report.text()
@@ -38,14 +43,13 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
 
 def test_shipped_segmenter_finds_water_in_unseen_renders() -> None:
     sess = load_bundle(DEFAULT).sessions["segmenter"]
-    rng = np.random.default_rng(7)
-    rgb, mask = seg.render_dataset([seg.HELDOUT_SEED_BASE + 500 + i for i in range(3)], 4,
-                                   0.25, 0.5, rng, desc="test")
-    prob = sess.run(None, {"rgb": rgb})[0]
-    pred, true = prob > 0.5, mask > 0.5
+    rgb, mask = render_chunk(4, 0, 12)  # a render set no segmenter trains on
+    x = np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+    prob = sess.run(None, {"rgb": x})[0]
+    pred, true = prob[:, 0] > 0.5, mask > 0
     iou = np.sum(pred & true) / max(1, np.sum(pred | true))
     assert iou > 0.8
-    cells = np.mean(patchify(pred[:, 0]) == patchify(true[:, 0]))
+    cells = np.mean(patchify(pred) == patchify(true))
     assert cells > 0.9
 
 
