@@ -68,8 +68,14 @@ def _jitter(rng: np.random.Generator, rgb: tuple[float, float, float], amount: f
 
 
 WATER_PALETTE = ((112, 92, 62), (132, 112, 80), (62, 80, 52), (86, 102, 116), (48, 56, 56),
-                 (58, 92, 96), (150, 140, 118))
-"""Water body colours: brown, light mud, green, grey-blue, dark, teal, silty grey."""
+                 (58, 92, 96), (150, 140, 118), (168, 170, 166), (150, 128, 95), (40, 100, 90),
+                 (40, 60, 90))
+"""Water body colours: brown, light mud, green, grey-blue, dark, teal, silty grey, silver,
+light-brown flood water, green-teal, dark blue."""
+NO_BANK_FRACTION = 0.35
+"""Fraction of scenes whose vegetation reaches the water (no sand/mud strip)."""
+BANK_VIEW_FRACTION = 0.2
+"""Fraction of views from beside the river (over the bank, looking along or across it)."""
 BANK_PALETTE = ((176, 156, 118), (116, 98, 76), (142, 136, 126), (96, 84, 70))
 """Sand, mud, gravel, wet mud."""
 GRASS_PALETTE = ((92, 122, 56), (150, 142, 88), (62, 88, 42), (118, 132, 70))
@@ -219,7 +225,8 @@ class Scene:
             meander=meander,
             width_wave=(float(rng.uniform(0, 0.35)), float(2 * math.pi / (w * rng.uniform(5, 20))),
                         float(rng.uniform(0, 2 * math.pi))),
-            bank_width_m=float(w * rng.uniform(0.0, 0.35)),
+            bank_width_m=0.0 if rng.random() < NO_BANK_FRACTION else float(
+                w * rng.uniform(0.0, 0.35)),
             sandbar_threshold=float(rng.uniform(0.62, 1.0)),
             canopy_height_m=float(rng.uniform(6.0, 25.0) * (0.6 + 0.4 * min(w / 30, 2.0))),
             canopy_threshold=float(rng.uniform(0.45, 0.75) if tree_lined
@@ -232,7 +239,8 @@ class Scene:
             hill_amplitude_deg=float(rng.uniform(0.0, 3.0)),
             noise_offset=(float(rng.uniform(0, NOISE_TILE)), float(rng.uniform(0, NOISE_TILE))),
             water_rgb=tuple(water),
-            reflectivity=float(rng.uniform(0.05, 0.6)),
+            reflectivity=float(rng.uniform(0.05, 0.6) if rng.random() < 0.75
+                               else rng.uniform(0.6, 0.9)),
             ripple=float(rng.uniform(0.0, 0.12)),
             bank_rgb=pick(BANK_PALETTE),
             grass_rgb=pick(GRASS_PALETTE),
@@ -363,6 +371,11 @@ class View:
                                    ALTITUDE_PER_HALF_WIDTH[1] * (0.3 if low else 1.0)), 1.2)
         centre = float(scene.centre(np.array([x]))[0])
         y = centre + w * rng.uniform(-1.1, 1.1)
+        if rng.random() < BANK_VIEW_FRACTION:  # from beside the river, turned towards it
+            side = rng.choice([-1.0, 1.0])
+            y = centre + side * w * rng.uniform(1.0, 2.0)
+            rel_yaw = -side * rng.uniform(0.0, math.radians(70.0)) + (
+                math.pi if rng.random() < 0.5 else 0.0) * side
         if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:
             y = centre + 0.8 * (y - centre)  # not inside a tree: over the water's edge
             if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:
@@ -631,7 +644,8 @@ def _surface_rgb(scene: Scene, label: np.ndarray, p: np.ndarray, extra: np.ndarr
             crown = _detail(nz, 0, x[canopy], y[canopy], scene.canopy_cell_m, off,
                             footprint[canopy])
             tex = (0.5 + 0.9 * crown * (0.35 + 0.65 * rel)) * (0.8 + 0.4 * fine[canopy])
-            rgb[canopy] = np.array(scene.tree_rgb, np.float32) * tex[:, None]
+            rgb[canopy] = (np.array(scene.tree_rgb, np.float32) * tex[:, None]
+                           * _crown_light(scene, x[canopy], y[canopy])[:, None])
     hill = label == HILL
     if hill.any():
         rgb[hill] = np.array(scene.tree_rgb, np.float32) * 1.2
@@ -646,6 +660,17 @@ def _surface_rgb(scene: Scene, label: np.ndarray, p: np.ndarray, extra: np.ndarr
         under = (p[bridge, 2] < b.deck_bottom_m + 0.05) & ~steel
         rgb[np.flatnonzero(bridge)[under]] *= 0.55
     return rgb
+
+
+def _crown_light(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sun light on the crowns: brighter where the crown noise rises towards the sun (the
+    sun-facing side of each crown), darker on the far side; cheap (two noise samples)."""
+    sun = _sun(scene)
+    d = scene.canopy_cell_m * 0.7
+    nz = _noise()
+    here = nz.sample(0, x, y, scene.canopy_cell_m, scene.noise_offset)
+    back = nz.sample(0, x - sun[0] * d, y - sun[1] * d, scene.canopy_cell_m, scene.noise_offset)
+    return np.clip(0.85 + 6.0 * (here - back), 0.4, 1.5).astype(np.float32)
 
 
 def _shadow(scene: Scene, p: np.ndarray) -> np.ndarray:
