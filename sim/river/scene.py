@@ -670,7 +670,7 @@ def _crown_light(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     nz = _noise()
     here = nz.sample(0, x, y, scene.canopy_cell_m, scene.noise_offset)
     back = nz.sample(0, x - sun[0] * d, y - sun[1] * d, scene.canopy_cell_m, scene.noise_offset)
-    return np.clip(0.85 + 6.0 * (here - back), 0.4, 1.5).astype(np.float32)
+    return np.clip(0.9 + 3.0 * (here - back), 0.6, 1.3).astype(np.float32)
 
 
 def _shadow(scene: Scene, p: np.ndarray) -> np.ndarray:
