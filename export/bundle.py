@@ -514,11 +514,14 @@ def segmenter_spec(metrics: dict[str, Any]) -> mf.SegmenterSpec:
 
 @dataclass
 class SegmenterSource:
-    """Where the bundle's segmenter comes from: a checkpoint (parity recorded) or an ONNX file
-    (copied; its ``metrics.json`` sibling, if present, gives the IoU)."""
+    """Where the bundle's segmenter comes from: a checkpoint (parity recorded), an ONNX file
+    (copied; its ``metrics.json`` sibling, if present, gives the IoU and provenance), or
+    another bundle (:func:`replace_segmenter` only: its segmenter, manifest section and
+    recorded check entries)."""
 
     checkpoint: Path | None = None
     onnx: Path | None = None
+    bundle: Path | None = None
 
 
 def export_bundle(
@@ -618,12 +621,15 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
     and the bundle checked (``RuntimeError`` if the check fails)."""
     out = Path(bundle_dir)
     bundle = rb.load_bundle(out)
-    with tempfile.TemporaryDirectory(prefix="cade-seg-") as tmp:
-        seg_spec, seg_recorded = _add_segmenter(segmenter, Path(tmp))
-        files: dict[str, bytes | str | Path] = {
-            name: (out / name).read_bytes() for name in bundle.manifest.files
-            if name not in (rb.CHECK_NAME, "segmenter.onnx")}
-        files["segmenter.onnx"] = (Path(tmp) / "segmenter.onnx").read_bytes()
+    files: dict[str, bytes | str | Path] = {
+        name: (out / name).read_bytes() for name in bundle.manifest.files
+        if name not in (rb.CHECK_NAME, "segmenter.onnx")}
+    if segmenter.bundle is not None:
+        seg_spec, seg_recorded, files["segmenter.onnx"] = _bundle_segmenter(segmenter.bundle)
+    else:
+        with tempfile.TemporaryDirectory(prefix="cade-seg-") as tmp:
+            seg_spec, seg_recorded = _add_segmenter(segmenter, Path(tmp))
+            files["segmenter.onnx"] = (Path(tmp) / "segmenter.onnx").read_bytes()
     if rb.CHECK_NAME in bundle.manifest.files:
         with np.load(out / rb.CHECK_NAME) as z:
             recorded = {k: z[k] for k in z.files if not k.startswith("segmenter/")}
@@ -637,6 +643,18 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
     if not report.ok:
         raise RuntimeError("bundle with the new segmenter fails its check:\n" + report.text())
     return out
+
+
+def _bundle_segmenter(path: Path) -> tuple[rb.SegmenterSpec, dict[str, np.ndarray], bytes]:
+    """Another bundle's segmenter: its manifest section, recorded check entries and ONNX."""
+    src = rb.load_bundle(path)
+    if not src.has_segmenter or src.manifest.segmenter is None:
+        raise ValueError(f"{path}: bundle has no segmenter")
+    recorded: dict[str, np.ndarray] = {}
+    if rb.CHECK_NAME in src.manifest.files:
+        with np.load(src.root / rb.CHECK_NAME) as z:
+            recorded = {k: z[k] for k in z.files if k.startswith("segmenter/")}
+    return src.manifest.segmenter, recorded, (src.root / "segmenter.onnx").read_bytes()
 
 
 def _segmenter_frames() -> np.ndarray:

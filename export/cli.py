@@ -6,7 +6,8 @@ Sub-commands::
                        SEG.pt] [--archive] [--interim-note TEXT] [shield options]
     cade-export segmenter [--out runs/segmenter] [--data DIR --split FILE] [--init SEG.pt]
                           [training options]
-    cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx)
+    cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx |
+                              --from-bundle OTHER)
     cade-export perception BUNDLE --data DIR --out OUT [--split FILE --part test]
                            [--subset NAME=STEMS.txt ...]
     cade-export default-bundle [--out runtime/bundles/default] [--checkpoint CKPT] ...
@@ -109,6 +110,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     "if any, gives the IoU and what it was trained on)")
     rs.add_argument("--segmenter-checkpoint", type=Path,
                     help="segmenter.pt (cade-export segmenter), parity recorded")
+    rs.add_argument("--from-bundle", type=Path, help="another bundle whose segmenter (with its "
+                    "manifest section: IoU, what it was trained on) to take")
 
     e = sub.add_parser("perception", help="evaluate a bundle's segmenter (and the policy's "
                        "decisions) on an image/mask folder")
@@ -177,7 +180,7 @@ def _cmd_set_segmenter(ns: argparse.Namespace) -> int:
     from cade.export.bundle import SegmenterSource, replace_segmenter
 
     path = replace_segmenter(ns.bundle, SegmenterSource(checkpoint=ns.segmenter_checkpoint,
-                                                        onnx=ns.segmenter))
+                                                        onnx=ns.segmenter, bundle=ns.from_bundle))
     print(f"wrote the segmenter into {path} (bundle check: ok)")
     return 0
 

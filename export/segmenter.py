@@ -394,7 +394,7 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
         loss.backward()
         opt.step()
         sched.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         if step % args.log_every == 0 or step == args.steps:
             rate = step / (time.perf_counter() - t_train)
             log(f"step {step}/{args.steps} loss {np.mean(losses[-args.log_every:]):.4f} "

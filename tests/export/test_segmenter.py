@@ -225,3 +225,24 @@ def test_cli_bad_folder_is_one_line_error(tmp_path: Path) -> None:
     r = _cli("segmenter", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--renders", "0")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "images/" in r.stderr and r.stderr.strip().count("\n") == 0
+
+
+def test_set_segmenter_records_provenance_and_moves_between_bundles(tmp_path: Path) -> None:
+    from cade.export.bundle import SegmenterSource, replace_segmenter
+
+    trained_on = {"renders": {"frames": 10}, "real": {"source": "somebody's flights",
+                                                      "terms": "CC-BY-4.0"}}
+    seg.save_checkpoint(seg.TinyUNet(2).eval(),
+                        {"trained_on": trained_on, "real_test": {"pixel_iou": 0.61}},
+                        tmp_path / "segmenter.pt")
+    a = make_bundle(tmp_path / "a")
+    replace_segmenter(a, SegmenterSource(checkpoint=tmp_path / "segmenter.pt"))
+    spec = load_bundle(a).manifest.segmenter
+    assert spec.heldout_iou == pytest.approx(0.61)
+    assert spec.trained_on == {**trained_on, "heldout_iou_measured_on": "real_test"}
+    # a bundle without a segmenter takes a's, with its manifest section
+    b = make_bundle(tmp_path / "b", segmenter=False)
+    replace_segmenter(b, SegmenterSource(bundle=a))
+    loaded = load_bundle(b)
+    assert loaded.has_segmenter and loaded.manifest.segmenter == spec
+    assert (b / "segmenter.onnx").read_bytes() == (a / "segmenter.onnx").read_bytes()
