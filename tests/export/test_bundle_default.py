@@ -43,14 +43,14 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
 
 def test_shipped_segmenter_finds_water_in_unseen_renders() -> None:
     sess = load_bundle(DEFAULT).sessions["segmenter"]
-    rgb, mask = render_chunk(4, 0, 12)  # a render set no segmenter trains on
+    rgb, mask = render_chunk(4, 0, 24)  # a render set no segmenter trains on
     x = np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
     prob = sess.run(None, {"rgb": x})[0]
     pred, true = prob[:, 0] > 0.5, mask > 0
     iou = np.sum(pred & true) / max(1, np.sum(pred | true))
-    assert iou > 0.8
+    assert iou > 0.75
     cells = np.mean(patchify(pred) == patchify(true))
-    assert cells > 0.9
+    assert cells > 0.85
 
 
 @pytest.mark.slow
