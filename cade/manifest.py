@@ -22,7 +22,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import fields
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 from pydantic import (
     BaseModel,
@@ -93,13 +93,15 @@ class ManifestError(BundleError):
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+    absent_ok: ClassVar[tuple[str, ...]] = ()
+    """Keys added later: a file written before them may leave them out (their default)."""
 
     @model_validator(mode="before")
     @classmethod
     def _complete(cls, data: Any, info: ValidationInfo) -> Any:
         """A parsed file must spell out every key (defaults are for code building one)."""
         if isinstance(data, dict) and (info.context or {}).get("complete"):
-            missing = [k for k in cls.model_fields if k not in data]
+            missing = [k for k in cls.model_fields if k not in data and k not in cls.absent_ok]
             if missing:
                 raise PydanticCustomError("missing_key", "missing key '{key}'",
                                           {"key": missing[0]})
@@ -231,6 +233,7 @@ class SegmenterSpec(_Section):
     trained_on: Annotated[dict[str, Any], Field(max_length=32)] | None = None
     """What the segmenter was trained on (renders; real data with its source and terms) and
     where ``heldout_iou`` was measured (``cade-export segmenter``); None when not recorded."""
+    absent_ok: ClassVar[tuple[str, ...]] = ("trained_on",)
 
     @field_validator("input_size")
     @classmethod
