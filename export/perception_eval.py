@@ -30,10 +30,10 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from cade.contract import MASK_SIZE, NOOP, patchify
 from cade.export import segmenter_data as data
+from cade.progress import progress
 from cade.runtime.bundle import Bundle, load_bundle
 from cade.runtime.models import Policy, Segmenter
 from cade.runtime.perception import Perception
@@ -116,7 +116,7 @@ def evaluate_folder(bundle: Bundle, directory: str | Path, stems: list[str] | No
                                  "in the folder")
         pairs = [by_stem[s] for s in stems]
     results = []
-    for stem, ip, mp in tqdm(pairs, desc="evaluate", unit="img", mininterval=10):
+    for stem, ip, mp in progress(pairs, desc="evaluate", unit="img"):
         rgb, water = data.read_pair(ip, mp)
         results.append(evaluate_image(stem, rgb, water, seg, gt, policy))
     return results

@@ -21,9 +21,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from cade.contract import MASK_SIZE
+from cade.progress import progress
 from cade.sim.river.scene import render_sample
 
 CHUNK = 500
@@ -60,7 +60,7 @@ def cached_renders(cache: str | Path, seed: int, count: int, desc: str = "render
     rgbs, masks = [], []
     t0 = time.perf_counter()
     rendered = 0
-    for c in tqdm(range(n_chunks), desc=desc, unit="chunk", mininterval=10):
+    for c in progress(range(n_chunks), desc=desc, unit="chunk"):
         n = min(CHUNK, count - c * CHUNK)
         path = chunk_path(cache, seed, c * CHUNK, n)
         full = chunk_path(cache, seed, c * CHUNK)
@@ -144,7 +144,7 @@ def load_folder(directory: str | Path, stems: list[str] | None = None, size: int
                              "folder does not have")
         pairs = [by_stem[s] for s in stems]
     out_stems, rgbs, masks = [], [], []
-    for stem, ip, mp in tqdm(pairs, desc=desc, unit="img", mininterval=10):
+    for stem, ip, mp in progress(pairs, desc=desc, unit="img"):
         rgb, water = read_pair(ip, mp)
         rgbs.append(cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA))
         masks.append(resize_mask(water, size))

@@ -198,8 +198,8 @@ def run_scene_video(args: argparse.Namespace) -> int:
     frames = flight_frames(args.seed, args.size, args.frames, args.fps, args.altitude,
                            args.pitch, args.hfov, args.render_scale)
     try:
-        for rgb, mask in tqdm(frames, total=args.frames, desc="scene video", unit="frame",
-                              file=sys.stderr):
+        for rgb, mask in progress(frames, total=args.frames, desc="scene video", unit="frame",
+                                  file=sys.stderr):
             writers[0].write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if len(writers) > 1:
                 writers[1].write(np.repeat(mask[:, :, None].astype(np.uint8) * 255, 3, axis=2))
