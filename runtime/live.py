@@ -406,11 +406,13 @@ class LiveRunner:
 
     def _fly(self, now: float, frame: Any, frame_new: bool, faults: set[Fault]) -> None:
         c = self.config
-        if self.plan is None or self.plan.epoch != self.send.epoch:
-            self.plan = self._replan(now)  # first tick of the flight, or resumed after a hold
+        fresh = self.plan is None or self.plan.epoch != self.send.epoch
+        if fresh:  # the first tick of the flight, or resumed after a hold: step at once (the
+            self.plan = self._replan(now)  # vehicle may still be braking onto the hold point)
         plan = self.plan
-        new_wp = arrived(plan.leg, now, self.vehicle.telemetry.pose, c.acceptance_m,
-                         c.acceptance_deg) or now - plan.started >= c.waypoint_timeout_s
+        assert plan is not None
+        new_wp = fresh or arrived(plan.leg, now, self.vehicle.telemetry.pose, c.acceptance_m,
+                                  c.acceptance_deg) or now - plan.started >= c.waypoint_timeout_s
         if new_wp or frame_new:
             self._decide(frame, new_wp, now, faults)
         self._stream(now)
@@ -520,6 +522,12 @@ class LiveRunner:
         while not self._stop.is_set():
             if self.flight_state == FlightState.LAND and not v.telemetry.armed:
                 self.request_stop(f"landed by the {self.supervisor.landed_by}")
+                break
+            if self.flight_state == FlightState.LAND and not v.telemetry.connected and \
+                    self.send.landing_commanded():
+                self.error = self.error or ("vehicle link lost: the landing was not confirmed"
+                                            f" ({self.send.land_error or 'no answer'})")
+                self.request_stop("vehicle link lost during the landing")
                 break
             if t_end is not None and self.now() >= t_end:
                 self.request_stop("duration reached")

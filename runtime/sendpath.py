@@ -119,6 +119,11 @@ class SendPath:
             except VehicleError as e:
                 self.land_error = str(e)
 
+    def landing_commanded(self) -> bool:
+        """The landing's commands were sent and answered (or failed)."""
+        t = self._land_thread
+        return t is not None and not t.is_alive()
+
     def wait_landing_command(self, timeout: float) -> None:
         t = self._land_thread
         if t is not None:

@@ -53,6 +53,8 @@ def parser() -> argparse.ArgumentParser:
                    help="policy steps again after this many seconds without arriving")
     p.add_argument("--acceptance", type=positive_float, default=0.6, metavar="M",
                    help="decide the next step when the vehicle is this close to the waypoint")
+    p.add_argument("--acceptance-deg", type=positive_float, default=10.0, metavar="DEG",
+                   help="... and its heading this close to the waypoint's")
     p.add_argument("--max-speed", type=positive_float, default=2.0, metavar="M_S",
                    help="horizontal speed between waypoints (keep below PX4's MPC_XY_VEL_MAX)")
     p.add_argument("--max-climb", type=positive_float, default=1.0, metavar="M_S",
@@ -115,7 +117,7 @@ def main(argv: list[str]) -> int:
         config = LiveConfig(rate_hz=args.rate, altitude_m=args.altitude, duration_s=args.duration,
                             time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
                             land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw,
-                            acceptance_m=args.acceptance,
+                            acceptance_m=args.acceptance, acceptance_deg=args.acceptance_deg,
                             speed=SpeedLimits(args.max_speed, args.max_climb, args.max_yaw_rate))
         wconfig = SupervisorConfig(frame_age_limit_s=args.frame_age_limit,
                                    land_after_s=args.land_after, recover=not args.no_recover)

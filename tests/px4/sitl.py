@@ -145,3 +145,60 @@ def start_px4(tmp: Path, speed: float = SPEED_FACTOR) -> Px4:
                                f"{px4.log[-1500:]}")
         time.sleep(0.1)
     return px4
+
+
+PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+            7: "STABILIZED"}
+PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
+
+
+def px4_mode(custom_mode: int) -> str:
+    """PX4's mode name from a HEARTBEAT's custom mode (``main << 16 | sub << 24``)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = PX4_MAIN.get(main, f"MAIN{main}")
+    return f"{name}.{PX4_AUTO_SUB.get(sub, sub)}" if main == 4 else name
+
+
+class ModeWatcher:
+    """PX4's own flight mode and arming, from its HEARTBEATs on a third MAVLink link (PX4's
+    onboard instance at local port 14280+N, which sends to 14030+N): independent of the
+    runtime's MAVSDK link and the camera's GCS link."""
+
+    def __init__(self, px4: Px4) -> None:
+        import threading
+
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14030 + px4.instance}")
+        self.history: list[tuple[float, str, bool]] = []
+        """(monotonic time, mode, armed) at every change."""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="px4-modes", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if msg is None or msg.autopilot != 12:  # MAV_AUTOPILOT_PX4
+                continue
+            state = (px4_mode(msg.custom_mode), bool(msg.base_mode & 128))
+            if not self.history or self.history[-1][1:] != state:
+                self.history.append((time.monotonic(), *state))
+
+    @property
+    def mode(self) -> str | None:
+        return self.history[-1][1] if self.history else None
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.history) and self.history[-1][2]
+
+    def modes_since(self, t: float) -> list[str]:
+        before = [m for tt, m, _ in self.history if tt <= t][-1:]
+        return before + [m for tt, m, _ in self.history if tt > t]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.conn.close()

@@ -1,0 +1,227 @@
+"""Against real PX4 SITL (SIH quadrotor): the ``cade-runtime`` live CLI, the sim camera on PX4's
+GCS link, PX4's own flight mode watched on a third MAVLink link.
+
+PX4 runs ``SPEED_FACTOR`` times faster than wall time (``PX4_SIM_SPEED_FACTOR``) and the runtime's
+clock with it (``--time-scale``). Skipped, with the reason, when no PX4 launcher is found
+(``$PX4_SIH`` or ``../shared/px4-sitl/run-sih.sh``).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from cade.runtime.record import read_records
+from cade.runtime.zenoh_io import free_tcp_port
+from cade.sim.river.world import RiverWorld
+from tests.px4.sitl import ModeWatcher, Px4, launcher, start_px4
+
+pytestmark = pytest.mark.timeout(240)
+BIN = Path(sys.executable).parent
+DIFFICULTY, SEED = "medium", 2021
+FRAME_AGE_LIMIT_S = 0.5
+TOKEN = "operator-token-0123456789"
+
+
+@pytest.fixture
+def px4(tmp_path: Path) -> Iterator[Px4]:
+    launcher()  # skips with the reason when there is no PX4
+    p = start_px4(tmp_path)
+    try:
+        yield p
+    finally:
+        p.stop()
+
+
+@pytest.fixture
+def modes(px4: Px4) -> Iterator[ModeWatcher]:
+    w = ModeWatcher(px4)
+    try:
+        yield w
+    finally:
+        w.close()
+
+
+class Flight:
+    """``cade-sim camera`` on PX4's GCS link and ``cade-runtime`` on its offboard link."""
+
+    def __init__(self, tmp: Path, px4: Px4, *runtime_args: str) -> None:
+        self.out = tmp / "live"
+        self.px4 = px4
+        zport = free_tcp_port()
+        river = ["--difficulty", DIFFICULTY, "--seed", str(SEED)]
+        yaw = RiverWorld.generate(SEED, DIFFICULTY).start_pose().yaw_deg
+        self.camera = subprocess.Popen(
+            [str(BIN / "cade-sim"), "camera", "--mavlink", px4.gcs_url, *river, "--rate", "20",
+             "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast"],
+            stdout=subprocess.DEVNULL, stderr=(tmp / "camera.log").open("w"))
+        self.runtime = subprocess.Popen(
+            [str(BIN / "cade-runtime"), "--zenoh", "--mavsdk", px4.mavsdk_url, "--connect",
+             f"tcp/127.0.0.1:{zport}", "--listen", "tcp/127.0.0.1:0", "--no-multicast",
+             "--time-scale", f"{px4.speed:g}", "--start-yaw", f"{yaw}", "--out", str(self.out),
+             *runtime_args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.stdout = self.stderr = ""
+
+    def decisions(self) -> list[dict[str, Any]]:
+        rec = self.out / "decisions.jsonl"
+        return [r for r in read_records(rec) if "event" not in r] if rec.exists() else []
+
+    def events(self, kind: str) -> list[dict[str, Any]]:
+        return [r for r in read_records(self.out / "decisions.jsonl") if r.get("event") == kind]
+
+    def wait_decisions(self, n: int, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.decisions()) < n:
+            assert self.runtime.poll() is None, self.finish(0)
+            assert self.px4.alive(), self.px4.log[-2000:]
+            assert time.monotonic() < deadline, f"fewer than {n} decisions in {timeout} s"
+            time.sleep(0.1)
+
+    def finish(self, timeout: float = 60.0) -> int:
+        """Wait for the runtime to exit; stop the camera. The runtime's exit status."""
+        try:
+            self.stdout, self.stderr = self.runtime.communicate(timeout=timeout)
+        finally:
+            if self.runtime.poll() is None:
+                self.runtime.kill()
+                self.stdout, self.stderr = self.runtime.communicate()
+            if self.camera.poll() is None:
+                self.camera.send_signal(signal.SIGTERM)
+                self.camera.wait(timeout=10)
+        return self.runtime.returncode
+
+    def summary(self) -> dict[str, Any]:
+        return json.loads((self.out / "summary.json").read_text())
+
+
+def _wait(pred: Any, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_closed_loop_flight_is_continuous_and_scored(tmp_path: Path, px4: Px4,
+                                                      modes: ModeWatcher) -> None:
+    """40 s (sim) of flight on the medium river 2021, segmenter on RGB, shield on; the end of
+    ``--duration`` leaves PX4 in its own Hold mode."""
+    f = Flight(tmp_path, px4, "--duration", "40")
+    assert f.finish(120) == 0, f.stderr
+    assert "stopped: duration reached" in f.stdout
+    steps = [r for r in f.decisions() if r["new_waypoint"]]
+    gaps = sorted(b["t_sim"] - a["t_sim"] for a, b in zip(steps, steps[1:], strict=False))
+    median = gaps[len(gaps) // 2]
+    assert median < 1.0, gaps  # one step per waypoint without stopping (was 3 s timeouts)
+    score_json = tmp_path / "score.json"
+    score = subprocess.run([str(BIN / "cade-sim"), "score", str(f.out / "decisions.jsonl"),
+                            "--difficulty", DIFFICULTY, "--seed", str(SEED), "--json",
+                            str(score_json)], capture_output=True, text=True, timeout=120)
+    s = json.loads(score_json.read_text())
+    assert score.returncode == 0 and s["violations"] == [], score.stdout
+    assert s["segments_visited"] >= 8, s  # 40 s at the default speed: ~12-15 segments
+    _wait(lambda: modes.mode == "AUTO.LOITER", 10, "PX4 Hold after the flight")
+    assert modes.armed
+    phases = [e["phase"] for e in f.events("phase")]
+    assert phases[:2] == ["connecting", "waiting_camera"] and "flying" in phases
+    assert "phase flying" in f.stderr and "phase climb" in f.stderr  # a log line per phase
+
+
+def test_camera_loss_holds_then_lands_in_px4_land_mode(tmp_path: Path, px4: Px4,
+                                                       modes: ModeWatcher) -> None:
+    """The camera killed: HOLD within 250 ms after the frame-age limit, LAND after
+    ``--land-after``, PX4 in AUTO.LAND then disarmed; offboard never comes back; exit 5."""
+    f = Flight(tmp_path, px4, "--frame-age-limit", f"{FRAME_AGE_LIMIT_S}", "--land-after", "2")
+    f.wait_decisions(20)
+    f.camera.kill()
+    t_kill = time.monotonic()
+    code = f.finish(90)
+    assert code == 5, f.stderr  # the flight ended in the supervisor's landing
+    summary = f.summary()
+    assert summary["landed_by"] == "watchdog" and summary["stop_reason"] == \
+        "landed by the watchdog"
+    events = f.events("watchdog")
+    hold, land = events[-2:]
+    assert (hold["to"], land["to"]) == ("HOLD", "LAND") and "frame_stale" in hold["faults"]
+    last_frame = max(r["t_sim"] for r in f.decisions())  # a decision on every new frame
+    late = hold["t"] - last_frame - FRAME_AGE_LIMIT_S
+    assert 0.0 <= late <= 0.25, late
+    assert hold["flight_mode"] == "OFFBOARD" and land["t"] - hold["t"] >= 2.0
+    seen = modes.modes_since(t_kill)
+    assert "AUTO.LAND" in seen, seen
+    after = seen[seen.index("AUTO.LAND"):]
+    assert "OFFBOARD" not in after, seen  # offboard stopped before the landing
+    assert not modes.armed
+    time.sleep(2.0 / px4.speed)
+    assert modes.mode != "OFFBOARD" and not modes.armed  # no setpoints after the disarm
+    assert "flight state HOLD -> LAND by the watchdog" in f.stderr
+
+
+def test_operator_hold_resume_and_land(tmp_path: Path, px4: Px4, modes: ModeWatcher) -> None:
+    token = tmp_path / "token"
+    token.write_text(TOKEN)
+    token.chmod(0o600)
+    port = free_tcp_port()
+    f = Flight(tmp_path, px4, "--http", f"127.0.0.1:{port}", "--control-token-file", str(token))
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5) as c:
+        f.wait_decisions(20)
+        status = c.get("/status").json()
+        assert status["mode"] == "live:NOMINAL" and status["source"]["vehicle"]["armed"]
+        assert c.post("/control/hold", headers=auth).status_code == 202
+        _wait(lambda: c.get("/status").json()["mode"] == "live:HOLD", 5, "the hold")
+        n = len([r for r in f.decisions() if r["new_waypoint"]])
+        time.sleep(3.0 / px4.speed)
+        s = c.get("/status").json()["source"]
+        assert s["vehicle"]["flight_mode"] == "OFFBOARD" and modes.mode == "OFFBOARD"
+        held, here = s["setpoint"], s["vehicle"]["pose"]
+        drift = ((held["north"] - here["north"]) ** 2 + (held["east"] - here["east"]) ** 2) ** .5
+        assert drift < 1.0, (held, here)  # PX4 brakes from cruise speed onto the hold point
+        assert len([r for r in f.decisions() if r["new_waypoint"]]) == n  # no policy step
+        assert c.post("/control/resume", headers=auth).status_code == 202
+        _wait(lambda: len([r for r in f.decisions() if r["new_waypoint"]]) > n + 3, 20,
+              "flight after the resume")
+        t_land = time.monotonic()
+        assert c.post("/control/land", headers=auth).status_code == 202
+        code = f.finish(90)
+    assert code == 6, f.stderr  # the flight ended in the operator's landing
+    ops = [(e["command"], e["outcome"]) for e in f.events("operator")]
+    assert ops == [("hold", "done"), ("resume", "done"), ("land", "done")]
+    assert f.summary()["stop_reason"] == "landed by the operator"
+    seen = modes.modes_since(t_land)
+    assert "AUTO.LAND" in seen and "OFFBOARD" not in seen[seen.index("AUTO.LAND"):], seen
+    assert not modes.armed
+
+
+def test_sigint_leaves_px4_in_hold_and_exits_0(tmp_path: Path, px4: Px4,
+                                              modes: ModeWatcher) -> None:
+    f = Flight(tmp_path, px4)
+    f.wait_decisions(20)
+    f.runtime.send_signal(signal.SIGINT)
+    assert f.finish(60) == 0, f.stderr
+    assert "stopped: signal SIGINT" in f.stdout and f.summary()["error"] is None
+    _wait(lambda: modes.mode == "AUTO.LOITER", 10, "PX4 Hold")
+    assert modes.armed  # holds in the air
+
+
+def test_px4_killed_mid_flight_takes_the_link_loss_path(tmp_path: Path, px4: Px4) -> None:
+    f = Flight(tmp_path, px4, "--land-after", "2")
+    f.wait_decisions(20)
+    px4.kill()
+    code = f.finish(90)
+    assert code == 4, f.stderr
+    err = [line for line in f.stderr.splitlines() if line.startswith("cade-runtime: error:")]
+    assert len(err) == 1 and "vehicle link lost" in err[0], f.stderr
+    events = f.events("watchdog")
+    assert events[0]["to"] == "HOLD" and "link_lost" in events[0]["faults"]
+    assert events[-1]["to"] == "LAND"
+    assert f.summary()["stop_reason"] == "vehicle link lost during the landing"
