@@ -23,8 +23,8 @@ class SpeedLimits:
     """Speeds of the moving setpoint (simulation time). Keep them within the autopilot's own
     limits (PX4: ``MPC_XY_VEL_MAX``, ``MPC_Z_VEL_MAX_UP``/``_DN``, ``MPC_YAWRAUTO_MAX``)."""
 
-    xy_m_s: float = 2.0
-    """Horizontal speed."""
+    xy_m_s: float = 2.5
+    """Horizontal speed (measured against PX4 SIH: 2.5 m/s flies a 1 m step in ~0.45 s)."""
     z_m_s: float = 1.0
     """Vertical speed."""
     yaw_deg_s: float = 45.0

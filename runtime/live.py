@@ -95,12 +95,15 @@ class LiveConfig:
     """Loop rate."""
     altitude_m: float = 5.0
     """Start altitude of the offboard climb (the river world's cruise altitude)."""
-    waypoint_timeout_s: float = 3.0
-    """The policy steps again after this long even if the vehicle did not arrive."""
-    acceptance_m: float = 0.6
-    """The next step is decided when the vehicle is this close (3-D) to the waypoint."""
-    acceptance_deg: float = 10.0
-    """... and its heading this close to the waypoint's."""
+    waypoint_timeout_s: float = 1.5
+    """The policy steps again after this long even if the vehicle did not arrive (a step
+    takes 0.4-0.95 s against PX4 SIH at the default speeds)."""
+    acceptance_m: float = 0.8
+    """The next step is decided when the vehicle is this close (3-D) to the waypoint (against
+    PX4 SIH it trails the moving setpoint by ~0.5 m at 2.5 m/s)."""
+    acceptance_deg: float = 3.0
+    """... and its heading this close to the waypoint's (the camera's view turns with it: at
+    10 deg the policy over-steered in turns against PX4)."""
     speed: SpeedLimits = field(default_factory=SpeedLimits)
     """Speeds of the setpoint between waypoints."""
     duration_s: float | None = None
@@ -162,6 +165,8 @@ class Plan:
     started: float
     epoch: int
     """The supervisor's epoch when this waypoint was decided: sent only while it holds."""
+    t_capture: float | None = None
+    """Capture time (the camera's wall clock) of the frame this waypoint was decided on."""
 
 
 @dataclass
@@ -310,7 +315,7 @@ class LiveRunner:
             tel = self.vehicle.telemetry
             self.recorder.write({"event": "watchdog", "t_wall": time.time(), **tr.to_dict(),
                                  "flight_mode": tel.flight_mode, "armed": tel.armed,
-                                 "pose": _pose_dict(tel.pose)})
+                                 "frame_seen_t": self.frames.seen, "pose": _pose_dict(tel.pose)})
             log.info("flight state %s -> %s by the %s%s (PX4 %s)", tr.old, tr.new, tr.who,
                      f" on {', '.join(tr.faults)}" if tr.faults else "", tel.flight_mode)
             if tr.who == Who.WATCHDOG:
@@ -438,12 +443,12 @@ class LiveRunner:
             pass
         elif new_wp:
             self.plan = Plan(plan.leg.end, Leg.plan(here, d.waypoint, now, self.config.speed),
-                             d.action, now, epoch)
+                             d.action, now, epoch, d.frame.t_capture)
             self.stats.waypoints += 1
         elif plan.action is not None and not np.array_equal(d.action, plan.action):
             self.loop.prev_action = d.action
             self.plan = Plan(plan.base, Leg.plan(here, d.waypoint, now, self.config.speed),
-                             d.action, plan.started, epoch)
+                             d.action, plan.started, epoch, d.frame.t_capture)
             self.stats.retargets += 1
             retarget = True
         self._record(d, new_wp, retarget, now)

@@ -23,6 +23,10 @@ FRESH_FRAME_S = 2.0
 hold) is stale for ``/readyz``."""
 TRACK_WINDOW = 5000
 """Waypoints (and vehicle positions) kept for the dashboard's map."""
+SERIES_PERIOD_S = 0.5
+"""One time-series sample (latency, overrides, altitude) per this many seconds of decisions."""
+SERIES_WINDOW = 1200
+"""Time-series samples kept (10 minutes at 2 Hz)."""
 CONTROL_COMMANDS = ("hold", "land", "resume")
 """Operator requests the live loop acts on (``POST /control/<command>``)."""
 CONTROL_HISTORY = 20
@@ -63,6 +67,8 @@ class RuntimeState:
         self._view_seq = 0
         self._track: deque[tuple[float, float]] = deque(maxlen=TRACK_WINDOW)
         self._vehicle_track: deque[tuple[float, float]] = deque(maxlen=TRACK_WINDOW)
+        self._series: deque[tuple[float, float, int, float | None]] = deque(maxlen=SERIES_WINDOW)
+        """(seconds since start, decision latency ms, overrides so far, vehicle altitude)."""
         self._control_accepting = False
         self._control_pending: deque[dict[str, Any]] = deque()
         self._control_history: deque[dict[str, Any]] = deque(maxlen=CONTROL_HISTORY)
@@ -110,10 +116,15 @@ class RuntimeState:
             if wp is not None:
                 self._track.append((wp["north"], wp["east"]))
             vehicle = decision.get("vehicle") or {}
-            if vehicle.get("north") is not None and vehicle.get("east") is not None:
-                self._vehicle_track.append((vehicle["north"], vehicle["east"]))
+            vpose = vehicle.get("pose") or vehicle  # live: telemetry with its measured pose
+            if vpose.get("north") is not None and vpose.get("east") is not None:
+                self._vehicle_track.append((vpose["north"], vpose["east"]))
             overridden = decision["shield"] is not None and decision["shield"]["overridden"]
             self.overrides += int(overridden)
+            t = time.time() - self.started
+            if not self._series or t - self._series[-1][0] >= SERIES_PERIOD_S:
+                self._series.append((t, float(lat["total"]), self.overrides,
+                                     vpose.get("altitude")))
             for f in decision["faults"]:
                 self.faults[f] += 1
         self._m_frames.inc()
@@ -258,4 +269,11 @@ class RuntimeState:
                 "run": self.run_settings,
                 "view_seq": self._view_seq,
                 "control": self._control_info(),
+                "series": self._series_info(),
             }
+
+    def _series_info(self) -> dict[str, list[Any]]:
+        """The decisions' time series for the dashboard's plots (seconds since start)."""
+        cols = list(zip(*self._series, strict=True)) if self._series else [(), (), (), ()]
+        return {"t": list(cols[0]), "latency_ms": list(cols[1]), "overrides": list(cols[2]),
+                "altitude": list(cols[3])}

@@ -49,13 +49,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=positive_float, help="flight time (sim s), then hold")
     p.add_argument("--time-scale", type=positive_float, default=1.0,
                    help="sim seconds per wall second (match the stand-in's --speedup)")
-    p.add_argument("--waypoint-timeout", type=positive_float, default=3.0,
+    p.add_argument("--waypoint-timeout", type=positive_float, default=1.5,
                    help="policy steps again after this many seconds without arriving")
-    p.add_argument("--acceptance", type=positive_float, default=0.6, metavar="M",
+    p.add_argument("--acceptance", type=positive_float, default=0.8, metavar="M",
                    help="decide the next step when the vehicle is this close to the waypoint")
-    p.add_argument("--acceptance-deg", type=positive_float, default=10.0, metavar="DEG",
+    p.add_argument("--acceptance-deg", type=positive_float, default=3.0, metavar="DEG",
                    help="... and its heading this close to the waypoint's")
-    p.add_argument("--max-speed", type=positive_float, default=2.0, metavar="M_S",
+    p.add_argument("--max-speed", type=positive_float, default=2.5, metavar="M_S",
                    help="horizontal speed between waypoints (keep below PX4's MPC_XY_VEL_MAX)")
     p.add_argument("--max-climb", type=positive_float, default=1.0, metavar="M_S",
                    help="vertical speed between waypoints (keep below PX4's MPC_Z_VEL_MAX_*)")

@@ -128,6 +128,31 @@ function renderCosts(shield, run) {
   el("line", { x1: 0, x2: W, y1: H, y2: H, stroke: "#374151" }, svg);
 }
 
+// Small line plots of the run: one point per half second of decisions.
+function sparkline(svg, ts, ys, colour) {
+  svg.replaceChildren();
+  const W = +svg.getAttribute("width"), H = +svg.getAttribute("height");
+  const pts = ts.map((t, i) => [t, ys[i]]).filter(([, y]) => y !== null && y !== undefined);
+  if (pts.length < 2) return;
+  const t0 = pts[0][0], t1 = pts[pts.length - 1][0] || t0 + 1;
+  let lo = Math.min(...pts.map((p) => p[1])), hi = Math.max(...pts.map((p) => p[1]));
+  if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
+  const xy = pts.map(([t, y]) => `${((t - t0) / (t1 - t0 || 1)) * (W - 2) + 1},${H - 2 - ((y - lo) / (hi - lo)) * (H - 4)}`);
+  el("polyline", { points: xy.join(" "), fill: "none", stroke: colour, "stroke-width": 1.5 }, svg);
+  el("text", { x: 2, y: 10, "font-size": 9, fill: "#6b7280" }, svg).textContent = fmt(hi, 1);
+  el("text", { x: 2, y: H - 2, "font-size": 9, fill: "#6b7280" }, svg).textContent = fmt(lo, 1);
+}
+
+function renderSeries(series) {
+  if (!series) return;
+  for (const [name, colour] of [["latency", "#2563eb"], ["overrides", "#dc2626"], ["altitude", "#059669"]]) {
+    const ys = series[name === "latency" ? "latency_ms" : name];
+    sparkline($("series-" + name), series.t, ys, colour);
+    const last = ys.length ? ys[ys.length - 1] : null;
+    $(`series-${name}-last`).textContent = name === "overrides" && last !== null ? String(last) : fmt(last, 1);
+  }
+}
+
 function renderStatus(s) {
   $("mode").textContent = s.mode + (s.finished ? " (finished)" : "");
   $("frames").textContent = s.frames_processed;
@@ -138,20 +163,27 @@ function renderStatus(s) {
   $("faults").textContent = faults.length ? faults.map(([k, v]) => `${k} ×${v}`).join(", ") : "none";
   const live = s.source && s.source.watchdog;
   if (live) {
+    const v = s.source.vehicle || {};
     setBadge($("watchdog-state"), live.state, live.state);
+    $("phase").textContent = s.source.phase || "–";
+    $("px4-mode").textContent = v.flight_mode || "–";
+    $("vehicle-link").textContent = `${v.connected ? "link up" : "link down"} · ` +
+      `${v.armed ? "armed" : "disarmed"} · ${v.in_air ? "in air" : "on the ground"}`;
+    $("vehicle").textContent = pose(v.pose);
     $("watchdog-faults").textContent = live.faults.length ? live.faults.join(", ") : "none";
     $("setpoint").textContent = pose(s.source.setpoint);
-    $("vehicle").textContent = pose(s.source.vehicle);
     $("transitions").replaceChildren(...live.transitions.slice(-6).reverse().map((t) => {
       const li = document.createElement("li");
-      li.textContent = `t=${fmt(t.t, 1)} ${t.from} → ${t.to} ${t.faults.join(", ")}`;
+      li.textContent = `t=${fmt(t.t, 1)} ${t.from} → ${t.to} (${t.who}) ${t.faults.join(", ")}`;
       return li;
     }));
   } else {
     setBadge($("watchdog-state"), "open loop (no vehicle)", "");
+    for (const id of ["phase", "px4-mode", "vehicle-link", "vehicle"]) $(id).textContent = "–";
     $("watchdog-faults").textContent = "–";
     $("setpoint").textContent = s.last_decision ? pose(s.last_decision.waypoint) + " (dead-reckoned)" : "–";
   }
+  renderSeries(s.series);
   $("map-kind").textContent = s.world ? `(river ${s.world})` : "(waypoint track)";
   const d = s.last_decision;
   if (d && d.action) {

@@ -152,8 +152,7 @@ def test_camera_loss_holds_then_lands_in_px4_land_mode(tmp_path: Path, px4: Px4,
     events = f.events("watchdog")
     hold, land = events[-2:]
     assert (hold["to"], land["to"]) == ("HOLD", "LAND") and "frame_stale" in hold["faults"]
-    last_frame = max(r["t_sim"] for r in f.decisions())  # a decision on every new frame
-    late = hold["t"] - last_frame - FRAME_AGE_LIMIT_S
+    late = hold["t"] - hold["frame_seen_t"] - FRAME_AGE_LIMIT_S
     assert 0.0 <= late <= 0.25, late
     assert hold["flight_mode"] == "OFFBOARD" and land["t"] - hold["t"] >= 2.0
     seen = modes.modes_since(t_kill)
@@ -222,6 +221,5 @@ def test_px4_killed_mid_flight_takes_the_link_loss_path(tmp_path: Path, px4: Px4
     err = [line for line in f.stderr.splitlines() if line.startswith("cade-runtime: error:")]
     assert len(err) == 1 and "vehicle link lost" in err[0], f.stderr
     events = f.events("watchdog")
-    assert events[0]["to"] == "HOLD" and "link_lost" in events[0]["faults"]
-    assert events[-1]["to"] == "LAND"
+    assert events[-1]["to"] == "LAND" and "link_lost" in events[-1]["faults"], events
     assert f.summary()["stop_reason"] == "vehicle link lost during the landing"

@@ -141,6 +141,38 @@ def test_dashboard_renders_live_values_in_chromium(bundle_dir: Path, tmp_path: P
     assert img.std() > 20  # a rendered page, not a blank one
 
 
+def test_dashboard_shows_the_vehicle_and_the_run_series_in_flight(bundle_dir: Path,
+                                                                   tmp_path: Path) -> None:
+    """A live flight's status: the flight card shows PX4's mode, the link and the measured
+    position (it showed "–" although /status carried them), and the three small plots draw."""
+    chromium()
+    pose = {"north": 12.5, "east": -3.25, "altitude": 5.0, "yaw_deg": -66.0}
+    decisions = _decisions(bundle_dir, 40)
+    for line, _, _ in decisions:
+        line["vehicle"] = {"connected": True, "armed": True, "in_air": True,
+                           "flight_mode": "OFFBOARD", "pose": pose}
+    state = GrowingState(decisions)
+    state.set_source({"phase": "flying", "flight_state": "NOMINAL",
+                      "vehicle": decisions[0][0]["vehicle"], "setpoint": pose,
+                      "watchdog": {"state": "NOMINAL", "faults": [], "transitions": [
+                          {"t": 1.0, "from": "NOMINAL", "to": "HOLD", "who": "watchdog",
+                           "faults": ["frame_stale"]}]}}, "live:NOMINAL")
+    handle = start_server(state, "127.0.0.1", 0)
+    try:
+        dom = run_chromium(f"{handle.url}/", tmp_path / "profile", "--dump-dom",
+                           budget_ms=6000)
+    finally:
+        handle.stop()
+    assert _text(dom, "watchdog-state") == "NOMINAL"
+    assert _text(dom, "px4-mode") == "OFFBOARD" and _text(dom, "phase") == "flying"
+    assert _text(dom, "vehicle-link") == "link up · armed · in air"
+    assert _text(dom, "vehicle") == "N 12.5 E -3.3 alt 5.0 yaw -66°"
+    for name in ("latency", "overrides", "altitude"):
+        svg = re.search(rf'<svg id="series-{name}"[^>]*>(.*?)</svg>', dom, re.S)
+        assert svg and "<polyline" in svg.group(1), f"no {name} plot"
+    assert _text(dom, "series-altitude-last") == "5.0"
+
+
 SAMPLE_WORLD = "medium:2007"
 """The river the sample video was rendered from (``cade.sim.assets``)."""
 
