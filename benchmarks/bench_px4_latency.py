@@ -140,9 +140,11 @@ def main() -> int:
         rig.start()
         rig.wait_until(rig.runtime_done, args.duration + 120, "the flight")
     finally:
-        rig.close()
-        echo.close()
-        px4.stop()
+        try:
+            rig.close()
+        finally:
+            echo.close()
+            px4.stop()
     res = measure(sent, echo.echoes)
     res.update({"echoes": len(echo.echoes), "setpoints_logged": len(sent),
                 "deadline_misses": rig.runner.stats.deadline_misses,

@@ -5,9 +5,10 @@ Each policy step still commands one waypoint of the paper's action space,
 the vehicle stops on it, the live loop flies a :class:`Leg` toward it: a setpoint that moves
 from the leg's start to the waypoint at the speed limits (:class:`SpeedLimits`), streamed every
 tick with its velocity as feed-forward, so PX4's position controller tracks a moving point
-instead of braking onto each waypoint. :func:`arrived` says when the next step may be decided:
-once the moving setpoint is at the waypoint and the vehicle within the acceptance radius, which
-is before the vehicle stops there.
+instead of braking onto each waypoint; past the waypoint it runs on for a look-ahead distance,
+so the vehicle passes the waypoint at speed while the next step is decided. :func:`arrived`
+says when the next step may be decided: once the moving setpoint reached the waypoint and the
+vehicle is within the acceptance radius of it.
 """
 
 from __future__ import annotations
@@ -39,21 +40,28 @@ class SpeedLimits:
 
 @dataclass(frozen=True)
 class Leg:
-    """A straight move from ``start`` to ``end`` beginning at ``t0``, taking ``duration``."""
+    """A straight move from ``start`` to ``end`` beginning at ``t0``, taking ``duration``; then
+    the setpoint runs on horizontally past ``end`` at the same velocity for ``beyond`` seconds
+    (the look-ahead: the vehicle passes the waypoint at speed while the next step is decided,
+    and the next leg starts wherever the setpoint is), and stops."""
 
     start: Pose
     end: Pose
     t0: float
     duration: float
+    beyond: float = 0.0
 
     @staticmethod
-    def plan(start: Pose, end: Pose, t0: float, limits: SpeedLimits) -> Leg:
-        """The leg at the speed limits: as long as its slowest axis needs."""
+    def plan(start: Pose, end: Pose, t0: float, limits: SpeedLimits,
+             lookahead_m: float = 0.0) -> Leg:
+        """The leg at the speed limits: as long as its slowest axis needs; ``lookahead_m`` past
+        the end when it moves horizontally."""
         dxy = math.hypot(end.north - start.north, end.east - start.east)
         dz = abs(end.altitude - start.altitude)
         dyaw = abs(wrap_deg(end.yaw_deg - start.yaw_deg))
         duration = max(dxy / limits.xy_m_s, dz / limits.z_m_s, dyaw / limits.yaw_deg_s)
-        return Leg(start, end, t0, duration)
+        beyond = lookahead_m / (dxy / duration) if dxy > 1e-6 and duration > 0 else 0.0
+        return Leg(start, end, t0, duration, beyond)
 
     def fraction(self, now: float) -> float:
         if self.duration <= 0:
@@ -61,20 +69,27 @@ class Leg:
         return min(1.0, max(0.0, (now - self.t0) / self.duration))
 
     def done(self, now: float) -> bool:
+        """The setpoint reached the end (it may run on past it)."""
         return self.fraction(now) >= 1.0
 
     def setpoint(self, now: float) -> tuple[Pose, tuple[float, float, float]]:
-        """The moving setpoint at ``now`` and its NED velocity (zero once at the end)."""
+        """The moving setpoint at ``now`` and its NED velocity (zero once it stopped)."""
         f = self.fraction(now)
         s, e = self.start, self.end
-        pose = Pose(s.north + f * (e.north - s.north), s.east + f * (e.east - s.east),
-                    s.altitude + f * (e.altitude - s.altitude),
-                    wrap_deg(s.yaw_deg + f * wrap_deg(e.yaw_deg - s.yaw_deg)))
-        if f >= 1.0:
+        if f < 1.0:
+            d = self.duration
+            pose = Pose(s.north + f * (e.north - s.north), s.east + f * (e.east - s.east),
+                        s.altitude + f * (e.altitude - s.altitude),
+                        wrap_deg(s.yaw_deg + f * wrap_deg(e.yaw_deg - s.yaw_deg)))
+            return pose, ((e.north - s.north) / d, (e.east - s.east) / d,
+                          -(e.altitude - s.altitude) / d)
+        if self.beyond <= 0:
             return e, (0.0, 0.0, 0.0)
-        d = self.duration
-        return pose, ((e.north - s.north) / d, (e.east - s.east) / d,
-                      -(e.altitude - s.altitude) / d)
+        vn, ve = (e.north - s.north) / self.duration, (e.east - s.east) / self.duration
+        run = min(now - self.t0 - self.duration, self.beyond)
+        pose = Pose(e.north + vn * run, e.east + ve * run, e.altitude, e.yaw_deg)
+        moving = now - self.t0 - self.duration < self.beyond
+        return pose, ((vn, ve, 0.0) if moving else (0.0, 0.0, 0.0))
 
 
 def arrived(leg: Leg, now: float, vehicle: Pose | None, radius_m: float, tol_deg: float) -> bool:

@@ -98,14 +98,17 @@ class LiveConfig:
     waypoint_timeout_s: float = 1.5
     """The policy steps again after this long even if the vehicle did not arrive (a step
     takes 0.4-0.95 s against PX4 SIH at the default speeds)."""
-    acceptance_m: float = 0.8
-    """The next step is decided when the vehicle is this close (3-D) to the waypoint (against
-    PX4 SIH it trails the moving setpoint by ~0.5 m at 2.5 m/s)."""
+    acceptance_m: float = 0.4
+    """The next step is decided when the vehicle is this close (3-D) to the waypoint: the
+    policy then sees the river from near where it was trained to (at 0.8 m it over-steered
+    in a sharp bend against PX4 and the stand-in)."""
     acceptance_deg: float = 3.0
     """... and its heading this close to the waypoint's (the camera's view turns with it: at
     10 deg the policy over-steered in turns against PX4)."""
     speed: SpeedLimits = field(default_factory=SpeedLimits)
     """Speeds of the setpoint between waypoints."""
+    lookahead_m: float = 0.5
+    """The setpoint runs on this far past a waypoint while the next step is decided."""
     duration_s: float | None = None
     """Stop (hold) after this long in flight; None runs until SIGINT."""
     time_scale: float = 1.0
@@ -122,7 +125,7 @@ class LiveConfig:
 
     def __post_init__(self) -> None:
         if not (self.rate_hz > 0 and self.time_scale > 0 and self.waypoint_timeout_s > 0
-                and self.acceptance_m > 0 and self.acceptance_deg > 0):
+                and self.acceptance_m > 0 and self.acceptance_deg > 0 and self.lookahead_m >= 0):
             raise ValueError("rate_hz, time_scale, waypoint_timeout_s, acceptance_m and "
                              "acceptance_deg must be positive")
         if self.duration_s is not None and not self.duration_s > 0:
@@ -439,16 +442,17 @@ class LiveRunner:
                          decision_faults=decision_faults(d.faults))
         retarget = False
         here, _ = plan.leg.setpoint(now)
+        c = self.config
         if d.faults:
             pass
         elif new_wp:
-            self.plan = Plan(plan.leg.end, Leg.plan(here, d.waypoint, now, self.config.speed),
-                             d.action, now, epoch, d.frame.t_capture)
+            leg = Leg.plan(here, d.waypoint, now, c.speed, c.lookahead_m)
+            self.plan = Plan(plan.leg.end, leg, d.action, now, epoch, d.frame.t_capture)
             self.stats.waypoints += 1
         elif plan.action is not None and not np.array_equal(d.action, plan.action):
             self.loop.prev_action = d.action
-            self.plan = Plan(plan.base, Leg.plan(here, d.waypoint, now, self.config.speed),
-                             d.action, plan.started, epoch, d.frame.t_capture)
+            leg = Leg.plan(here, d.waypoint, now, c.speed, c.lookahead_m)
+            self.plan = Plan(plan.base, leg, d.action, plan.started, epoch, d.frame.t_capture)
             self.stats.retargets += 1
             retarget = True
         self._record(d, new_wp, retarget, now)

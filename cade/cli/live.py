@@ -51,10 +51,13 @@ def parser() -> argparse.ArgumentParser:
                    help="sim seconds per wall second (match the stand-in's --speedup)")
     p.add_argument("--waypoint-timeout", type=positive_float, default=1.5,
                    help="policy steps again after this many seconds without arriving")
-    p.add_argument("--acceptance", type=positive_float, default=0.8, metavar="M",
+    p.add_argument("--acceptance", type=positive_float, default=0.4, metavar="M",
                    help="decide the next step when the vehicle is this close to the waypoint")
     p.add_argument("--acceptance-deg", type=positive_float, default=3.0, metavar="DEG",
                    help="... and its heading this close to the waypoint's")
+    p.add_argument("--lookahead", type=float, default=0.5, metavar="M",
+                   help="the setpoint runs on this far past a waypoint while the next step is "
+                   "decided (0: stop at each waypoint)")
     p.add_argument("--max-speed", type=positive_float, default=2.5, metavar="M_S",
                    help="horizontal speed between waypoints (keep below PX4's MPC_XY_VEL_MAX)")
     p.add_argument("--max-climb", type=positive_float, default=1.0, metavar="M_S",
@@ -118,6 +121,7 @@ def main(argv: list[str]) -> int:
                             time_scale=args.time_scale, waypoint_timeout_s=args.waypoint_timeout,
                             land_at_end=args.land_at_end, start_yaw_deg=args.start_yaw,
                             acceptance_m=args.acceptance, acceptance_deg=args.acceptance_deg,
+                            lookahead_m=args.lookahead,
                             speed=SpeedLimits(args.max_speed, args.max_climb, args.max_yaw_rate))
         wconfig = SupervisorConfig(frame_age_limit_s=args.frame_age_limit,
                                    land_after_s=args.land_after, recover=not args.no_recover)

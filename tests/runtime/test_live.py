@@ -258,6 +258,46 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
     assert last["mode"] == "AUTO.LOITER" and last["armed"] and last["altitude"] > 4.0
 
 
+def test_cli_exit_status_says_the_flight_ended_in_a_failsafe_landing(
+        tmp_path: Path, forward_bundle: Path) -> None:
+    """Finding 4: a flight the supervisor landed exits 5 (not 0 with "error": null)."""
+    from cade.runtime.zenoh_io import free_tcp_port
+
+    mav, cam, zport = free_udp_port(), free_udp_port(), free_tcp_port()
+    river = ["--difficulty", "easy", "--seed", "1003"]
+    vehicle = subprocess.Popen([str(SIM), "vehicle", "--connect", f"udpout:127.0.0.1:{mav}",
+                                "--connect", f"udpout:127.0.0.1:{cam}", "--speedup",
+                                str(SPEEDUP), *river], stderr=subprocess.DEVNULL)
+    camera = subprocess.Popen([str(SIM), "camera", "--mavlink", f"udpin:127.0.0.1:{cam}", *river,
+                               "--rate", "40", "--listen", "tcp/127.0.0.1:0", "--connect",
+                               f"tcp/127.0.0.1:{zport}"], stderr=subprocess.DEVNULL)
+    out = tmp_path / "live"
+    runtime = subprocess.Popen(
+        [str(SIM.parent / "cade-runtime"), "--zenoh", "--mavsdk", f"udpin://127.0.0.1:{mav}",
+         "--bundle", str(forward_bundle), "--gt-mask", "--shield", "off", "--out", str(out),
+         "--time-scale", str(SPEEDUP), "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast",
+         "--land-after", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        rec = out / "decisions.jsonl"
+        deadline = time.monotonic() + 60
+        while not (rec.exists() and sum(1 for _ in rec.open()) >= 20):
+            assert runtime.poll() is None, runtime.communicate()
+            assert time.monotonic() < deadline, "the CLI never started flying"
+            time.sleep(0.1)
+        camera.kill()
+        stdout, stderr = runtime.communicate(timeout=60)
+    finally:
+        for p in (runtime, camera, vehicle):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                p.wait(timeout=10)
+    assert runtime.returncode == 5, stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exit_code"] == 5 and summary["landed_by"] == "watchdog"
+    assert "stopped: landed by the watchdog" in stdout
+    assert "flight state NOMINAL -> HOLD by the watchdog on frame_stale" in stderr
+
+
 def test_cli_bad_input_is_one_line_and_non_zero(tmp_path: Path) -> None:
     exe = str(SIM.parent / "cade-runtime")
     cases = [

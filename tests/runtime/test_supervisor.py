@@ -150,6 +150,14 @@ def test_legs_move_at_the_speed_limits_and_arrive_before_the_vehicle_stops() -> 
     assert not arrived(leg, 10.1, near, 0.6, 10.0)  # the setpoint is still moving
     assert arrived(leg, 11.0, near, 0.6, 10.0)
     assert not arrived(leg, 11.0, Pose(0.3, 0.0, 5.0, 35.0), 0.6, 10.0)
+    # the look-ahead: past the waypoint the setpoint runs on at the leg's velocity, then stops
+    run = Leg.plan(a, Pose(1.0, 0.0, 5.0, 0.0), 0.0, SpeedLimits(xy_m_s=2.0), lookahead_m=0.5)
+    assert run.duration == pytest.approx(0.5) and run.beyond == pytest.approx(0.25)
+    assert run.done(0.5)
+    p, v = run.setpoint(0.6)
+    assert p.north == pytest.approx(1.2) and v == pytest.approx((2.0, 0.0, 0.0))
+    assert run.setpoint(5.0) == (Pose(1.5, 0.0, 5.0, 0.0), (0.0, 0.0, 0.0))
+    assert Leg.plan(a, Pose(0.0, 0.0, 5.0, 10.0), 0.0, SpeedLimits(), 0.5).beyond == 0.0
     climb = Leg.plan(a, Pose(0.0, 0.0, 6.0, 0.0), 0.0, SpeedLimits(z_m_s=0.5))
     assert climb.duration == pytest.approx(2.0) and climb.setpoint(1.0)[1][2] == -0.5
 
