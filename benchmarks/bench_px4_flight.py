@@ -25,6 +25,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cade.exit_codes import ExitCode  # noqa: E402
 from cade.runtime.zenoh_io import free_tcp_port  # noqa: E402
 from cade.sim.river.world import RiverWorld  # noqa: E402
 from tests.px4.sitl import start_px4  # noqa: E402
@@ -62,7 +63,8 @@ def fly(out: Path, difficulty: str, seed: int, duration: float, speed: float,
     score = subprocess.run([str(BIN / "cade-sim"), "score", str(out / "decisions.jsonl"),
                             *river, "--json", str(out / "score.json")],
                            capture_output=True, text=True, timeout=300)
-    s = json.loads((out / "score.json").read_text()) if score.returncode in (0, 3) else {}
+    scored = score.returncode in (ExitCode.OK, ExitCode.VIOLATIONS)
+    s = json.loads((out / "score.json").read_text()) if scored else {}
     summary = json.loads((out / "summary.json").read_text())
     holds = [t for t in summary["watchdog"]["transitions"] if t["to"] == "HOLD"]
     return {
