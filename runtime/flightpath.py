@@ -94,9 +94,17 @@ class Leg:
 
 def arrived(leg: Leg, now: float, vehicle: Pose | None, radius_m: float, tol_deg: float) -> bool:
     """The next step may be decided: the setpoint reached the waypoint and the vehicle is
-    within ``radius_m`` (3-D) and ``tol_deg`` of it."""
+    within ``radius_m`` (3-D) of it, or of the look-ahead run past it (it passed the waypoint
+    while its heading caught up), and within ``tol_deg`` of the waypoint's heading."""
     if vehicle is None or not leg.done(now):
         return False
     e = leg.end
-    d = math.dist((vehicle.north, vehicle.east, vehicle.altitude), (e.north, e.east, e.altitude))
+    stop, _ = leg.setpoint(leg.t0 + leg.duration + leg.beyond)
+    # distance from the vehicle to the segment end -> stop (a point when there is no run-on)
+    sn, se = stop.north - e.north, stop.east - e.east
+    run2 = sn * sn + se * se
+    f = 0.0 if run2 <= 0 else min(1.0, max(0.0, ((vehicle.north - e.north) * sn
+                                                 + (vehicle.east - e.east) * se) / run2))
+    d = math.dist((vehicle.north, vehicle.east, vehicle.altitude),
+                  (e.north + f * sn, e.east + f * se, e.altitude))
     return d <= radius_m and abs(wrap_deg(vehicle.yaw_deg - e.yaw_deg)) <= tol_deg

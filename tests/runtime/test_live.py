@@ -105,9 +105,12 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
         # 4. a stalled loop (a decision that blocks) -> the monitor thread commands the hold
         step = rig.runner.loop.step
 
+        stalled: list[int] = []
+
         def slow_step(*a, **k):
             time.sleep(1.0)
             rig.runner.loop.step = step
+            stalled.append(len(_transitions(rig)))  # the monitor's hold came meanwhile
             return step(*a, **k)
 
         # every command the vehicle gets while not NOMINAL must be a hold (finding 10: the
@@ -128,9 +131,10 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
                 holding.pop()
 
         link.command, link.hold_here = spy_command, spy_hold
-        refused = rig.runner.send.refused
+        refused, n = rig.runner.send.refused, len(_transitions(rig))
         rig.runner.loop.step = slow_step
-        rig.wait_until(lambda: any(LOOP_STALLED in t.faults for t in _transitions(rig)), 10,
+        rig.wait_until(lambda: stalled and any(LOOP_STALLED in t.faults
+                                               for t in _transitions(rig)[n:]), 10,
                        "hold on a stalled loop")
         rig.wait_until(lambda: rig.runner.supervisor.state == NOMINAL, 10, "recovery after stall")
         assert bad == [] and rig.runner.send.refused > refused

@@ -158,6 +158,10 @@ def test_legs_move_at_the_speed_limits_and_arrive_before_the_vehicle_stops() -> 
     assert p.north == pytest.approx(1.2) and v == pytest.approx((2.0, 0.0, 0.0))
     assert run.setpoint(5.0) == (Pose(1.5, 0.0, 5.0, 0.0), (0.0, 0.0, 0.0))
     assert Leg.plan(a, Pose(0.0, 0.0, 5.0, 10.0), 0.0, SpeedLimits(), 0.5).beyond == 0.0
+    # a vehicle that passed the waypoint while its heading caught up has arrived too
+    assert arrived(run, 2.0, Pose(1.45, 0.1, 5.0, 1.0), 0.4, 3.0)
+    assert not arrived(run, 2.0, Pose(2.0, 0.0, 5.0, 1.0), 0.4, 3.0)  # past the run-on
+    assert not arrived(run, 2.0, Pose(1.3, 0.0, 5.0, 5.0), 0.4, 3.0)  # heading not yet
     climb = Leg.plan(a, Pose(0.0, 0.0, 6.0, 0.0), 0.0, SpeedLimits(z_m_s=0.5))
     assert climb.duration == pytest.approx(2.0) and climb.setpoint(1.0)[1][2] == -0.5
 
