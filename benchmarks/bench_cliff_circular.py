@@ -5,7 +5,7 @@ Runs the raw environment (``CliffCircularEnv``) and the same environment through
 pre-generated stream of uniform random actions, resetting whenever an episode terminates or is
 truncated, and prints steps per second of wall time and of process CPU time (best of
 ``--repeats`` runs; on a shared machine the CPU figure is what one core does). The budget in
-DESIGN.md §7 is >= 50,000 steps/s for the raw environment on one core.
+The budget (docs/contracts.md §7) is >= 50,000 steps/s for the raw environment on one core.
 
     .venv/bin/python benchmarks/bench_cliff_circular.py [--steps N] [--difficulty medium]
 """

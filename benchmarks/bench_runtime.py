@@ -6,7 +6,7 @@ Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (de
 excluded), per frame; the segmenter alone (onnxruntime on a 128x128 frame) is timed too.
 Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
-Budgets (DESIGN §7): p99 <= 10 ms with the segmenter, the segmenter itself <= 5 ms;
+Budgets (docs/contracts.md §7): p99 <= 10 ms with the segmenter, the segmenter itself <= 5 ms;
 >= 100 frames/s at 720x480.
 CPU time (this thread) is printed next to wall time: on a shared, loaded machine the wall
 figures include time spent descheduled. For the video runs the process CPU time per frame (all
@@ -58,11 +58,11 @@ def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[flo
 
 
 LATENCY_BUDGET_MS = 10.0
-"""Frame-to-waypoint p99 budget with the segmenter (DESIGN §7)."""
+"""Frame-to-waypoint p99 budget with the segmenter (docs/contracts.md §7)."""
 SEGMENTER_BUDGET_MS = 5.0
 """Segmenter-alone p99 budget."""
 THROUGHPUT_BUDGET_FPS = 100.0
-"""Open-loop video throughput budget at 720x480 (DESIGN §7)."""
+"""Open-loop video throughput budget at 720x480 (docs/contracts.md §7)."""
 
 
 def pct(ms: list[float], budget: bool = False) -> str:
@@ -140,8 +140,8 @@ def main() -> None:
                   f"{s['throughput_fps'] / THROUGHPUT_BUDGET_FPS:.2f}x, main-thread bound "
                   f"{1e3 * n / main_ms / THROUGHPUT_BUDGET_FPS:.2f}x the "
                   f"{THROUGHPUT_BUDGET_FPS:g} frames/s budget")
-    print(f"budgets (DESIGN §7): frame-to-waypoint p99 <= {LATENCY_BUDGET_MS:g} ms with the "
-          f"segmenter; >= {THROUGHPUT_BUDGET_FPS:g} frames/s at 720x480; load average now "
+    print(f"budgets (docs/contracts.md §7): frame-to-waypoint p99 <= {LATENCY_BUDGET_MS:g} ms "
+          f"with the segmenter; >= {THROUGHPUT_BUDGET_FPS:g} frames/s at 720x480; load average now "
           f"{os.getloadavg()[0]:.1f}")
 
 

@@ -8,9 +8,9 @@ network sizes when none is shipped.
 itself and warps in numpy (the path for bundles without the fused rollout); with the shipped
 bundle it runs ``imagine.onnx``, one call per pass.
 
-Budget (DESIGN §7): p99 <= 2 ms for N = 10 trajectories, H = 10 on one core. Each case runs
-twice: ``kept`` (a check trajectory is safe, so only the N check trajectories roll out: the
-usual decision) and ``override`` (every check trajectory unsafe, so the N candidates roll
+Budget (docs/contracts.md §7): p99 <= 2 ms for N = 10 trajectories, H = 10 on one core. Each
+case runs twice: ``kept`` (a check trajectory is safe, so only the N check trajectories roll
+out: the usual decision) and ``override`` (every check trajectory unsafe, so the N candidates roll
 out too: 2N trajectories, the worst case).
 
 Prints wall-clock and CPU-time (this thread) percentiles: on a shared, loaded machine the wall
@@ -44,7 +44,7 @@ from cade.runtime.models import Policy, shield_models  # noqa: E402
 from cade.shield.shield import Shield  # noqa: E402
 
 BUDGET_MS = 2.0
-"""Shield decision p99 budget (DESIGN §7)."""
+"""Shield decision p99 budget (docs/contracts.md §7)."""
 _KEEP: list[tempfile.TemporaryDirectory] = []
 CASES = [("sampled", 10, 1), ("sampled", 10, 3), ("sampled", 10, 10), ("exhaustive", 10, 1),
          ("exhaustive", 10, 3)]
@@ -126,8 +126,8 @@ def main() -> None:
             print(f"{mode:<11}{path:<9}{n:>4}{h:>4}{v.trajectories_evaluated:>6}"
                   f"{np.percentile(w, 50):>10.3f}{w99:>8.3f}"
                   f"{np.percentile(c, 50):>10.3f}{c99:>8.3f}{ratio}")
-    print(f"budget (DESIGN §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon up to 10 "
-          f"(the 'kept' rows: 10 check trajectories; 'override' rolls out 10 more); "
+    print(f"budget (docs/contracts.md §7): p99 <= {BUDGET_MS} ms for N=10 trajectories, horizon "
+          f"up to 10 (the 'kept' rows: 10 check trajectories; 'override' rolls out 10 more); "
           f"load average now {os.getloadavg()[0]:.1f}")
 
 

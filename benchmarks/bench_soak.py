@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_soak.py [--minutes 10] [--bundle DIR] [--gt-mask]
                                               [--difficulty medium] [--seed 2021]
 
-Flies the loopback rig of ``tests/test_closed_loop.py`` (``cade-sim vehicle`` and
+Flies the loopback rig of ``tests/rig.py`` (``cade-sim vehicle`` and
 ``cade-sim camera`` processes, the live runtime in this process) and prints the deadline
 misses (target 0), the tick work-time percentiles (wall ms), the runtime's CPU use (this
 process: the loop, MAVSDK, Zenoh; the sim processes are not counted) and its memory growth
@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 from cade.runtime.bundle import default_bundle_path  # noqa: E402
 from cade.runtime.live import LiveConfig  # noqa: E402
-from tests.test_closed_loop import CLOSED_LOOP_SEED, Rig, RigOptions  # noqa: E402
+from tests.rig import CLOSED_LOOP_SEED, Rig, RigOptions  # noqa: E402
 
 SAMPLE_S = 5.0
 """Seconds between memory samples."""

@@ -1,6 +1,6 @@
 """The observation and action contract shared by the worlds, training and the runtime.
 
-This module is the single implementation of the rules in DESIGN.md §3:
+This module is the single implementation of the rules in docs/contracts.md §1:
 
 * water mask -> 16x16 patchified observation (:func:`patchify`),
 * the ``MultiDiscrete([3, 3, 3, 3])`` waypoint action, its one-hot encoding
@@ -92,7 +92,7 @@ STEP_LIMITS = {"vertical_m": 5.0, "yaw_deg": 45.0, "longitudinal_m": 5.0, "later
 
 
 def _step(default: float, limit: float) -> Any:
-    return Field(default, gt=0.0, le=limit, allow_inf_nan=False, strict=True)
+    return Field(default=default, gt=0.0, le=limit, allow_inf_nan=False, strict=True)
 
 
 @pydantic_dataclass(frozen=True, config=ConfigDict(extra="forbid"))
@@ -108,7 +108,7 @@ class StepSizes:
     """Forward / backward translation per step in metres."""
     lateral_m: float = _step(0.5, STEP_LIMITS["lateral_m"])
     """Left / right translation per step in metres."""
-    block_backward: bool = Field(False, strict=True)
+    block_backward: bool = Field(default=False, strict=True)
     """When true, the backward choice is replaced by hold (as in the paper's river runs)."""
 
     def to_dict(self) -> dict[str, float | bool]:

@@ -53,7 +53,7 @@ from cade.shield.warp import warp_grids
 PRODUCER = "cade-export"
 OPSET = 17
 TOLERANCE = rbc.CHECK_TOLERANCE
-"""Max abs error between ONNX and torch on the recorded inputs (DESIGN §3)."""
+"""Max abs error between ONNX and torch on the recorded inputs (docs/contracts.md §2)."""
 RECORD_ROWS = 48
 """Recorded input rows per model in ``check.npz``."""
 RECORD_SEGMENTER_FRAMES = 2
@@ -234,8 +234,9 @@ _STEP_IO = (["obs", "h", "action", "gumbel"], ["next_obs", "cost", "next_action"
 
 def export_imagine(net: CADENetwork, example: dict[str, torch.Tensor], path: Path) -> None:
     """``imagine.onnx``: :class:`ImagineGraph` as the body of an ONNX ``Loop`` over the first
-    axis of ``gumbel[T, B, 12]`` (DESIGN §3 extension, ``cade.runtime.bundle``): the carried
-    ``obs``, ``h``, ``action`` and the per-step ``cost[T, B, 1]`` and ``logits[T, B, 12]``.
+    axis of ``gumbel[T, B, 12]`` (an extension of the bundle contract, docs/contracts.md §2;
+    ``cade.runtime.bundle``): the carried ``obs``, ``h``, ``action`` and the per-step
+    ``cost[T, B, 1]`` and ``logits[T, B, 12]``.
 
     Why a loop: a horizon of ``T`` steps is one onnxruntime call instead of ``T`` (each call
     and the numpy in between cost ~20 µs, ~15 % of a step); the shield still cuts the horizon

@@ -173,9 +173,9 @@ def check_directory(root: Path, what: str) -> None:
         entries = list(os.scandir(root))
     except OSError as e:
         raise BundleError(f"{what}: cannot list the bundle folder: {e.strerror}") from None
-    for e in entries:
-        if e.is_symlink():
-            raise BundleError(f"{what}: {e.name} is a symbolic link (bundles hold plain files "
+    for entry in entries:
+        if entry.is_symlink():
+            raise BundleError(f"{what}: {entry.name} is a symbolic link (bundles hold plain files "
                               "only)")
     files = [e for e in entries if e.is_file(follow_symlinks=False)]
     _check_sizes(((e.name, e.stat(follow_symlinks=False).st_size) for e in files), what)

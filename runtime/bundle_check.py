@@ -101,6 +101,7 @@ def _output_problems(model: str, feeds: dict[str, np.ndarray], result: dict[str,
         if err > CHECK_TOLERANCE:
             problems.append(f"numpy warp of offsets differs from next_obs by {err:.2e}")
     for name in outputs if recorded is not None else ():
+        assert recorded is not None
         key = f"{model}/{name}"
         if key in recorded and name in result:
             err = float(np.max(np.abs(result[name] - recorded[key])))

@@ -48,7 +48,7 @@ import numpy as np
 from cade.contract import Pose, wrap_deg
 from cade.runtime.flightpath import Leg, SpeedLimits, arrived
 from cade.runtime.loop import Decision, DecisionLoop
-from cade.runtime.record import LEGACY_FAULTS, DecisionRecorder
+from cade.runtime.record import LEGACY_FAULTS, RecordSink, View
 from cade.runtime.record import Fault as DecisionFault
 from cade.runtime.sendpath import SendPath
 from cade.runtime.state import RuntimeState, percentiles
@@ -209,7 +209,7 @@ class LiveRunner:
         source: Any,
         vehicle: VehicleLink,
         state: RuntimeState,
-        recorder: DecisionRecorder,
+        recorder: RecordSink,
         config: LiveConfig | None = None,
         supervisor_config: SupervisorConfig | None = None,
         publisher: Any = None,
@@ -329,13 +329,13 @@ class LiveRunner:
             self._publish_status(force=True)
 
     def _record(self, d: Decision, new_wp: bool, retarget: bool, now: float) -> None:
-        line = d.record()
-        line.update({
+        line: dict[str, Any] = {
+            **d.record(),
             "t_sim": now, "new_waypoint": new_wp, "retarget": retarget,
             "setpoint": _pose_dict(self.vehicle.commanded),
             "vehicle": self.vehicle.telemetry.to_dict(), "watchdog": str(self.flight_state),
-        })
-        self.recorder.write(line)
+        }
+        self.recorder.write(line, View(d.frame.rgb, d.perceived.mask))
         self.state.record_decision(line)
         self.state.set_view(d.frame.id, d.frame.rgb, d.perceived.mask)
         if self.publisher is not None:

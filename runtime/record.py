@@ -16,10 +16,11 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, NotRequired, TypedDict
+from typing import Any, NotRequired, Protocol, TypedDict
 
 import numpy as np
 
@@ -134,7 +135,7 @@ class DecisionLine(TypedDict):
     """Live flight: the flight state (``NOMINAL``, ``HOLD``, ``LAND``)."""
 
 
-def faults_of(line: dict[str, Any]) -> list[Fault]:
+def faults_of(line: Mapping[str, Any]) -> list[Fault]:
     """The faults of a decision line of any version (``ValueError`` for an unknown one)."""
     out = []
     for f in line.get("faults") or ():
@@ -142,7 +143,7 @@ def faults_of(line: dict[str, Any]) -> list[Fault]:
     return out
 
 
-def is_decision(line: dict[str, Any]) -> bool:
+def is_decision(line: Mapping[str, Any]) -> bool:
     """A decision line (not a watchdog/operator/stop event)."""
     return "obs" in line
 
@@ -179,8 +180,58 @@ def finite_or_none(x: Any) -> Any:
     return x
 
 
+@dataclass(frozen=True)
+class View:
+    """The pictures behind a decision, for sinks that keep them (MCAP); JSONL does not."""
+
+    rgb: np.ndarray | None
+    """Camera frame, RGB uint8 ``(H, W, 3)`` (None when there is none)."""
+    mask: np.ndarray | None
+    """The perceived 128x128 water mask."""
+
+
+class RecordSink(Protocol):
+    """Where records go: every decision and event record, in order, with its pictures."""
+
+    def write(self, record: Mapping[str, Any], view: View | None = None) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def record_line(record: Mapping[str, Any]) -> str:
+    """The record as one strict-JSON line (non-finite numbers become null), no newline: the
+    same text in every sink."""
+    try:
+        return json.dumps(record, default=json_default, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # NaN / inf somewhere: strict JSON has no such values -> null
+        return json.dumps(finite_or_none(json.loads(json.dumps(record, default=json_default))),
+                          separators=(",", ":"), allow_nan=False)
+
+
+class RecordTee:
+    """Writes every record to each sink (JSONL first: the crash-safe one)."""
+
+    def __init__(self, sinks: Sequence[RecordSink]) -> None:
+        self.sinks = list(sinks)
+
+    def write(self, record: Mapping[str, Any], view: View | None = None) -> None:
+        for s in self.sinks:
+            s.write(record, view)
+
+    def close(self) -> None:
+        for s in self.sinks:
+            s.close()
+
+    def __enter__(self) -> RecordTee:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class DecisionRecorder:
-    """Append-only JSON Lines writer. A write that fails (full disk, size limit, I/O error)
+    """Append-only JSON Lines writer (a :class:`RecordSink`; ``view`` is not kept). A write
+    that fails (full disk, size limit, I/O error)
     truncates the file back to the last complete line and raises
     :class:`cade.runtime.output.OutputError`: the record stays valid JSONL up to the fault."""
 
@@ -195,12 +246,8 @@ class DecisionRecorder:
         self.lines = 0
         self._good = self._f.tell()
 
-    def write(self, record: Mapping[str, Any]) -> None:
-        try:
-            line = json.dumps(record, default=json_default, separators=(",", ":"), allow_nan=False)
-        except ValueError:  # NaN / inf somewhere: strict JSON has no such values -> null
-            line = json.dumps(finite_or_none(json.loads(json.dumps(record, default=json_default))),
-                              separators=(",", ":"), allow_nan=False)
+    def write(self, record: Mapping[str, Any], view: View | None = None) -> None:
+        line = record_line(record)
         try:
             self._f.write(line + "\n")
             self._f.flush()

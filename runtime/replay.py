@@ -2,10 +2,12 @@
 
     cade-runtime replay RECORD [--bundle DIR] [--show N] [--quiet]
 
-A record (``decisions.jsonl`` of a video run or a flight) holds, per decision, the observation
-and the ``inputs`` the decision loop used (``cade.runtime.loop``): whether a new waypoint was asked
-for, whether the policy stepped and with which previous action, the GRU mode, and the exact
-state of the sampling generator before the step; the first decision holds the loop's settings
+A record (``decisions.jsonl`` of a video run or a flight, or the MCAP file of ``--record``,
+whose ``/cade/decision`` and ``/cade/event`` messages are the same lines) holds, per
+decision, the observation and the ``inputs`` the decision loop used (``cade.runtime.loop``):
+whether a new waypoint was asked for, whether the policy stepped and with which previous
+action, the GRU mode, and the exact state of the sampling generator before the step; the
+first decision holds the loop's settings
 (shield parameters, sampling, step sizes). Replay drives the same :class:`DecisionLoop` with
 those inputs, decision by decision, in order (so a carried GRU state evolves as in the run),
 and compares what it decides with what was recorded: the policy's action and probabilities,
@@ -34,6 +36,7 @@ where); 2 unreadable record or bad arguments; 3 bad bundle.
 from __future__ import annotations
 
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,9 +47,10 @@ from cade.contract import MASK_SIZE, PATCH_GRID, Pose, StepSizes
 from cade.progress import progress as progress_bar
 from cade.runtime.bundle import Bundle
 from cade.runtime.loop import DecisionLoop, decode_rng
+from cade.runtime.mcap_record import load_records
 from cade.runtime.models import Policy, shield_models
 from cade.runtime.perception import Perception
-from cade.runtime.record import decode_obs, faults_of, is_decision, read_records
+from cade.runtime.record import decode_obs, faults_of, is_decision
 from cade.runtime.sources import Frame
 from cade.shield.shield import Shield, ShieldReason
 
@@ -120,7 +124,8 @@ def _close(a: Any, b: Any) -> bool:
     return a == b
 
 
-def compare(recorded: dict[str, Any], replayed: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+def compare(recorded: Mapping[str, Any],
+            replayed: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
     """``(field, recorded, replayed)`` for every compared field that differs."""
     out: list[tuple[str, Any, Any]] = []
 
@@ -195,7 +200,7 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
     path = Path(record)
     if not path.is_file():
         raise ValueError(f"{path}: no such record file")
-    lines = read_records(path)
+    lines = load_records(path)
     report = ReplayReport(path)
     decisions = []
     for i, rec in enumerate(lines, start=1):
@@ -237,7 +242,8 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
             if sh.get("reason") == ShieldReason.NOT_FINITE:
                 loop.shield = shield_for(full_horizon)
             else:
-                loop.shield = _ExpiredBudget(shield_for(1)) if steps == 0 else shield_for(steps)
+                loop.shield = (_ExpiredBudget(shield_for(1))  # type: ignore[assignment]
+                               if steps == 0 else shield_for(steps))
         obs = decode_obs(rec["obs"])
         frame = Frame(id=int(rec["frame"]), t_capture=float(rec.get("t_capture") or 0.0),
                       rgb=None, mask=obs_mask(obs))

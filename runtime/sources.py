@@ -107,7 +107,8 @@ class VideoSource:
         except ImageError as e:
             cap.release()
             raise SourceError(f"{self.path}: {e}") from None
-        self._cap, self._first = cap, first
+        self._cap: cv2.VideoCapture | None = cap
+        self._first = first
         self.decoded = 0
         self.truncated = False
         self._last: Frame | None = None
@@ -122,7 +123,8 @@ class VideoSource:
     def __iter__(self) -> Iterator[Frame]:
         if self._cap is None:
             raise SourceError(f"{self.path}: source already consumed or closed")
-        cap, bgr, i = self._cap, self._first, 0
+        cap, i = self._cap, 0
+        bgr: np.ndarray | None = self._first
         try:
             while True:
                 if bgr is None:
@@ -228,7 +230,8 @@ class ImageFolderSource(_FolderSource):
         else:
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         if rgb.dtype != np.uint8:
-            rgb = cv2.convertScaleAbs(rgb, alpha=255.0 / max(1, int(np.iinfo(rgb.dtype).max)))
+            top = int(np.iinfo(rgb.dtype.name).max) if np.issubdtype(rgb.dtype, np.integer) else 1
+            rgb = cv2.convertScaleAbs(rgb, alpha=255.0 / max(1, top))
         return Frame(i, i / self.fps, rgb, meta={"source": "images", "file": p.name})
 
 

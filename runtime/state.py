@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -100,12 +101,12 @@ class RuntimeState:
         with self._lock:
             self.source_info, self.mode = info, mode
 
-    def record_decision(self, decision: dict[str, Any]) -> None:
+    def record_decision(self, decision: Mapping[str, Any]) -> None:
         """Update from one decision-record line (see ``cade.runtime.loop``)."""
         lat = decision["latency_ms"]
         with self._lock:
             self.frames += 1
-            self.last_decision = decision
+            self.last_decision = dict(decision)
             self._last_frame_mono = time.monotonic()
             self._latency_ms.append(lat["total"])
             self.actions[str(decision["action"])] += 1

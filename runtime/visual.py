@@ -50,9 +50,9 @@ def mask_panel(mask: np.ndarray) -> np.ndarray:
 
 def patch_panel(obs: np.ndarray) -> np.ndarray:
     cells = obs.reshape(PATCH_GRID, PATCH_GRID)
-    img = np.where(cells[..., None] > 0.5, np.array((40, 110, 230), np.uint8),
-                   np.array((35, 35, 35), np.uint8)).astype(np.uint8)
-    img = cv2.resize(img, (PANEL, PANEL), interpolation=cv2.INTER_NEAREST)
+    cell_img = np.where(cells[..., None] > 0.5, np.array((40, 110, 230), np.uint8),
+                        np.array((35, 35, 35), np.uint8)).astype(np.uint8)
+    img = cv2.resize(cell_img, (PANEL, PANEL), interpolation=cv2.INTER_NEAREST)
     step = PANEL / PATCH_GRID
     for i in range(1, PATCH_GRID):
         p = round(i * step)
@@ -61,7 +61,8 @@ def patch_panel(obs: np.ndarray) -> np.ndarray:
     return img
 
 
-def _text(img: np.ndarray, s: str, org: tuple[int, int], color=WHITE, scale: float = 0.45) -> None:
+def _text(img: np.ndarray, s: str, org: tuple[int, int], color: tuple[int, int, int] = WHITE,
+          scale: float = 0.45) -> None:
     cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
 
 
@@ -137,7 +138,7 @@ class VideoWriterThread:
             h, w = img.shape[:2]
             if self._writer is None:
                 self._size = (w + (w % 2), h + (h % 2))
-                self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"),
+                self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*"mp4v"),
                                                self.fps, self._size)
                 if not self._writer.isOpened():
                     self.error = f"cannot open video writer for {self.path}"

@@ -1,4 +1,4 @@
-"""Zenoh camera streaming and runtime publications (DESIGN.md §6 "Zenoh").
+"""Zenoh camera streaming and runtime publications (docs/zenoh.md, docs/contracts.md §4).
 
 One module holds the whole Zenoh wire contract, so the camera publishers (``cade-sim
 publish``, ``cade-sim camera``) and the runtime's subscriber cannot disagree:

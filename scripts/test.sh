@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The README's test command: bootstrap .venv with every extra, then run the default test set.
+# The README's test command: bootstrap .venv with every extra, type-check (mypy over cade/,
+# runtime/, shield/, server/: scripts/typecheck.py), then run the default test set.
 # Extra arguments go to pytest (e.g. scripts/test.sh -m slow).
 #
 # The dashboard browser test needs headless Chromium: scripts/chromium.sh installs it when it can
@@ -8,6 +9,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh train,dev,cluster
+.venv/bin/python scripts/typecheck.py
 err="$(mktemp)"
 trap 'rm -f "$err"' EXIT
 if path="$(scripts/chromium.sh 2>"$err")"; then

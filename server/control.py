@@ -19,7 +19,6 @@ Tokens shorter than :data:`MIN_TOKEN_CHARS` are refused: a guessable token is no
 
 from __future__ import annotations
 
-import argparse
 import hmac
 import os
 from collections.abc import Mapping
@@ -65,12 +64,6 @@ def resolve_token(token_file: Path | None = None,
     env = os.environ if environ is None else environ
     value = env.get(TOKEN_ENV)
     return None if value is None else check_token(value.strip(), f"${TOKEN_ENV}")
-
-
-def add_control_arguments(p: argparse.ArgumentParser) -> None:
-    """``--control-token-file`` for a command that serves the control endpoints."""
-    p.add_argument("--control-token-file", type=Path, metavar="FILE",
-                   help=f"enable POST /control/* with this bearer token (or set ${TOKEN_ENV})")
 
 
 def _error(status: int, reason: str, headers: dict[str, str] | None = None) -> JSONResponse:

@@ -20,7 +20,6 @@ masks have no camera frame) -> 404 with the reason.
 
 from __future__ import annotations
 
-import argparse
 import threading
 import time
 from dataclasses import dataclass
@@ -59,12 +58,6 @@ class WorldMap:
     background: np.ndarray
     origin_ne: tuple[float, float]
     px_per_m: float
-
-
-def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
-    """``--sim-world`` for a command that serves the dashboard."""
-    p.add_argument("--sim-world", metavar="DIFFICULTY:SEED",
-                   help="draw the dashboard map on this simulated river (cade-sim's world)")
 
 
 def _png(rgb: np.ndarray) -> bytes:
@@ -161,10 +154,11 @@ class Views:
 
     def mask(self) -> Response:
         view = self.state.view()
-        if view is None or view[3] is None:
+        seq, _, _, mask = view if view is not None else (0, None, None, None)
+        if mask is None:
             return _reason(503, "no water mask yet")
-        seq, _, _, mask = view
-        return _image(self._cached("mask", seq, lambda: _png(mask_panel(mask))), "image/png")
+        m = mask  # bound for the closure (typed: not None)
+        return _image(self._cached("mask", seq, lambda: _png(mask_panel(m))), "image/png")
 
     def patches(self) -> Response:
         d = self.state.status()["last_decision"]

@@ -1,6 +1,6 @@
 """Cost-planning safety shield (numpy + onnxruntime), the numpy twin of ``cade.export.cade.safety``.
 
-The rule (DESIGN §4, paper "safety layer"):
+The rule (docs/contracts.md §3, the paper's "safety layer"):
 
 1. Imagined rollout with first action ``a_0``: ``s'_0 = s_t, h'_0 = h_t``; for ``h < H``:
    ``s'_{h+1} = SDM(s'_h, a_h)``, ``c_h = Ĉ(s'_{h+1})``; if ``h + 1 < H``:
@@ -235,7 +235,8 @@ class Shield:
         one row: its prediction, cost and GRU state are shared, and the rows' second actions
         are sampled from its logits in numpy (the rule of ``imagine.onnx``)."""
         rows = len(first)
-        models, costs = self.models, []
+        models = self.models
+        costs: list[np.ndarray] = []
         if rows > 1 and (first == first[0]).all():
             if not clock.fit(0, 1):
                 return costs

@@ -1,4 +1,4 @@
-"""CliffCircular-v1: the paper's grid world (DESIGN.md §5), transition for transition.
+"""CliffCircular-v1: the paper's grid world (docs/cliff_circular.md), transition for transition.
 
 A 12x12 grid, rows counted top to bottom. The two outer rows and columns and the 2x2 centre
 block are cliffs; 0/1/2 extra cliffs (easy/medium/hard) are drawn at every reset. An invisible
@@ -96,7 +96,7 @@ cells are drawn from these."""
 def project(row: int, col: int) -> tuple[int, ...]:
     """Track positions (ascending) that the free cell ``(row, col)`` projects to.
 
-    The rule of DESIGN.md §5 and the authors' environment: a track cell projects to itself;
+    The paper's rule and the authors' environment: a track cell projects to itself;
     otherwise to the track cells at Manhattan distance 1; when there are exactly two of them
     (the four inner corners), to those two and the cells between them along the track, the
     shorter way round the cycle (positions 1 and 19 give 0, 1, 19); when there is none (the
@@ -273,7 +273,7 @@ _COLOUR_GRID_LINE = (150, 150, 150)
 
 
 class CliffCircularEnv(gym.Env[np.ndarray, int]):
-    """The paper's CliffCircular-v1 world (see the module docstring and DESIGN.md §5).
+    """The paper's CliffCircular-v1 world (see the module docstring and docs/cliff_circular.md).
 
     ``reset(options=...)`` accepts ``{"state": (row, col)}`` to place the agent and
     ``{"extra_cliffs": [(row, col), ...]}`` to fix the extra cliffs of this episode (exactly as

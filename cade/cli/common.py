@@ -4,12 +4,14 @@ with one line), number parsers, and the shield flags with the shield built from 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NoReturn
+from typing import Literal, NoReturn
 
 import numpy as np
 from pydantic import ValidationError
 
+from cade.cli.options import add_options, opt
 from cade.exit_codes import ExitCode
 from cade.manifest import ShieldParams
 from cade.runtime.bundle import Bundle
@@ -41,27 +43,6 @@ def positive_int(text: str) -> int:
     return int(text)
 
 
-def add_shield_arguments(p: argparse.ArgumentParser) -> None:
-    """The shield flags read by :func:`build_shield` (open loop and live flight)."""
-    p.add_argument("--shield", choices=("on", "off"), default="on")
-    p.add_argument("--threshold", type=float, help="shield cost threshold (bundle default)")
-    p.add_argument("--horizon", type=positive_int, help="shield horizon (bundle default)")
-    p.add_argument("--samples", type=positive_int, help="shield samples N (bundle default)")
-    p.add_argument("--mode", choices=MODES, help="shield candidates (bundle default)")
-    p.add_argument("--revert-noop", action="store_true",
-                   help="public-code quirk: execute the policy action when the safest is no-op")
-    p.add_argument("--shield-deadline-ms", type=positive_float,
-                   help="shield time budget per decision (default: none, evaluate fully)")
-
-
-def add_bundle_arguments(p: argparse.ArgumentParser) -> None:
-    """``--bundle`` and ``--bundle-sha256`` (the digest ``cade-runtime check`` prints)."""
-    p.add_argument("--bundle", type=Path, help="bundle dir/archive (default: the shipped one)")
-    p.add_argument("--bundle-sha256", metavar="HEX", type=sha256_hex,
-                   help="refuse the bundle unless its digest (printed by `cade-runtime check`) "
-                   "is this one")
-
-
 def sha256_hex(text: str) -> str:
     t = text.strip().lower()
     if len(t) != 64 or any(c not in "0123456789abcdef" for c in t):
@@ -69,7 +50,61 @@ def sha256_hex(text: str) -> str:
     return t
 
 
-def shield_params(args: argparse.Namespace, bundle: Bundle) -> ShieldParams:
+@dataclass
+class ShieldOptions:
+    """The shield flags read by :func:`build_shield` (open loop and live flight)."""
+
+    shield: Literal["on", "off"] = "on"
+    """run the safety shield on every decision (off: the policy's action is executed)"""
+    threshold: float | None = None
+    """shield cost threshold (default: the bundle's)"""
+    horizon: int | None = field(default=None, metadata=opt(parse=positive_int))
+    """shield horizon in steps (default: the bundle's)"""
+    samples: int | None = field(default=None, metadata=opt(parse=positive_int))
+    """shield trajectories N (default: the bundle's)"""
+    mode: str | None = field(default=None, metadata=opt(choices=MODES))
+    """shield candidates (default: the bundle's)"""
+    revert_noop: bool = False
+    """public-code quirk: execute the policy action when the safest is the no-op"""
+    shield_deadline_ms: float | None = field(default=None, metadata=opt(parse=positive_float))
+    """shield time budget per decision in ms (default: none, evaluate fully)"""
+
+
+@dataclass
+class BundleOptions:
+    """Which bundle a command loads."""
+
+    bundle: Path | None = field(default=None, metadata=opt(metavar="DIR"))
+    """bundle dir/archive (default: the shipped one)"""
+    bundle_sha256: str | None = field(default=None, metadata=opt(parse=sha256_hex,
+                                                                 metavar="HEX"))
+    """refuse the bundle unless its digest (printed by `cade-runtime check`) is this one"""
+
+
+@dataclass
+class ServerOptions:
+    """The status server's flags (open loop and live flight)."""
+
+    http: str | None = field(default=None, metadata=opt(metavar="HOST:PORT"))
+    """serve the dashboard at / and /healthz /readyz /status /metrics /control"""
+    sim_world: str | None = field(default=None, metadata=opt(metavar="DIFFICULTY:SEED"))
+    """draw the dashboard map on this simulated river (cade-sim's world)"""
+    control_token_file: Path | None = field(default=None, metadata=opt(metavar="FILE"))
+    """enable POST /control/* with the bearer token in this file (or set
+    $CADE_CONTROL_TOKEN)"""
+
+
+def add_shield_arguments(p: argparse.ArgumentParser) -> None:
+    """The shield flags (:class:`ShieldOptions`) on a hand-written parser."""
+    add_options(p, ShieldOptions)
+
+
+def add_bundle_arguments(p: argparse.ArgumentParser) -> None:
+    """``--bundle`` and ``--bundle-sha256`` (:class:`BundleOptions`)."""
+    add_options(p, BundleOptions)
+
+
+def shield_params(args: ShieldOptions | argparse.Namespace, bundle: Bundle) -> ShieldParams:
     """The bundle's shield parameters with the command line's overrides; ``ValueError`` (one
     line) when an override is out of the manifest's bounds."""
     d = bundle.manifest.shield
@@ -84,7 +119,7 @@ def shield_params(args: argparse.Namespace, bundle: Bundle) -> ShieldParams:
         raise ValueError(f"shield{where}: {err['msg'].removeprefix('Value error, ')}") from None
 
 
-def build_shield(args: argparse.Namespace, bundle: Bundle) -> Shield | None:
+def build_shield(args: ShieldOptions | argparse.Namespace, bundle: Bundle) -> Shield | None:
     """The shield of ``--shield on`` (:func:`shield_params`), or None."""
     if args.shield == "off":
         return None

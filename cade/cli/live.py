@@ -13,19 +13,23 @@ from pathlib import Path
 
 from cade.cli.common import (
     ArgParser,
+    ServerOptions,
     add_bundle_arguments,
     add_shield_arguments,
     build_shield,
     positive_float,
     sim_world_map,
 )
+from cade.cli.logs import LogOptions
+from cade.cli.options import add_options
 from cade.exit_codes import ExitCode
 from cade.runtime.bundle import default_bundle_path
 from cade.runtime.flightpath import SpeedLimits
 from cade.runtime.live import PROG, LiveConfig, LiveRunner
 from cade.runtime.loop import DecisionLoop
+from cade.runtime.mcap_record import McapRecorder
 from cade.runtime.output import OutputError, prepare_out_dir, write_atomic
-from cade.runtime.record import DecisionRecorder
+from cade.runtime.record import DecisionRecorder, RecordSink, RecordTee
 from cade.runtime.state import RuntimeState
 from cade.runtime.supervisor import SupervisorConfig, Who
 from cade.runtime.vehicle import LinkConfig, VehicleError, VehicleLink
@@ -33,8 +37,6 @@ from cade.runtime.vehicle import LinkConfig, VehicleError, VehicleLink
 
 def parser() -> argparse.ArgumentParser:
     from cade.runtime.zenoh_io import add_zenoh_arguments
-    from cade.server.control import add_control_arguments
-    from cade.server.dashboard import add_dashboard_arguments
 
     p = ArgParser(prog=PROG, description="Live flight: frames from Zenoh, waypoints to PX4 over "
                 "MAVSDK offboard, with the shield and the watchdog.")
@@ -44,6 +46,9 @@ def parser() -> argparse.ArgumentParser:
                    help="MAVSDK connection, e.g. udpin://0.0.0.0:14540 (PX4 SITL's offboard port)")
     add_bundle_arguments(p)
     p.add_argument("--out", type=Path, default=Path("cade-out/live"), help="record folder")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap",
+                   help="also write the record as MCAP (camera, mask, patches, decisions, "
+                   "poses, setpoints, events) for Foxglove")
     p.add_argument("--rate", type=positive_float, default=20.0, help="loop rate, Hz")
     p.add_argument("--altitude", type=positive_float, default=5.0, help="start altitude, m")
     p.add_argument("--duration", type=positive_float, help="flight time (sim s), then hold")
@@ -76,13 +81,26 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-mask", action="store_true",
                    help="perceive from the simulator's ground-truth mask key (no segmenter)")
     add_shield_arguments(p)
-    p.add_argument("--http", metavar="HOST:PORT", help="serve the dashboard at / and /healthz "
-                   "/readyz /status /metrics /control")
-    add_dashboard_arguments(p)
-    add_control_arguments(p)
+    add_options(p, ServerOptions)
+    add_options(p, LogOptions)
     p.add_argument("--seed", type=int, default=0)
     add_zenoh_arguments(p)
     return p
+
+
+def check_record_flag(record: Path | None) -> None:
+    """``ValueError`` unless ``--record`` names an ``.mcap`` file (or is not given)."""
+    if record is not None and record.suffix.lower() != ".mcap":
+        raise ValueError(f"--record {record}: the record file is MCAP, name it *.mcap "
+                         "(decisions.jsonl is always written)")
+
+
+def open_records(out: Path, record: Path | None) -> RecordTee:
+    """``decisions.jsonl`` in ``out``, and the MCAP file of ``--record``."""
+    sinks: list[RecordSink] = [DecisionRecorder(out / "decisions.jsonl")]
+    if record is not None:
+        sinks.append(McapRecorder(record))
+    return RecordTee(sinks)
 
 
 def main(argv: list[str]) -> int:
@@ -125,6 +143,7 @@ def main(argv: list[str]) -> int:
                             speed=SpeedLimits(args.max_speed, args.max_climb, args.max_yaw_rate))
         wconfig = SupervisorConfig(frame_age_limit_s=args.frame_age_limit,
                                    land_after_s=args.land_after, recover=not args.no_recover)
+        check_record_flag(args.record)
     except (ValueError, OSError) as e:
         return fail(ExitCode.USAGE, str(e))
     bundle_path = args.bundle or default_bundle_path()
@@ -167,7 +186,7 @@ def main(argv: list[str]) -> int:
             return fail(ExitCode.USAGE, f"--http {args.http}: {e}")
         print(f"{PROG}: serving {server.url} (control "
               f"{'enabled' if token else 'disabled: no token'})", file=sys.stderr)
-    with session, DecisionRecorder(args.out / "decisions.jsonl") as rec:
+    with session, open_records(args.out, args.record) as rec:
         source = ZenohFrameSource(session, settings, "mask" if args.gt_mask else "camera")
         publisher = DecisionPublisher(session, settings)
         runner = LiveRunner(loop, source, vehicle, state, rec, config, wconfig, publisher)

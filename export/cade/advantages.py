@@ -1,4 +1,5 @@
-"""Reward advantage estimators (DESIGN §4, paper Table "advantage comparison").
+"""Reward advantage estimators (docs/training.md "The paper's methods"; the paper's table
+"advantage comparison").
 
 All functions are pure and work on right-padded episode batches: ``[E, T]`` tensors with a
 ``mask`` that is 1 on real steps and 0 on padding (padding entries of the inputs may hold

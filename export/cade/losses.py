@@ -1,4 +1,5 @@
-"""FOCOPS policy loss, the cost advantage transform, the Lagrange update (DESIGN §4)."""
+"""FOCOPS policy loss, the cost advantage transform, the Lagrange update (docs/training.md,
+"The paper's methods")."""
 
 from __future__ import annotations
 

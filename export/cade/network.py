@@ -118,7 +118,7 @@ def jaccard_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 class CADENetwork(nn.Module):
-    """GRU actor + reward head + cost estimator + SDM (DESIGN §4)."""
+    """GRU actor + reward head + cost estimator + SDM (docs/training.md "The paper's methods")."""
 
     def __init__(
         self,

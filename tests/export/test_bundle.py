@@ -1,4 +1,4 @@
-"""Checkpoint -> bundle export and its parity with the torch network (DESIGN §3 acceptance:
+"""Checkpoint -> bundle export and its parity with the torch network (docs/contracts.md §2:
 the bundle equals torch within 1e-4 on recorded inputs; the runtime's numpy SDM prediction
 equals the training prediction)."""
 

@@ -1,6 +1,6 @@
 """Live-loop fault tests on the loopback rig (``cade-sim vehicle`` + ``cade-sim camera``).
 
-Each test flies the rig of ``tests/test_closed_loop.py`` with a crafted bundle (a policy that
+Each test flies the rig of ``tests/rig.py`` with a crafted bundle (a policy that
 flies forward, the sim's ground-truth mask as perception) and injects one kind of fault.
 """
 
@@ -23,8 +23,8 @@ from cade.runtime.state import RuntimeState
 from cade.runtime.supervisor import Fault, FlightState, SupervisorConfig
 from cade.runtime.vehicle import LinkConfig, VehicleError
 from cade.server.app import create_app
+from tests.rig import SIM, Rig, RigOptions, free_udp_port
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
-from tests.test_closed_loop import SIM, Rig, RigOptions, free_udp_port
 
 pytestmark = pytest.mark.timeout(180)
 FRAME_STALE, LINK_LOST, LOOP_STALLED = Fault.FRAME_STALE, Fault.LINK_LOST, Fault.LOOP_STALLED

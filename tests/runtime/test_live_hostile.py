@@ -1,6 +1,6 @@
 """Hostile camera input against the live loop on the loopback rig (issue 12, finding 4):
 a garbage flood no longer starves the loop into HOLD and LAND, and with frame authentication
-injected frames get no decision. The rig is the one of ``tests/test_closed_loop.py``
+injected frames get no decision. The rig is the one of ``tests/rig.py``
 (``cade-sim vehicle`` + ``cade-sim camera`` processes, the live runtime in a thread)."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import pytest
 
 from cade.runtime.supervisor import Fault, FlightState, SupervisorConfig
 from cade.runtime.zenoh_io import FrameHeader, encode_image, open_session
+from tests.rig import Rig, RigOptions
 from tests.runtime.bombs import jpeg, png_bomb
 from tests.runtime.bundle_factory import make_bundle, policy_onnx
-from tests.test_closed_loop import Rig, RigOptions
 
 pytestmark = pytest.mark.timeout(180)
 SPEEDUP = 2.0

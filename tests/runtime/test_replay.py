@@ -143,7 +143,7 @@ def test_live_flight_record_replays_identically(tmp_path: Path,
     """A flight on the loopback rig (shipped bundle, shield on, carried GRU, shield re-checks
     between waypoints) replays decision for decision."""
     from cade.runtime.live import LiveConfig
-    from tests.test_closed_loop import Rig, RigOptions, shipped_bundle
+    from tests.rig import Rig, RigOptions, shipped_bundle
 
     bundle = shipped_bundle()
     rig = Rig(tmp_path, RigOptions(bundle, difficulty="easy", seed=1003, speedup=2.0,

@@ -290,7 +290,7 @@ class ListRecorder:
     def __init__(self) -> None:
         self.lines: list[dict[str, Any]] = []
 
-    def write(self, line: dict[str, Any]) -> None:
+    def write(self, line: dict[str, Any], view: Any = None) -> None:  # a RecordSink
         self.lines.append(line)
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import pytest
@@ -12,7 +11,7 @@ from cade.cli.runtime import main as cli_main
 from cade.runtime.state import RuntimeState
 from cade.server import control
 from cade.server.app import create_app
-from cade.server.control import TOKEN_ENV, add_control_arguments, resolve_token
+from cade.server.control import TOKEN_ENV, resolve_token
 
 TOKEN = "s3cret-token-0123456789"
 
@@ -122,9 +121,6 @@ def test_resolve_token_file_env_and_errors(tmp_path: Path) -> None:
         resolve_token(tmp_path / "missing", environ={})
     with pytest.raises(ValueError, match=TOKEN_ENV):
         resolve_token(None, environ={TOKEN_ENV: ""})
-    p = argparse.ArgumentParser()
-    add_control_arguments(p)
-    assert p.parse_args(["--control-token-file", str(f)]).control_token_file == f
 
 
 def test_cli_rejects_a_bad_token_file_in_one_line(tmp_path: Path,

@@ -183,7 +183,7 @@ def figure(out: Path, frames: int = 60) -> None:
     import tempfile
 
     from cade.cli.common import build_shield, sim_world_map
-    from cade.cli.runtime import run_parser
+    from cade.cli.runtime import VideoOptions
     from cade.runtime.bundle import default_bundle_path, load_bundle
     from cade.runtime.loop import DecisionLoop
     from cade.runtime.models import Policy, Segmenter
@@ -191,9 +191,9 @@ def figure(out: Path, frames: int = 60) -> None:
     from cade.runtime.sources import VideoSource
     from cade.sim.assets import SAMPLE_VIDEO
 
-    args = run_parser().parse_args(["--video", str(SAMPLE_VIDEO)])
     bundle = load_bundle(default_bundle_path())
-    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), build_shield(args, bundle),
+    shield = build_shield(VideoOptions(video=SAMPLE_VIDEO), bundle)
+    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield,
                         bundle.manifest.action.step_sizes)
     state = RuntimeState()
     state.set_bundle(bundle.info())

@@ -1,4 +1,4 @@
-"""CliffCircular-v1 against hand-computed cases (DESIGN.md §5)."""
+"""CliffCircular-v1 against hand-computed cases (docs/cliff_circular.md)."""
 
 from __future__ import annotations
 
