@@ -41,15 +41,9 @@ def report(name: str, n: int, wall: float, cpu: float, unit: str) -> None:
     )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=5000, help="env steps per measurement")
-    parser.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
-    parser.add_argument("--frames", type=int, default=30, help="RGB frames to time")
-    args = parser.parse_args()
-    d = args.difficulty
-
-    # a follower flight: realistic poses (over water, bridges in view) for the renders
+def follower_flight(d: str) -> tuple[RiverWorld, RiverFollowEnv, list, list]:
+    """A follower flight down an evaluation river: realistic poses (over water, bridges in
+    view) for the renders, and its actions for the fixed-river step timing."""
     world = RiverWorld.generate(EVAL_SEEDS[d][0], d)
     env = RiverFollowEnv(difficulty=d, world_seed=world.seed, start="start")
     env.reset(seed=0)
@@ -62,10 +56,13 @@ def main() -> None:
         poses.append(env.pose)
         if term or trunc:
             break
+    return world, env, actions, poses
 
+
+def bench_fixed_river(env: RiverFollowEnv, actions: list, steps: int, d: str) -> None:
     def replay() -> int:
         n = 0
-        while n < args.steps:
+        while n < steps:
             env.reset(options={"start": "start"})
             for a in actions:
                 _, _, term, trunc, _ = env.step(a)
@@ -76,6 +73,8 @@ def main() -> None:
 
     report(f"env step, follower, fixed river ({d})", *timed(replay), "step")
 
+
+def bench_random(steps: int, d: str) -> None:
     random_env = RiverFollowEnv(difficulty=d)
     random_env.reset(seed=0)
     episodes = 0
@@ -83,19 +82,21 @@ def main() -> None:
     def random_steps() -> int:
         nonlocal episodes
         rng = np.random.default_rng(0)
-        for _ in range(args.steps):
+        for _ in range(steps):
             _, _, term, trunc, _ = random_env.step(rng.integers(0, 3, 4))
             if term or trunc:
                 episodes += 1
                 random_env.reset()
-        return args.steps
+        return steps
 
     n, wall, cpu = timed(random_steps)
     report(f"env step, random actions, new river/reset ({d})", n, wall, cpu, "step")
     print(f"{'':<44} ({n / max(episodes, 1):.0f} steps per episode on average)")
 
+
+def bench_masks(world: RiverWorld, poses: list, steps: int) -> None:
     cam = Camera()
-    reps = max(1, args.steps // len(poses))
+    reps = max(1, steps // len(poses))
 
     def masks() -> int:
         for _ in range(reps):
@@ -107,13 +108,17 @@ def main() -> None:
     mask = cam.render_mask(world, poses[len(poses) // 2])
 
     def patches() -> int:
-        for _ in range(args.steps):
+        for _ in range(steps):
             patchify(mask)
-        return args.steps
+        return steps
 
     report("patchify 128x128 -> 256", *timed(patches), "call")
+
+
+def bench_rgb(world: RiverWorld, poses: list, frames: int) -> None:
+    cam = Camera()
     rng = np.random.default_rng(0)
-    sel = poses[:: max(1, len(poses) // args.frames)][: args.frames]
+    sel = poses[:: max(1, len(poses) // frames)][:frames]
     cam.render_rgb(world, sel[0], 720, 480, rng)  # textures and ray tables
 
     def rgbs() -> int:
@@ -129,6 +134,9 @@ def main() -> None:
         return len(sel)
 
     report("render_pair 128x128 (segmenter pairs)", *timed(pairs), "frame")
+
+
+def bench_generate() -> None:
     for diff in DIFFICULTIES:
 
         def gen(diff: str = diff) -> int:
@@ -137,6 +145,21 @@ def main() -> None:
             return 20
 
         report(f"RiverWorld.generate ({diff})", *timed(gen), "river")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5000, help="env steps per measurement")
+    parser.add_argument("--difficulty", choices=list(DIFFICULTIES), default="medium")
+    parser.add_argument("--frames", type=int, default=30, help="RGB frames to time")
+    args = parser.parse_args()
+    d = args.difficulty
+    world, env, actions, poses = follower_flight(d)
+    bench_fixed_river(env, actions, args.steps, d)
+    bench_random(args.steps, d)
+    bench_masks(world, poses, args.steps)
+    bench_rgb(world, poses, args.frames)
+    bench_generate()
 
 
 if __name__ == "__main__":
