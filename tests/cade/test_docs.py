@@ -23,9 +23,9 @@ def tracked_text_files() -> list[Path]:
 
 DESIGN_FILE = re.compile(r"DESIGN\.md|DESIGN §")
 OUTSIDE = re.compile(r"\.\./shared|/work/|shared/paper|shared/data|shared/px4")
-TEST_RIGS = ("tests/px4/",)
-"""Test helpers that look for an external simulator beside the repository (PX4 SITL); the
-product, its docs and the other tests name no file outside the repository."""
+TEST_RIGS = ("tests/px4/", "benchmarks/bench_px4_flight.py")
+"""Test and benchmark helpers that look for an external simulator beside the repository (PX4
+SITL); the product, its docs and the other tests name no file outside the repository."""
 
 
 def test_no_reference_to_files_outside_the_repository() -> None:
