@@ -75,6 +75,10 @@ LOG_NAME = "progress.csv"
 """File name of the per-epoch CSV log inside a run folder."""
 
 
+_SHIELD = ShieldParams()
+"""The shield's defaults (one declaration, ``cade.manifest.ShieldParams``)."""
+
+
 @dataclass
 class Args:
     """One training run. Defaults are the CliffCircular settings; ``configs/*.json`` override."""
@@ -142,15 +146,16 @@ class Args:
     """γ_c of the 'violation-to-go' target."""
     init_checkpoint: str | None = None
     """Start a new run from this checkpoint's weights (e.g. behaviour cloning); None: random."""
-    safety_horizon: int = 1
-    """Imagined steps of the safety layer's trajectories."""
-    safety_samples: int = 10
+    safety_horizon: int = _SHIELD.horizon
+    """Imagined steps of the safety layer's trajectories (defaults: ``ShieldParams``)."""
+    safety_samples: int = _SHIELD.samples
     """Trajectories per safety check (N)."""
-    safety_threshold: float = 1.0
-    """Safety layer threshold τ on the imagined trajectory cost."""
-    safety_mode: str = "sampled"
+    safety_threshold: float = _SHIELD.threshold
+    """Safety layer threshold τ on the imagined trajectory cost (the world configs set the
+    paper's values: CliffCircular 1.0, river 0.5)."""
+    safety_mode: str = _SHIELD.mode
     """Safety layer candidates: 'sampled' or 'exhaustive'."""
-    safety_revert_noop: bool = False
+    safety_revert_noop: bool = _SHIELD.revert_noop
     """Public-code quirk: keep the policy action when the safest action is the no-op."""
     safety_engage_epoch: int | None = None
     """Epoch from which 'mgae+safety-layer' filters actions in training (authors: 400 for
