@@ -107,15 +107,17 @@ def main() -> None:
         print(f"  policy     {pct([x['policy'] for x in lat])}")
         print(f"  shield     {pct([x['shield'] for x in lat])}")
         seg = Segmenter(bundle)
-        seg_ms = []
+        seg_ms, seg_cpu = [], []
         for f in frames:
             small = cv2.resize(f.rgb, (MASK_SIZE, MASK_SIZE), interpolation=cv2.INTER_AREA)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             seg(small)
+            seg_cpu.append((time.thread_time() - c0) * 1e3)
             seg_ms.append((time.perf_counter() - t0) * 1e3)
-        p99 = np.percentile(seg_ms[len(seg_ms) // 20:], 99)
-        print(f"segmenter alone   {pct(seg_ms)}  ({p99 / SEGMENTER_BUDGET_MS:.2f}x the "
-              f"{SEGMENTER_BUDGET_MS:g} ms budget)")
+        for name, ms in (("segmenter alone", seg_ms), ("  cpu time", seg_cpu)):
+            p99 = np.percentile(ms[len(ms) // 20:], 99)
+            print(f"{name:<17} {pct(ms)}  ({p99 / SEGMENTER_BUDGET_MS:.2f}x the "
+                  f"{SEGMENTER_BUDGET_MS:g} ms budget)")
     masks = [Frame(f.id, f.t_capture, None, mask=(f.rgb[..., 2] > 150)) for f in frames]
     loop = DecisionLoop(Perception(None), Policy(bundle), shield, steps)
     lat, cpu = timed(loop, masks)

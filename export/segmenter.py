@@ -332,8 +332,9 @@ def _load_data(args: SegmenterArgs, out: Path) -> _Data:
         _, init_metrics = load_checkpoint(args.init)
         before = init_metrics.get("trained_on") or {}
         trained_on = {**before, **trained_on, "init": Path(args.init).name}
-        if "real" in before and "real" in trained_on and before["real"] != trained_on["real"]:
-            trained_on["real_before"] = before["real"]
+        for key in ("renders", "real"):  # what the init saw, when this run trains on other
+            if key in before and key in trained_on and before[key] != trained_on[key]:
+                trained_on[f"{key}_before"] = before[key]
     return _Data(renders, heldout, real, real_test, trained_on)
 
 
