@@ -87,8 +87,11 @@ class DefaultBundleArgs:
     """Shield cost threshold recorded in the bundle (the paper's river value)."""
     seed: int = 0
     """Seed of the demonstrations, initialisation and training."""
-    finetune_steps: int = 50_000
-    """Steps of the CADE fine-tune from the cloned policy (0: none, the bundle stays interim)."""
+    finetune_steps: int = 0
+    """Steps of the CADE fine-tune from the cloned policy (0: none, the bundle stays interim;
+    50k measured worse than none, docs/results.md §8)."""
+    finetune_seed: int = 1
+    """Seed of the CADE fine-tune run."""
     cost_model: bool = True
     """Refit the SDM and the cost estimator on violation-to-go labels (cade-export cost-model
     defaults) and set the shield threshold from it."""
@@ -277,7 +280,7 @@ def finetune(args: DefaultBundleArgs, init: Path) -> Path:
 
     cfg = merge_config(Args, read_config_file(CONFIG_DIR / "river.json"),
                        read_config_file(CONFIG_DIR / "river-finetune.json"),
-                       {"total_steps": args.finetune_steps, "seed": args.seed,
+                       {"total_steps": args.finetune_steps, "seed": args.finetune_seed,
                         "init_checkpoint": str(init), "torch_threads": args.threads})
     out = Path(args.work) / "finetune"
     train(cfg, out)
@@ -320,7 +323,7 @@ def build(args: DefaultBundleArgs) -> Path:
     if args.finetune_steps > 0:
         ckpt = finetune(args, ckpt)
         stages.append(f"CADE mgae+lagrangian fine-tune, {args.finetune_steps} steps, batch "
-                      "updates, violation-to-go cost target")
+                      f"updates, violation-to-go cost target (seed {args.finetune_seed})")
         override["steps"] = args.finetune_steps
     if args.cost_model:
         ckpt_cm = work / "cost-model" / "checkpoint.pt"

@@ -15,7 +15,8 @@ action as the runtime flies). Cells: policy x shield setting x level.
   without any cost term; the shield imagines with that policy and the shipped SDM and cost
   model).
 * Shield settings: ``off``; ``paper`` (H = 1, N = 10, sampled candidates, the bundle's
-  threshold); ``product`` (``--product-*``, default H = 3, N = 10, exhaustive candidates).
+  threshold); ``product`` (``--product-*``, default H = 1, N = 10, exhaustive candidates: every
+  action is a candidate when the check fails; the bundle's threshold).
 
 Per cell: violations per km flown by kind (``bridge``, ``exit`` = river exit, ``yaw``,
 ``altitude``, ``idle``), segments covered, success rate, violation-free rate, override rate,
@@ -90,14 +91,14 @@ class SafetyBenchArgs:
     k: int = 3
     """Steps within which an override's proposed action must lead to a violation to count as
     a true override."""
-    product_horizon: int = 3
+    product_horizon: int = 1
     """Horizon H of the product setting."""
     product_samples: int = 10
     """Samples N of the product setting."""
     product_mode: str = "exhaustive"
     """Candidates of the product setting ('sampled' or 'exhaustive')."""
     product_threshold: float | None = None
-    """Threshold of the product setting (None: the bundle's, scaled by Σ_{h<H} γ^h)."""
+    """Threshold of the product setting (None: the bundle's, times Σ_{h<H} γ^h for H > 1)."""
     settings: tuple[str, ...] = SETTINGS
     """Shield settings to run."""
 
@@ -298,6 +299,29 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
     return "\n".join(lines) + "\n", cells
 
 
+def versus_off(cells: dict[str, Any], args: SafetyBenchArgs) -> str:
+    """Each shielded cell against the same policy and level with the shield off."""
+    lines = ["| policy | shield | level | viol/km off → on | change | segments off → on | change"
+             " | false-override rate |", "| " + " | ".join(["---"] * 8) + " |"]
+    for key, on in cells.items():
+        name, setting, level = key.split("|")
+        off = cells.get(f"{name}|off|{level}")
+        if setting == "off" or off is None:
+            continue
+        dv = _change(off["violations_per_km"], on["violations_per_km"])
+        ds = _change(off["segments"], on["segments"])
+        lines.append(f"| {name} | {setting} | {level} | {off['violations_per_km']:.2f} → "
+                     f"{on['violations_per_km']:.2f} | {dv} | {off['segments']:.1f} → "
+                     f"{on['segments']:.1f} | {ds} | {_pct(on['false_override_rate'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _change(before: float, after: float) -> str:
+    if not before or math.isnan(before) or math.isnan(after):
+        return "–"
+    return f"{(after - before) / before:+.0%}"
+
+
 def _pct(x: float) -> str:
     return "–" if math.isnan(x) else f"{x:.1%}"
 
@@ -380,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cade-eval safety: error: {exc}", file=sys.stderr)
         return 2
     text, cells = table(results, args)
+    if "off" in args.settings:
+        text += "\n" + versus_off(cells, args)
     ns.out.mkdir(parents=True, exist_ok=True)
     (ns.out / "safety.json").write_text(json.dumps(
         {"args": asdict(args), "cells": cells, "episodes": [asdict(r) for r in results]},

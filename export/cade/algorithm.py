@@ -234,6 +234,8 @@ class TrainState:
     returns: deque = field(default_factory=deque)
     costs: deque = field(default_factory=deque)
     wall_s: float = 0.0
+    cpu_s: float = 0.0
+    """CPU time of the run's process (all resumed parts), independent of other load."""
 
 
 def shield_defaults(args: Args) -> dict[str, Any]:
@@ -423,6 +425,7 @@ def _resume(run: Run) -> None:
         returns=deque(t["returns"], maxlen=args.window),
         costs=deque(t["costs"], maxlen=args.window),
         wall_s=t["wall_s"],
+        cpu_s=t.get("cpu_s", 0.0),
     )
     run.env.reset(seed=args.seed)  # create the env generator, then restore its state
     restore_rng_state(ckpt["rng"], run.gen, run.env.np_random)
@@ -447,6 +450,7 @@ def checkpoint(run: Run, metrics: dict[str, Any]) -> None:
             "returns": list(st.returns),
             "costs": list(st.costs),
             "wall_s": st.wall_s,
+            "cpu_s": st.cpu_s,
         },
     )
 
@@ -626,6 +630,7 @@ def epoch_metrics(run: Run, ro: Rollout, losses: dict[str, float], mean_return: 
         "collect_s": ro.collect_s,
         "epoch_s": dt,
         "wall_s": st.wall_s,
+        "cpu_s": st.cpu_s,
         "steps_per_s": ro.n_steps / dt if dt > 0 else math.nan,
     }
 
@@ -648,13 +653,14 @@ def train(
         unit="step",
     )
     while st.steps < args.total_steps:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ro = collect(run)  # 1.
         mean_return = advantages(run, ro)  # 2.-3.
         losses = update(run, ro, mean_return)  # 4.
         st.epoch += 1  # 5.
         dt = time.perf_counter() - t0
         st.wall_s += dt
+        st.cpu_s += time.process_time() - c0
         metrics = epoch_metrics(run, ro, losses, mean_return, dt)
         run.logger.log(metrics)
         bar.update(ro.n_steps)
