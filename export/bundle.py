@@ -517,8 +517,7 @@ def segmenter_spec(metrics: dict[str, Any]) -> mf.SegmenterSpec:
 class SegmenterSource:
     """Where the bundle's segmenter comes from: a checkpoint (parity recorded), an ONNX file
     (copied; its ``metrics.json`` sibling, if present, gives the IoU and provenance), or
-    another bundle (:func:`replace_segmenter` only: its segmenter, manifest section and
-    recorded check entries)."""
+    another bundle (its segmenter, manifest section and recorded check entries)."""
 
     checkpoint: Path | None = None
     onnx: Path | None = None
@@ -560,7 +559,10 @@ def export_bundle(
     export_imagine(net, example, out / "imagine.onnx")
     files["imagine.onnx"] = out / "imagine.onnx"
     seg_spec = None
-    if segmenter is not None:
+    if segmenter is not None and segmenter.bundle is not None:  # another bundle's segmenter
+        seg_spec, seg_recorded, files["segmenter.onnx"] = _bundle_segmenter(segmenter.bundle)
+        recorded.update(seg_recorded)
+    elif segmenter is not None:
         seg_spec, seg_recorded = _add_segmenter(segmenter, out)
         files["segmenter.onnx"] = out / "segmenter.onnx"
         recorded.update(seg_recorded)

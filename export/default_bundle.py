@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -287,28 +288,17 @@ def finetune(args: DefaultBundleArgs, init: Path) -> Path:
     return out / "checkpoint.pt"
 
 
-def _stage_segmenter(bundle_dir: Path, work: Path) -> Path:
-    """Copy ``bundle_dir/segmenter.onnx`` with a ``metrics.json`` giving its held-out IoU."""
-    from cade.runtime.bundle import load_bundle
-
-    spec = load_bundle(bundle_dir).manifest.segmenter
-    if spec is None:
-        raise ValueError(f"bundle {bundle_dir} has no segmenter")
-    stage = work / "segmenter"
-    stage.mkdir(parents=True, exist_ok=True)
-    (stage / "segmenter.onnx").write_bytes((bundle_dir / "segmenter.onnx").read_bytes())
-    (stage / "metrics.json").write_text(json.dumps({"heldout": {"iou": spec.heldout_iou}}))
-    return stage / "segmenter.onnx"
-
-
 def build(args: DefaultBundleArgs) -> Path:
     """The whole recipe of the module docstring; returns the bundle directory."""
     from cade.export.cost_model import CostModelArgs
     from cade.export.cost_model import run as fit_cost_model
 
     work = Path(args.work)
-    if args.segmenter_from:
-        source = SegmenterSource(onnx=_stage_segmenter(Path(args.segmenter_from), work))
+    if args.segmenter_from:  # a copy: the source may be ``out`` itself, overwritten below
+        copy = work / "segmenter-from"
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(args.segmenter_from, copy)
+        source = SegmenterSource(bundle=copy)
     else:
         seg_ckpt = Path(args.segmenter_checkpoint)
         if not seg_ckpt.is_file():
