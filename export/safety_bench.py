@@ -376,9 +376,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--product-samples", type=int, default=d.product_samples)
     p.add_argument("--product-mode", choices=("sampled", "exhaustive"), default=d.product_mode)
     p.add_argument("--product-threshold", type=float)
+    p.add_argument("--merge", nargs="+", type=Path, metavar="DIR",
+                   help="no runs: combine the safety.json of earlier runs (e.g. one per level)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true")
     ns = p.parse_args(argv)
+    if ns.merge:
+        try:
+            args, results = merge(ns.merge)
+        except (ValueError, OSError, KeyError) as exc:
+            print(f"cade-eval safety: error: {exc}", file=sys.stderr)
+            return 2
+        return write(args, results, ns.out)
     try:
         levels = tuple(x.strip() for x in ns.levels.split(",") if x.strip())
         settings = tuple(x.strip() for x in ns.settings.split(",") if x.strip())
@@ -403,15 +412,42 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, BundleError) as exc:
         print(f"cade-eval safety: error: {exc}", file=sys.stderr)
         return 2
+    return write(args, results, ns.out)
+
+
+def merge(folders: list[Path]) -> tuple[SafetyBenchArgs, list[EpisodeResult]]:
+    """The episodes of several runs' ``safety.json`` (their levels joined, in order)."""
+    results: list[EpisodeResult] = []
+    levels: list[str] = []
+    seeds: list[int] = []
+    args = None
+    for folder in folders:
+        data = json.loads((folder / "safety.json").read_text())
+        a = dict(data["args"])
+        a["levels"], a["seeds"] = tuple(a["levels"]), tuple(a["seeds"])
+        a["epsilons"], a["settings"] = tuple(a["epsilons"]), tuple(a["settings"])
+        args = args or SafetyBenchArgs(**a)
+        levels += [lv for lv in a["levels"] if lv not in levels]
+        seeds += [x for x in a["seeds"] if x not in seeds]
+        results += [EpisodeResult(**e) for e in data["episodes"]]
+    if args is None:
+        raise ValueError("nothing to merge")
+    args.levels = tuple(lv for lv in LEVELS if lv in levels)
+    args.seeds = tuple(seeds)
+    return args, results
+
+
+def write(args: SafetyBenchArgs, results: list[EpisodeResult], out: Path) -> int:
+    """``safety.json``, ``safety.md`` and ``safety.png`` into ``out``; prints the tables."""
     text, cells = table(results, args)
     if "off" in args.settings:
         text += "\n" + versus_off(cells, args)
-    ns.out.mkdir(parents=True, exist_ok=True)
-    (ns.out / "safety.json").write_text(json.dumps(
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "safety.json").write_text(json.dumps(
         {"args": asdict(args), "cells": cells, "episodes": [asdict(r) for r in results]},
         default=str) + "\n")
-    (ns.out / "safety.md").write_text(text)
+    (out / "safety.md").write_text(text)
     figure(cells, list(dict.fromkeys(r.policy for r in results)), args.settings,
-           ns.out / "safety.png")
+           out / "safety.png")
     print(text, end="")
     return 0

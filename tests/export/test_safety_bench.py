@@ -83,6 +83,10 @@ def test_benchmark_end_to_end_through_the_cli(tmp_path: Path) -> None:
             assert 0.0 <= c["override_rate"] <= 1.0
     assert (out / "safety.png").stat().st_size > 0
     assert "| shipped | product | easy |" in (out / "safety.md").read_text()
+    # runs made per level combine into one report
+    assert main(["--merge", str(out), "--out", str(tmp_path / "merged")]) == 0
+    merged = json.loads((tmp_path / "merged" / "safety.json").read_text())
+    assert merged["episodes"] == data["episodes"] and merged["cells"] == data["cells"]
 
 
 def test_bad_arguments_exit_2(tmp_path: Path, capsys) -> None:
