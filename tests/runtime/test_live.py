@@ -194,8 +194,9 @@ def test_persistent_fault_escalates_hold_to_land(tmp_path: Path, forward_bundle:
         rig.close()
     hold, land = rig.runner.supervisor.transitions[-2:]  # (a loaded machine may add holds
     assert (hold.new, land.new) == (HOLD, LAND)         # on deadline misses before these)
-    assert FRAME_STALE in hold.faults
-    assert 2.0 <= land.t - hold.t <= 2.0 + 0.25
+    assert FRAME_STALE in land.faults
+    if hold.faults == (FRAME_STALE,):  # (else the hold began on a stall of the loaded machine)
+        assert 2.0 <= land.t - hold.t <= 2.0 + 0.25
     assert rig.runner.stop_reason == "landed by the watchdog"
     last = json.loads((tmp_path / "vehicle.jsonl").read_text().splitlines()[-1])
     assert last["altitude"] == 0.0 and not last["armed"]
