@@ -1,10 +1,18 @@
-"""cade-fleet: one-line errors and exit code 2 for bad input."""
+"""cade-fleet: one-line errors and exit code 2 for bad input; the router and the status page
+as processes."""
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
 import pytest
 
 from cade.cli.fleet import main
+from cade.runtime import zenoh_io as z
 
 
 @pytest.mark.parametrize(("argv", "message"), [
@@ -24,3 +32,51 @@ def test_bad_flag_exits_2(capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit) as e:
         main(["status", "--watch", "0"])
     assert e.value.code == 2
+
+
+def _wait_http(url: str, proc: subprocess.Popen, timeout_s: float = 30.0) -> httpx.Response:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert proc.poll() is None, proc.communicate()[1]
+        try:
+            return httpx.get(url, timeout=2)
+        except httpx.TransportError:
+            assert time.monotonic() < deadline, f"{url} never answered"
+            time.sleep(0.2)
+
+
+def test_router_and_status_page_processes_stop_on_sigint() -> None:
+    """`cade-fleet router` and `cade-fleet status --http` as processes: the page answers with
+    the vehicle a runtime declares through the router; both exit 130 on SIGINT."""
+    ep = f"tcp/127.0.0.1:{z.free_tcp_port()}"
+    port = z.free_tcp_port()
+    cmd = [sys.executable, "-m", "cade.cli.fleet"]
+    router = subprocess.Popen([*cmd, "router", "--listen", ep], stderr=subprocess.PIPE, text=True)
+    page = subprocess.Popen([*cmd, "status", "--zenoh-mode", "client", "--connect", ep,
+                             "--http", f"127.0.0.1:{port}", "--wait", "0.1"],
+                            stderr=subprocess.PIPE, text=True)
+    settings = z.ZenohSettings(mode="client", connect=(ep,), vehicle="uav7")
+    session = None
+    try:
+        deadline = time.monotonic() + 30
+        while session is None:
+            try:
+                session = z.open_session(settings)
+            except ValueError:  # the router is still starting
+                assert time.monotonic() < deadline and router.poll() is None
+                time.sleep(0.2)
+        pub = z.DecisionPublisher(session, settings)
+        url = f"http://127.0.0.1:{port}/fleet.json"
+        _wait_http(url, page)
+        deadline = time.monotonic() + 10
+        while [r["vehicle"] for r in httpx.get(url, timeout=2).json()["vehicles"]] != ["uav7"]:
+            assert time.monotonic() < deadline, httpx.get(url, timeout=2).json()
+            time.sleep(0.1)
+        pub.close()
+    finally:
+        if session is not None:
+            session.close()
+        for proc in (page, router):
+            proc.send_signal(signal.SIGINT)
+    assert page.wait(timeout=20) == 130 and router.wait(timeout=20) == 130
+    assert "listening on " + ep in router.communicate()[1]
