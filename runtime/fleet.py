@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,6 +31,8 @@ import zenoh
 
 from cade.runtime.zenoh_io import KEY_ROOT, ZenohSettings
 
+RATE_WINDOW_S = 2.0
+"""Rates in the fleet view are averaged over about this many seconds of statuses."""
 DEFAULT_STALE_AFTER_S = 1.0
 """A live vehicle without a status for this long is marked stale (two status periods at the
 runtime's default 2 Hz)."""
@@ -96,9 +99,11 @@ class VehicleView:
     """Monotonic time the newest status arrived."""
     statuses: int = 0
     rates: dict[str, float] = field(default_factory=dict)
-    """Ticks, decisions and camera frames per simulated second (wall seconds times the
-    runtime's time scale) between the last two statuses."""
-    _prev: tuple[float, dict[str, float]] | None = None
+    """Ticks, decisions and camera frames used per simulated second (wall seconds times the
+    runtime's time scale) over the last :data:`RATE_WINDOW_S`, timed by the runtime's own
+    clock (the status's ``uptime_s``), so transport jitter does not show."""
+    _history: deque[tuple[float, dict[str, float]]] = field(
+        default_factory=lambda: deque(maxlen=64))
 
     def note_status(self, status: dict[str, Any], mono: float) -> None:
         counts = {
@@ -109,11 +114,19 @@ class VehicleView:
         counts = {k: float(v) for k, v in counts.items() if isinstance(v, int | float)}
         scale = _get(status, "source", "time_scale")
         scale = float(scale) if isinstance(scale, int | float) and scale > 0 else 1.0
-        if self._prev is not None and mono > self._prev[0]:
-            dt = (mono - self._prev[0]) * scale
-            self.rates = {k: (v - self._prev[1][k]) / dt for k, v in counts.items()
-                          if k in self._prev[1] and v >= self._prev[1][k]}
-        self._prev = (mono, counts)
+        t = status.get("uptime_s")
+        t = float(t) if isinstance(t, int | float) else mono
+        h = self._history
+        if h and t <= h[-1][0]:  # a restarted runtime (or no clock): start over
+            h.clear()
+        h.append((t, counts))
+        while len(h) > 2 and t - h[1][0] >= RATE_WINDOW_S:
+            h.popleft()
+        t0, c0 = h[0]
+        if t > t0:
+            dt = (t - t0) * scale
+            self.rates = {k: (v - c0[k]) / dt for k, v in counts.items()
+                          if k in c0 and v >= c0[k]}
         self.status, self.status_at = status, mono
         self.statuses += 1
 

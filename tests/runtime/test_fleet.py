@@ -123,3 +123,17 @@ def test_router_with_tls_and_passwords_from_a_settings_file(tmp_path: Path) -> N
         pub.close()
         for s in (plain, mon_session, rt_session, router):
             s.close()
+
+
+def test_rates_use_the_runtimes_clock_and_sim_time() -> None:
+    v = fleet.VehicleView("uav0")
+    receipt = [0.0, 0.9, 1.1, 2.6, 2.7]  # jittery arrival: must not matter
+    for i, mono in enumerate(receipt):
+        v.note_status({"uptime_s": 0.5 * i, "frames_processed": 19 * i,
+                       "source": {"loop": {"ticks": 20 * i}, "camera": {"decoded": 18 * i},
+                                  "time_scale": 2.0}}, mono)
+    assert v.rates == {"tick_hz": 20.0, "decision_hz": 19.0, "frame_hz": 18.0}
+    v.note_status({"uptime_s": 0.1, "source": {"loop": {"ticks": 2}, "time_scale": 2.0}}, 3.0)
+    assert v.statuses == 6  # a restarted runtime: the history starts over
+    v.note_status({"uptime_s": 0.6, "source": {"loop": {"ticks": 22}, "time_scale": 2.0}}, 3.1)
+    assert v.rates == {"tick_hz": 20.0}
