@@ -34,12 +34,55 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import cv2  # noqa: E402
+
 from cade.runtime import fleet  # noqa: E402
 from cade.runtime import zenoh_io as z  # noqa: E402
+from cade.runtime.state import RuntimeState  # noqa: E402
+from cade.server.app import start_server  # noqa: E402
 from cade.sim.fleet import Fleet, FleetOptions, vehicle_result  # noqa: E402
+from tests.server.test_dashboard_browser import run_chromium  # noqa: E402
 
 SAMPLE_S = 0.25
 """Seconds between fleet-view samples."""
+SHOT_WIDTH, SHOT_HEIGHT = 1400, 190
+"""Part of the 1400x900 browser window the fleet page fills (3 vehicles)."""
+
+
+class Frozen:
+    """A monitor's view at one moment (what the screenshot shows)."""
+
+    def __init__(self, monitor: fleet.FleetMonitor) -> None:
+        self.stale_after_s = monitor.stale_after_s
+        self.rows = monitor.snapshot()
+
+    def snapshot(self) -> list[dict]:
+        return self.rows
+
+
+def kill(rig: Fleet, monitor: fleet.FleetMonitor, args: argparse.Namespace) -> float:
+    """SIGKILL ``args.kill``'s runtime; print how long the fleet view took to see it gone;
+    with ``--screenshot``, the fleet page a second later."""
+    t = time.monotonic()
+    rig.kill(args.kill)
+    if not monitor.wait_for(lambda rows: any(r["vehicle"] == args.kill and r["state"] == "gone"
+                                             for r in rows), 5.0):
+        raise RuntimeError(f"the fleet view did not see {args.kill} gone within 5 s")
+    print(f"{args.kill} killed: gone in the fleet view after {(time.monotonic() - t) * 1e3:.0f} "
+          "ms", file=sys.stderr, flush=True)
+    if args.screenshot:
+        time.sleep(1.0)  # the view one second after the kill, whenever Chromium gets to it
+        server = start_server(RuntimeState(), fleet=Frozen(monitor))  # type: ignore[arg-type]
+        try:
+            with tempfile.TemporaryDirectory() as profile:
+                run_chromium(f"{server.url}/fleet", Path(profile),
+                             f"--screenshot={args.screenshot.resolve()}", budget_ms=1500)
+        finally:
+            server.stop()
+        img = cv2.imread(str(args.screenshot))
+        cv2.imwrite(str(args.screenshot), img[:SHOT_HEIGHT, :SHOT_WIDTH])  # the page's content
+        print(f"wrote {args.screenshot}", file=sys.stderr)
+    return t
 
 
 def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
@@ -60,6 +103,7 @@ def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
     monitor = fleet.FleetMonitor(session)
     first: dict[str, tuple[float, int, int]] = {}
     last: dict[str, tuple[float, int, int]] = {}
+    t_kill = t_flying = None
     try:
         deadline = time.monotonic() + 120 + 2 * args.duration / args.speedup
         while not rig.runtimes_done():
@@ -67,11 +111,15 @@ def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{mode}: the runtimes did not finish in time")
             now = time.monotonic()
-            for r in monitor.snapshot():
-                n, seq = r["frames_received"], r["frame_seq"]
+            for r in monitor.snapshot():  # timed by the runtime's clock (its status uptime)
+                n, seq, t = r["frames_received"], r["frame_seq"], r["uptime_s"]
                 if r["state"] == "live" and r["mode"] == "live:NOMINAL" and seq is not None:
-                    first.setdefault(r["vehicle"], (now, seq, n))
-                    last[r["vehicle"]] = (now, seq, n)
+                    first.setdefault(r["vehicle"], (t, seq, n))
+                    last[r["vehicle"]] = (t, seq, n)
+            if args.kill and t_kill is None and len(first) == args.vehicles:
+                t_flying = t_flying or now
+                if now - t_flying >= args.kill_after:
+                    t_kill = kill(rig, monitor, args)
             time.sleep(SAMPLE_S)
     finally:
         rig.close()
@@ -81,6 +129,8 @@ def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
             router.close()
     rows = []
     for name in rig.names:
+        if name == args.kill and t_kill is not None:
+            continue
         r = vehicle_result(out / name, args.duration)
         (t0, s0, n0), (t1, s1, n1) = first.get(name, (0, 0, 0)), last.get(name, (0, 0, 0))
         span = (t1 - t0) * args.speedup
@@ -152,6 +202,11 @@ def main() -> int:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--rgb", action="store_true", help="segmenter on RGB frames (default: mask)")
     p.add_argument("--modes", default="router,peer")
+    p.add_argument("--kill", metavar="VEHICLE",
+                   help="SIGKILL this vehicle's runtime mid-flight (and time the fleet view)")
+    p.add_argument("--kill-after", type=float, default=5.0,
+                   help="seconds after every vehicle flies (default 5)")
+    p.add_argument("--screenshot", type=Path, help="the fleet page after the kill (PNG)")
     p.add_argument("--transport", type=float, metavar="SECONDS",
                    help="measure the camera transport alone for SECONDS per mode")
     args = p.parse_args()

@@ -144,6 +144,8 @@ class VehicleView:
         return {
             "vehicle": self.vehicle, "state": state, "alive": self.alive,
             "since": self.since, "gone_at": self.gone_at, "status_age_s": age,
+            "gone_for_s": None if self.gone_at is None else time.time() - self.gone_at,
+            "uptime_s": s.get("uptime_s"),
             "mode": s.get("mode"), "watchdog": _get(s, "source", "watchdog", "state"),
             "connected": _get(s, "source", "vehicle", "connected"),
             "in_air": _get(s, "source", "vehicle", "in_air"),

@@ -48,6 +48,7 @@ def test_dashboard_has_the_fleet_page_only_with_a_monitor() -> None:
 def _row(vehicle: str, state: str, ticks: int) -> dict[str, Any]:
     return {"vehicle": vehicle, "state": state, "alive": state != "gone", "since": 1.0,
             "gone_at": 2.0 if state == "gone" else None, "status_age_s": 0.2,
+            "gone_for_s": 0.4 if state == "gone" else None,
             "mode": "live:NOMINAL", "watchdog": "NOMINAL", "connected": True, "in_air": True,
             "frames_processed": ticks, "frames_received": ticks, "frame_seq": ticks,
             "frame_age_s": 0.04, "ticks": ticks, "deadline_misses": 0, "tick_ms_p99": 9.5,
@@ -70,3 +71,4 @@ def test_fleet_page_renders_every_vehicle_in_chromium(tmp_path: Path) -> None:
         assert f'<span class="badge {state}">{state}</span>' in dom
     assert '<b id="live">1</b> of <b id="seen">3</b>' in dom
     assert "<td>400</td><td>20.0</td><td>19.5</td>" in dom  # ticks, tick Hz, frame Hz
+    assert "<td>0.4 s</td>" in dom  # gone for
