@@ -9,9 +9,10 @@ router in this process; ``peer``: each runtime listens and its camera connects t
 :class:`~cade.runtime.fleet.FleetMonitor` (a client of the router, or a peer of every runtime)
 and prints per vehicle: loop rate (ticks per simulated second), deadline misses, tick work p99,
 camera frames per second that reached the runtime (the span of their sequence numbers over
-the flight, from its status; the newest frame wins, so a frame that arrived between two ticks is
-counted here but not used) and that it used (its decoded-frame counter), decisions per second
-and the frame-to-decision latency (camera capture to decision record, wall ms, p50 / p99).
+the flight after a 2 s warm-up, timed by its status's uptime; the newest frame wins, so a
+frame that arrived between two ticks is counted here but not used) and that it used (its
+decoded-frame counter), decisions per second and the frame-to-decision latency (camera capture
+to decision record, wall ms, p50 / p99).
 Runtimes perceive the ground-truth mask unless ``--rgb`` (then the bundle's segmenter runs on
 every frame). The frame-to-decision latency includes the wait for the runtime's next tick
 (camera and loop both run at 20 Hz with an arbitrary phase), so it differs between vehicles
@@ -45,6 +46,9 @@ from tests.server.test_dashboard_browser import run_chromium  # noqa: E402
 
 SAMPLE_S = 0.25
 """Seconds between fleet-view samples."""
+WARMUP_S = 2.0
+"""Frame counts start this long into the flight (the loop reads the camera only while it flies,
+so the first flying status can still carry the take-off's last frame)."""
 SHOT_WIDTH, SHOT_HEIGHT = 1400, 190
 """Part of the 1400x900 browser window the fleet page fills (3 vehicles)."""
 
@@ -103,6 +107,7 @@ def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
     monitor = fleet.FleetMonitor(session)
     first: dict[str, tuple[float, int, int]] = {}
     last: dict[str, tuple[float, int, int]] = {}
+    nominal: dict[str, float] = {}
     t_kill = t_flying = None
     try:
         deadline = time.monotonic() + 120 + 2 * args.duration / args.speedup
@@ -114,8 +119,10 @@ def fly(mode: str, args: argparse.Namespace, out: Path) -> list[dict]:
             for r in monitor.snapshot():  # timed by the runtime's clock (its status uptime)
                 n, seq, t = r["frames_received"], r["frame_seq"], r["uptime_s"]
                 if r["state"] == "live" and r["mode"] == "live:NOMINAL" and seq is not None:
-                    first.setdefault(r["vehicle"], (t, seq, n))
-                    last[r["vehicle"]] = (t, seq, n)
+                    since = nominal.setdefault(r["vehicle"], t)
+                    if t - since >= WARMUP_S:  # the camera counters are fresh again
+                        first.setdefault(r["vehicle"], (t, seq, n))
+                        last[r["vehicle"]] = (t, seq, n)
             if args.kill and t_kill is None and len(first) == args.vehicles:
                 t_flying = t_flying or now
                 if now - t_flying >= args.kill_after:
