@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -39,10 +40,21 @@ STOP_GRACE_S = 15.0
 """Time a process gets to exit after SIGINT before it is killed."""
 
 
+PORT_RANGE = (20000, 32767)
+"""Loopback ports for the fleet's sockets: below Linux's ephemeral range, so a port chosen here
+is not handed out meanwhile to another process's unbound socket (a vehicle's ``udpout``)."""
+
+
 def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    rng = random.Random()
+    while True:
+        port = rng.randint(*PORT_RANGE)
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
 
 
 @dataclass(frozen=True)
