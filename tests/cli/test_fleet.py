@@ -52,9 +52,7 @@ def test_router_and_status_page_processes_stop_on_sigint() -> None:
     port = z.free_tcp_port()
     cmd = [sys.executable, "-m", "cade.cli.fleet"]
     router = subprocess.Popen([*cmd, "router", "--listen", ep], stderr=subprocess.PIPE, text=True)
-    page = subprocess.Popen([*cmd, "status", "--zenoh-mode", "client", "--connect", ep,
-                             "--http", f"127.0.0.1:{port}", "--wait", "0.1"],
-                            stderr=subprocess.PIPE, text=True)
+    page = None
     settings = z.ZenohSettings(mode="client", connect=(ep,), vehicle="uav7")
     session = None
     try:
@@ -66,6 +64,10 @@ def test_router_and_status_page_processes_stop_on_sigint() -> None:
                 assert time.monotonic() < deadline and router.poll() is None
                 time.sleep(0.2)
         pub = z.DecisionPublisher(session, settings)
+        # (a client refuses to start without its router: exit 2, one line)
+        page = subprocess.Popen([*cmd, "status", "--zenoh-mode", "client", "--connect", ep,
+                                 "--http", f"127.0.0.1:{port}", "--wait", "0.1"],
+                                stderr=subprocess.PIPE, text=True)
         url = f"http://127.0.0.1:{port}/fleet.json"
         _wait_http(url, page)
         deadline = time.monotonic() + 10
@@ -77,6 +79,8 @@ def test_router_and_status_page_processes_stop_on_sigint() -> None:
         if session is not None:
             session.close()
         for proc in (page, router):
-            proc.send_signal(signal.SIGINT)
-    assert page.wait(timeout=20) == 130 and router.wait(timeout=20) == 130
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+    assert page is not None and page.wait(timeout=20) == 130
+    assert router.wait(timeout=20) == 130
     assert "listening on " + ep in router.communicate()[1]
