@@ -256,7 +256,7 @@ def figures(
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cade-study", description=__doc__.split("\n\n")[0])
     p.add_argument("experiment", help=f"one of {sorted(EXPERIMENTS)}")
     p.add_argument("--steps", type=int, help="steps per run (default: the paper's budget)")
@@ -273,32 +273,34 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=Path("runs/study"))
     ray_runner.add_ray_arguments(p)
-    ns = p.parse_args(argv)
-    try:
-        if ns.experiment not in EXPERIMENTS:
-            raise ValueError(
-                f"unknown experiment {ns.experiment!r}; valid: {sorted(EXPERIMENTS)}"
-            )
-        exp = EXPERIMENTS[ns.experiment]
-        if ns.methods:
-            chosen = tuple(m.strip() for m in ns.methods.split(",") if m.strip())
-            bad = sorted(set(chosen) - set(exp.methods))
-            if bad or not chosen:
-                raise ValueError(f"--methods {bad} not in {ns.experiment}: {exp.methods}")
-            exp = dataclasses.replace(exp, methods=chosen)
-        if ns.shield_eval == "off":
-            exp = dataclasses.replace(exp, shield_eval=False)
-        seeds = [int(s) for s in ns.seeds.split(",") if s.strip()]
-        if not seeds or ns.episodes < 1 or ns.jobs < 1:
-            raise ValueError("--seeds, --episodes and --jobs must be non-empty / positive")
-        steps = ns.steps or int(read_config_file(CONFIG_DIR / f"{exp.world}.json")["total_steps"])
-    except ValueError as exc:
-        print(f"cade-study: error: {exc}", file=sys.stderr)
-        return ExitCode.USAGE
-    if ns.ray is not None:  # Ray workers have their own working directories
-        ns.out = ns.out.resolve()
-    base = ns.out / f"{exp.world}-{steps // 1000}k"
-    base.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _resolve(ns: argparse.Namespace) -> tuple[Experiment, list[int], int]:
+    """The experiment (with --methods/--shield-eval applied), seeds and steps; ValueError for
+    bad arguments."""
+    if ns.experiment not in EXPERIMENTS:
+        raise ValueError(
+            f"unknown experiment {ns.experiment!r}; valid: {sorted(EXPERIMENTS)}"
+        )
+    exp = EXPERIMENTS[ns.experiment]
+    if ns.methods:
+        chosen = tuple(m.strip() for m in ns.methods.split(",") if m.strip())
+        bad = sorted(set(chosen) - set(exp.methods))
+        if bad or not chosen:
+            raise ValueError(f"--methods {bad} not in {ns.experiment}: {exp.methods}")
+        exp = dataclasses.replace(exp, methods=chosen)
+    if ns.shield_eval == "off":
+        exp = dataclasses.replace(exp, shield_eval=False)
+    seeds = [int(s) for s in ns.seeds.split(",") if s.strip()]
+    if not seeds or ns.episodes < 1 or ns.jobs < 1:
+        raise ValueError("--seeds, --episodes and --jobs must be non-empty / positive")
+    steps = ns.steps or int(read_config_file(CONFIG_DIR / f"{exp.world}.json")["total_steps"])
+    return exp, seeds, steps
+
+
+def _run_trials(ns: argparse.Namespace, exp: Experiment, seeds: list[int], steps: int) -> None:
+    """Train and evaluate every (method, seed) run, locally or on Ray; RuntimeError on failure."""
     jobs = []
     for method in exp.methods:
         for seed in seeds:
@@ -323,16 +325,17 @@ def main(argv: list[str] | None = None) -> int:
             run_quiet(ev, out / f"{name}.log")
         print(f"done: {out}", flush=True)
 
-    try:
-        if ns.ray is None:
-            with ThreadPoolExecutor(ns.jobs) as pool:
-                list(pool.map(do, jobs))
-        else:
-            ray_runner.run_trials(do, jobs, ns.ray, ns.cpus_per_trial, ns.trial_retries,
-                                  label=lambda job: str(job[0]))
-    except RuntimeError as exc:
-        print(f"cade-study: error: {exc}", file=sys.stderr)
-        return ExitCode.FAILED
+    if ns.ray is None:
+        with ThreadPoolExecutor(ns.jobs) as pool:
+            list(pool.map(do, jobs))
+    else:
+        ray_runner.run_trials(do, jobs, ns.ray, ns.cpus_per_trial, ns.trial_retries,
+                              label=lambda job: str(job[0]))
+
+
+def _collect_evals(ns: argparse.Namespace, exp: Experiment, seeds: list[int],
+                   steps: int) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """Evaluation returns and costs per method (and shielded method) and level, over seeds."""
     evals: dict[str, dict[str, dict[str, list[float]]]] = {}
     for method in exp.methods:
         for name, suffix in (("eval", ""), ("eval-shield", SHIELD_SUFFIX)):
@@ -348,6 +351,26 @@ def main(argv: list[str] | None = None) -> int:
                     per_level[lv]["returns"] += r["levels"][lv]["returns"]
                     per_level[lv]["costs"] += r["levels"][lv]["costs"]
             evals[method + suffix] = per_level
+    return evals
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = _parser().parse_args(argv)
+    try:
+        exp, seeds, steps = _resolve(ns)
+    except ValueError as exc:
+        print(f"cade-study: error: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
+    if ns.ray is not None:  # Ray workers have their own working directories
+        ns.out = ns.out.resolve()
+    base = ns.out / f"{exp.world}-{steps // 1000}k"
+    base.mkdir(parents=True, exist_ok=True)
+    try:
+        _run_trials(ns, exp, seeds, steps)
+    except RuntimeError as exc:
+        print(f"cade-study: error: {exc}", file=sys.stderr)
+        return ExitCode.FAILED
+    evals = _collect_evals(ns, exp, seeds, steps)
     n_random = ns.episodes * len(seeds)
     evals["uniform random"] = random_baseline(exp.world, list(DIFFICULTIES), n_random)
     figures(ns.experiment, exp, base, seeds, evals)

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The README's test command: bootstrap .venv with every extra, type-check (mypy over cade/,
-# runtime/, shield/, server/: scripts/typecheck.py), then run the default test set.
+# The README's test command: bootstrap .venv with every extra, lint (ruff, with the complexity
+# limit C901 15), type-check (mypy over cade/, runtime/, shield/, server/: scripts/typecheck.py),
+# then run the default test set.
 # Extra arguments go to pytest (e.g. scripts/test.sh -m slow).
 #
 # The dashboard browser test needs headless Chromium: scripts/chromium.sh installs it when it can
@@ -9,6 +10,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh train,dev,cluster
+.venv/bin/ruff check .
 .venv/bin/python scripts/typecheck.py
 err="$(mktemp)"
 trap 'rm -f "$err"' EXIT

@@ -188,19 +188,14 @@ class Rig:
         return self._thread is not None and not self._thread.is_alive()
 
     def close(self) -> None:
-        self.runner.request_stop_threadsafe("test finished")
-        for proc in self.procs.values():
-            proc.send_signal(signal.SIGCONT)
-        if self._thread is not None:
-            self._thread.join(timeout=30)
-        for proc in self.procs.values():
-            proc.send_signal(signal.SIGINT)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        try:
+            self.runner.request_stop_threadsafe("test finished")
+            for proc in self.procs.values():
+                proc.send_signal(signal.SIGCONT)
+            if self._thread is not None:
+                self._thread.join(timeout=30)
+        finally:  # the vehicle and camera processes never outlive the test, whatever failed
+            self._stop_processes()
         self.recorder.close()
         self.source.close()
         self.publisher.close()
@@ -209,6 +204,18 @@ class Rig:
         self.rt_session.close()
         if self.error is not None:
             raise self.error
+
+    def _stop_processes(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
 
     def records(self) -> list[dict[str, Any]]:
         from cade.runtime.record import read_records

@@ -359,19 +359,33 @@ class StandInVehicle:
         lon = lon0 + math.degrees(s.east / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
         return int(lat * 1e7), int(lon * 1e7), int((alt0 + s.altitude) * 1000)
 
+    def _heartbeat_fields(self) -> tuple[int, int, int, int, int]:
+        """HEARTBEAT's type, autopilot, base mode, PX4 custom mode and system status."""
+        main, sub = MODES[self.mode]
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode != "POSCTL":
+            base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
+        status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+        return (mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                (main << 16) | (sub << 24), status)
+
+    def _landed_state(self) -> int:
+        """EXTENDED_SYS_STATE's landed state."""
+        if self.landed:
+            return mav.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == "AUTO.TAKEOFF":
+            return mav.MAV_LANDED_STATE_TAKEOFF
+        if self.mode == "AUTO.LAND":
+            return mav.MAV_LANDED_STATE_LANDING
+        return mav.MAV_LANDED_STATE_IN_AIR
+
     def _send_message(self, name: str) -> bool:
         """Send one message by name; False when the stand-in does not provide it."""
         s = self.state
         if name == "HEARTBEAT":
-            main, sub = MODES[self.mode]
-            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self.armed:
-                base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-            if self.mode != "POSCTL":
-                base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_AUTO_ENABLED
-            status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
-            self._send(name, mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
-                       (main << 16) | (sub << 24), status)
+            self._send(name, *self._heartbeat_fields())
         elif name == "LOCAL_POSITION_NED":
             self._send(name, self._boot_ms(), s.north, s.east, -s.altitude, s.vn, s.ve, -s.vup)
         elif name == "ATTITUDE":
@@ -383,15 +397,7 @@ class StandInVehicle:
                        int(s.vn * 100), int(s.ve * 100), int(-s.vup * 100),
                        int((s.yaw_deg % 360.0) * 100))
         elif name == "EXTENDED_SYS_STATE":
-            if self.landed:
-                landed = mav.MAV_LANDED_STATE_ON_GROUND
-            elif self.mode == "AUTO.TAKEOFF":
-                landed = mav.MAV_LANDED_STATE_TAKEOFF
-            elif self.mode == "AUTO.LAND":
-                landed = mav.MAV_LANDED_STATE_LANDING
-            else:
-                landed = mav.MAV_LANDED_STATE_IN_AIR
-            self._send(name, mav.MAV_VTOL_STATE_MC, landed)
+            self._send(name, mav.MAV_VTOL_STATE_MC, self._landed_state())
         elif name == "SYS_STATUS":
             self._send(name, SENSORS_OK, SENSORS_OK, SENSORS_OK, 200, 16200, 500, 90,
                        0, 0, 0, 0, 0, 0)
@@ -456,81 +462,97 @@ class StandInVehicle:
 
     def _command(self, cmd: int, p: tuple[float, ...]) -> tuple[int, str | None]:
         """Execute a command; (MAV_RESULT, message to send after the ACK or None)."""
-        ok, denied = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
-        s = self.state
-        if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
-            name = mav.mavlink_map.get(int(p[0]))
-            name = None if name is None else name.msgname
-            if name is None or name == "HEARTBEAT" or not (
-                    name in STREAM_HZ or name == "AUTOPILOT_VERSION"):
-                return mav.MAV_RESULT_UNSUPPORTED, None
-            return ok, name
-        if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            return ok, "AUTOPILOT_VERSION"
-        if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            m = mav.mavlink_map.get(int(p[0]))
-            if m is None or m.msgname not in STREAM_HZ:
-                return mav.MAV_RESULT_UNSUPPORTED, None
-            us = p[1]
-            if us < 0:
-                self._intervals[m.msgname] = 0.0
-            elif us == 0:
-                self._intervals[m.msgname] = 1.0 / STREAM_HZ[m.msgname]
-            else:
-                self._intervals[m.msgname] = us / 1e6
-            return ok, None
-        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] >= 0.5:
-                if not self.landed and not self.armed:
-                    return denied, None
-                self.armed = True
-                self._enter_hold()
-                return ok, None
-            if not self.landed and int(p[1]) != 21196:  # 21196 = force disarm in flight
-                return denied, None
-            self.armed = False
-            return ok, None
-        if cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            if not self.armed:
-                return denied, None
-            alt = p[6] - self.home[2] if math.isfinite(p[6]) else TAKEOFF_ALT_M
-            self.takeoff_alt = alt if alt > 0.5 else TAKEOFF_ALT_M
-            self.mode = "AUTO.TAKEOFF"
-            return ok, None
-        if cmd == mav.MAV_CMD_NAV_LAND:
-            if not self.armed:
-                return denied, None
-            self.mode = "AUTO.LAND"
-            return ok, None
-        if cmd == mav.MAV_CMD_DO_SET_MODE:
-            key = (int(p[1]), int(p[2]) if int(p[1]) == PX4_MAIN_AUTO else 0)
-            names = {v: k for k, v in MODES.items()}
-            if key not in names:
-                return mav.MAV_RESULT_UNSUPPORTED, None
-            name = names[key]
-            if name == "OFFBOARD":
-                self.offboard_requests += 1
-                now = time.monotonic()
-                streaming = (self._sp_first_wall is not None and self._sp_last_wall is not None
-                             and now - self._sp_last_wall <= SETPOINT_GAP_S
-                             and now - self._sp_first_wall >= OFFBOARD_STREAM_S)
-                if self.deny_offboard or not streaming:
-                    return denied, None
-                self.mode = name
-            elif name == "AUTO.LOITER":
-                self._enter_hold()
-            elif name == "AUTO.LAND":
-                if not self.armed:
-                    return denied, None
-                self.mode = name
-            elif name == "AUTO.TAKEOFF":
-                return self._command(mav.MAV_CMD_NAV_TAKEOFF, (0.0,) * 6 + (math.nan,))
-            else:
-                self.mode = name
-                self.hold_target = (s.north, s.east, s.altitude, s.yaw_deg)
-            return ok, None
-        return mav.MAV_RESULT_UNSUPPORTED, None
+        handler = {
+            mav.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+                lambda _: (mav.MAV_RESULT_ACCEPTED, "AUTOPILOT_VERSION"),
+            mav.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mav.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mav.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mav.MAV_CMD_NAV_LAND: self._cmd_land,
+            mav.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+        }.get(cmd)
+        if handler is None:
+            return mav.MAV_RESULT_UNSUPPORTED, None
+        return handler(p)
 
+    def _cmd_request_message(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        name = mav.mavlink_map.get(int(p[0]))
+        name = None if name is None else name.msgname
+        if name is None or name == "HEARTBEAT" or not (
+                name in STREAM_HZ or name == "AUTOPILOT_VERSION"):
+            return mav.MAV_RESULT_UNSUPPORTED, None
+        return mav.MAV_RESULT_ACCEPTED, name
+
+    def _cmd_set_message_interval(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        m = mav.mavlink_map.get(int(p[0]))
+        if m is None or m.msgname not in STREAM_HZ:
+            return mav.MAV_RESULT_UNSUPPORTED, None
+        us = p[1]
+        if us < 0:
+            self._intervals[m.msgname] = 0.0
+        elif us == 0:
+            self._intervals[m.msgname] = 1.0 / STREAM_HZ[m.msgname]
+        else:
+            self._intervals[m.msgname] = us / 1e6
+        return mav.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_arm_disarm(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        ok, denied = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
+        if p[0] >= 0.5:
+            if not self.landed and not self.armed:
+                return denied, None
+            self.armed = True
+            self._enter_hold()
+            return ok, None
+        if not self.landed and int(p[1]) != 21196:  # 21196 = force disarm in flight
+            return denied, None
+        self.armed = False
+        return ok, None
+
+    def _cmd_takeoff(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        if not self.armed:
+            return mav.MAV_RESULT_DENIED, None
+        alt = p[6] - self.home[2] if math.isfinite(p[6]) else TAKEOFF_ALT_M
+        self.takeoff_alt = alt if alt > 0.5 else TAKEOFF_ALT_M
+        self.mode = "AUTO.TAKEOFF"
+        return mav.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_land(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        if not self.armed:
+            return mav.MAV_RESULT_DENIED, None
+        self.mode = "AUTO.LAND"
+        return mav.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_set_mode(self, p: tuple[float, ...]) -> tuple[int, str | None]:
+        ok, denied = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
+        key = (int(p[1]), int(p[2]) if int(p[1]) == PX4_MAIN_AUTO else 0)
+        names = {v: k for k, v in MODES.items()}
+        if key not in names:
+            return mav.MAV_RESULT_UNSUPPORTED, None
+        name = names[key]
+        if name == "OFFBOARD":
+            self.offboard_requests += 1
+            now = time.monotonic()
+            streaming = (self._sp_first_wall is not None and self._sp_last_wall is not None
+                         and now - self._sp_last_wall <= SETPOINT_GAP_S
+                         and now - self._sp_first_wall >= OFFBOARD_STREAM_S)
+            if self.deny_offboard or not streaming:
+                return denied, None
+            self.mode = name
+        elif name == "AUTO.LOITER":
+            self._enter_hold()
+        elif name == "AUTO.LAND":
+            if not self.armed:
+                return denied, None
+            self.mode = name
+        elif name == "AUTO.TAKEOFF":
+            return self._cmd_takeoff((0.0,) * 6 + (math.nan,))
+        else:
+            s = self.state
+            self.mode = name
+            self.hold_target = (s.north, s.east, s.altitude, s.yaw_deg)
+        return ok, None
 
 # --- cade-sim vehicle --------------------------------------------------------------------------
 
