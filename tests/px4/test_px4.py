@@ -225,3 +225,31 @@ def test_px4_killed_mid_flight_takes_the_link_loss_path(tmp_path: Path, px4: Px4
     events = f.events("watchdog")
     assert events[-1]["to"] == "LAND" and "link_lost" in events[-1]["faults"], events
     assert f.summary()["stop_reason"] == "vehicle link lost during the landing"
+
+
+def test_a_bundle_nan_in_flight_never_flies_and_px4_lands(tmp_path: Path, px4: Px4,
+                                                         modes: ModeWatcher) -> None:
+    """A bundle that passes the loader's probe but whose policy is NaN in flight: against real
+    PX4 no decision is kept or flown, every setpoint that left the process is finite, and the
+    repeated numeric faults land the vehicle in PX4's AUTO.LAND (exit 5)."""
+    import math
+
+    from cade.contract import NOOP
+    from tests.runtime.bundle_factory import make_bundle, policy_onnx
+
+    bundle = make_bundle(tmp_path / "nan-bundle", policy=policy_onnx(nan=True))
+    t0 = time.monotonic()
+    f = Flight(tmp_path, px4, "--bundle", str(bundle), "--gt-mask", "--land-after", "2")
+    code = f.finish(120)
+    assert code == 5, f.stderr
+    recs = f.decisions()
+    assert recs, f.stderr
+    for r in recs:
+        assert r["faults"] == ["policy_not_finite"] and r["action"] == list(NOOP), r
+        assert r["shield"] is None or r["shield"]["reason"] != "kept"
+        sp = r.get("setpoint")
+        assert sp is None or all(isinstance(v, float) and math.isfinite(v) for v in sp.values())
+    assert f.summary()["stats"]["waypoints"] == 0
+    land = f.events("watchdog")[-1]
+    assert land["to"] == "LAND" and "repeated_numeric" in land["faults"], land
+    assert "AUTO.LAND" in modes.modes_since(t0)
