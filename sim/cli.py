@@ -16,6 +16,7 @@ arguments and ``set_defaults(func=...)``, and listing it in :data:`SUBCOMMANDS`.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -234,6 +235,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # SIGINT stops every sub-command, also when the process started with it ignored (a
+    # background job of a non-interactive shell inherits SIGINT ignored; scripts and tests stop
+    # the simulator with it).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.func(args))
     except (CliError, ValueError, OSError) as exc:

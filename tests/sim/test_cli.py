@@ -107,3 +107,30 @@ def test_sample_video_is_shipped_at_720x480():
     assert ok and frame.shape == (480, 720, 3) and size == (720, 480)
     assert 10 <= frames / fps <= 20
     assert SAMPLE_VIDEO.stat().st_size < 5_000_000
+
+
+def test_sigint_stops_the_simulator_even_when_started_with_it_ignored() -> None:
+    """A background job of a non-interactive shell inherits SIGINT ignored; ``cade-sim`` still
+    stops on SIGINT (scripts and the test rigs stop the stand-in vehicle and camera with it)."""
+    import signal
+    import socket
+    import time
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cade.sim.cli", "vehicle", "--connect",
+         f"udpout:127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.monotonic() + 60
+        assert proc.stderr is not None
+        line = proc.stderr.readline()  # "PX4 stand-in on ...": the vehicle runs
+        assert "stand-in" in line and time.monotonic() < deadline, line
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == ExitCode.INTERRUPTED
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
