@@ -12,9 +12,7 @@ import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import pytest
 import zenoh
 from hypothesis import HealthCheck, given, settings
@@ -22,42 +20,14 @@ from hypothesis import strategies as st
 
 from cade.runtime import zenoh_io as z
 from tests.runtime.bombs import jpeg, jpeg_with_size, png_bomb
+from tests.runtime.zenoh_helpers import RECV_TIMEOUT_S
+from tests.runtime.zenoh_helpers import smooth_image as _image
+from tests.runtime.zenoh_helpers import warm as _warm
 
 pytestmark = pytest.mark.timeout(60)
 
-RECV_TIMEOUT_S = 5.0
 FUZZ = settings(max_examples=300, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-
-
-@pytest.fixture()
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session, z.ZenohSettings]]:
-    """(publisher side, subscriber side, settings) of two connected loopback peers."""
-    listen, connect = z.loopback_pair()
-    a = z.open_session(listen)
-    b = z.open_session(connect)
-    try:
-        assert z.wait_connected(b, RECV_TIMEOUT_S)
-        yield a, b, connect
-    finally:
-        b.close()
-        a.close()
-
-
-def _image(h: int = 48, w: int = 64, seed: int = 0) -> np.ndarray:
-    yy, xx = np.mgrid[0:h, 0:w]
-    return np.stack([xx * 255 / w, yy * 255 / h, np.full((h, w), 40 + seed * 10)],
-                    axis=2).astype(np.uint8)
-
-
-def _warm(pub: z.CameraPublisher, src: z.ZenohFrameSource) -> Any:
-    deadline = time.monotonic() + RECV_TIMEOUT_S
-    while time.monotonic() < deadline:
-        pub.publish(_image())
-        f = src.wait_frame(0.05)
-        if f is not None:
-            return f
-    raise AssertionError("no frame arrived")
 
 
 def _wait(cond, what: str, timeout_s: float = RECV_TIMEOUT_S) -> None:

@@ -1,0 +1,3 @@
+"""Fixtures shared by the runtime tests."""
+
+from tests.runtime.zenoh_helpers import sessions  # noqa: F401  (the fixture)
