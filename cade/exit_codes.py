@@ -41,6 +41,9 @@ class ExitCode(IntEnum):
     """Stopped by SIGINT (Ctrl-C) before the end of the input (130); the summary is written."""
     TERMINATED = 128 + signal.SIGTERM
     """Stopped by SIGTERM before the end of the input (143); the summary is written."""
+    BROKEN_PIPE = 128 + signal.SIGPIPE
+    """The reader of standard output went away (``cade-runtime check B | head``): the command
+    stops without a traceback (141, the status a shell tool killed by SIGPIPE has)."""
 
     @classmethod
     def for_signal(cls, signum: int) -> ExitCode:

@@ -4,9 +4,12 @@ with one line), number parsers, and the shield flags with the shield built from 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, NoReturn
+from typing import Literal, NoReturn, TypeVar
 
 import numpy as np
 from pydantic import ValidationError
@@ -20,6 +23,24 @@ from cade.server.dashboard import WorldMap
 from cade.shield.shield import MODES, Shield
 from cade.sim.river.render_map import parse_world, render_map
 from cade.sim.river.world import RiverWorld
+
+_A = TypeVar("_A")
+
+
+def run_guarding_stdout(command: Callable[[_A], int], args: _A) -> int:
+    """``command(args)``, stopping quietly (exit 141) when the reader of stdout goes away.
+
+    ``cade-runtime check B | head`` closes the pipe after ten lines: the next print raises
+    ``BrokenPipeError``, which would end in a traceback, and so would the interpreter's own
+    flush of stdout at exit. Standard output is pointed at the null device for that flush.
+    """
+    try:
+        return command(args)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return ExitCode.BROKEN_PIPE
 
 
 class ArgParser(argparse.ArgumentParser):

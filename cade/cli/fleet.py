@@ -23,7 +23,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from cade.cli.common import ArgParser, positive_float
+from cade.cli.common import ArgParser, positive_float, run_guarding_stdout
 from cade.exit_codes import ExitCode
 
 PROG = "cade-fleet"
@@ -144,8 +144,8 @@ def status_main(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "router":
-        return router_main(args)
-    return status_main(args)
+        return run_guarding_stdout(router_main, args)
+    return run_guarding_stdout(status_main, args)
 
 
 if __name__ == "__main__":

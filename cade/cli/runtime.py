@@ -45,6 +45,7 @@ from cade.cli.common import (
     build_shield,
     positive_float,
     positive_int,
+    run_guarding_stdout,
     sha256_hex,
     sim_world_map,
 )
@@ -640,7 +641,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logs, rest = split_logging(rest)
     configure_logging(logs.log_level, logs.log_json)
     run_command, _ = COMMANDS[command]
-    return run_command(rest)
+    return run_guarding_stdout(run_command, rest)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -200,6 +201,21 @@ def test_check_command(bundle: Path, tmp_path: Path, capsys) -> None:
     (bad / "cost.onnx").write_bytes(b"x")
     code, out, _ = _run(capsys, "check", str(bad))
     assert code == ExitCode.BUNDLE and "wrong hash for cost.onnx" in out
+
+
+def test_check_into_a_closed_pipe_stops_quietly(bundle: Path) -> None:
+    """``cade-runtime check B | head``: the reader goes away, the check stops without a
+    traceback (exit 141) instead of a BrokenPipeError."""
+    script = Path(sys.executable).parent / "cade-runtime"
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # a reader that is already gone: the first print fails
+    try:
+        r = subprocess.run([str(script), "check", str(bundle)], stdout=write_end,
+                           stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert r.returncode == ExitCode.BROKEN_PIPE == 141
+    assert "Traceback" not in r.stderr and "BrokenPipeError" not in r.stderr, r.stderr
 
 
 def test_console_script_subprocess(bundle: Path, video: Path, tmp_path: Path) -> None:
