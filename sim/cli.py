@@ -37,8 +37,9 @@ PROG = "cade-sim"
 VIDEO_FOURCC = "mp4v"
 """Codec of the written videos (H.264 writing is not available in opencv-python)."""
 SAMPLE_SEED = 2007
-"""Default river of ``video``: the medium river of the committed sample (two bridges, one
-flown over and one under, and several turns in its first 200 m)."""
+"""Default river of ``video``: a medium river with two bridges (one flown over, one under)
+and several turns in its first 200 m (the committed sample video came from it before the
+realistic ``scene-video`` replaced it)."""
 DEFAULT_BITRATE_KBPS = 1500
 """Target bit rate of the written videos (a 15 s 720x480 flight is then about 3 MB)."""
 """Smallest accepted video width or height in pixels."""

@@ -173,16 +173,12 @@ def test_dashboard_shows_the_vehicle_and_the_run_series_in_flight(bundle_dir: Pa
     assert _text(dom, "series-altitude-last") == "5.0"
 
 
-SAMPLE_WORLD = "medium:2007"
-"""The river the sample video was rendered from (``cade.sim.assets``)."""
-
-
 def figure(out: Path, frames: int = 60) -> None:
-    """The committed screenshot: the shipped bundle (CLI defaults) on the sample river video,
-    with its river under the map."""
+    """The committed screenshot: the shipped bundle (CLI defaults) on the sample river video
+    (a ``scene-video`` flight: no RiverFollow world, so no map)."""
     import tempfile
 
-    from cade.cli.common import build_shield, sim_world_map
+    from cade.cli.common import build_shield
     from cade.cli.runtime import VideoOptions
     from cade.runtime.bundle import default_bundle_path, load_bundle
     from cade.runtime.loop import DecisionLoop
@@ -204,7 +200,7 @@ def figure(out: Path, frames: int = 60) -> None:
         state.record_decision(d.record())
         state.set_view(frame.id, frame.rgb, d.perceived.mask)
     source.close()
-    handle = start_server(state, "127.0.0.1", 0, world_map=sim_world_map(SAMPLE_WORLD))
+    handle = start_server(state, "127.0.0.1", 0)
     try:
         with tempfile.TemporaryDirectory() as profile:
             run_chromium(f"{handle.url}/", Path(profile), f"--screenshot={out.resolve()}")
