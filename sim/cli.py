@@ -56,7 +56,7 @@ def _open_writer(
         raise CliError(f"video output must end in .mp4, got {str(path)!r}")
     if not path.parent.is_dir():
         raise CliError(f"cannot write {str(path)!r}: folder {str(path.parent)!r} does not exist")
-    fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC)
+    fourcc = cv2.VideoWriter.fourcc(*VIDEO_FOURCC)
     params = [cv2.VIDEOWRITER_PROP_BITRATE, bitrate_kbps * 1000]
     writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, fourcc, fps, size, params)
     if not writer.isOpened():

@@ -272,7 +272,7 @@ _COLOUR_AGENT = (250, 190, 20)
 _COLOUR_GRID_LINE = (150, 150, 150)
 
 
-class CliffCircularEnv(gym.Env[np.ndarray, int]):
+class CliffCircularEnv(gym.Env[np.ndarray, np.int64]):
     """The paper's CliffCircular-v1 world (see the module docstring and docs/cliff_circular.md).
 
     ``reset(options=...)`` accepts ``{"state": (row, col)}`` to place the agent and
@@ -388,7 +388,7 @@ class CliffCircularEnv(gym.Env[np.ndarray, int]):
         }
         return self._tables.obs[state].copy(), info
 
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: int | np.int64) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._episode_over:
             self._require_reset()
             raise RuntimeError("the episode has ended (terminated or truncated): call reset()")

@@ -497,9 +497,10 @@ def _textures(world: RiverWorld) -> _Textures:
         canopy = _periodic_noise(rng, size, 40.0)
         canopy = np.clip((canopy - 0.45) * 5.0, 0.0, 1.0)  # patchy tree cover
         ripple = 0.7 * _periodic_noise(rng, size, 3.0) + 0.3 * _periodic_noise(rng, size, 12.0)
-        ripple = cv2.normalize(ripple, None, 0.0, 1.0, cv2.NORM_MINMAX)
+        ripple01 = np.asarray(cv2.normalize(ripple, None, 0.0, 1.0, cv2.NORM_MINMAX))
         sparkle = _periodic_noise(rng, size, 0.7)
-        tiles = (x.astype(np.float32).ravel() for x in (fine, canopy, ripple, sparkle))
+        fine_t, canopy_t, ripple_t, sparkle_t = (x.astype(np.float32).ravel()
+                                                  for x in (fine, canopy, ripple01, sparkle))
         mud = rng.uniform(0.0, 1.0)
         water = (1 - mud) * np.array(WATER_RGB) + mud * np.array(MUDDY_WATER_RGB)
         grass, tree, bank = (
@@ -510,7 +511,8 @@ def _textures(world: RiverWorld) -> _Textures:
             [(0, 0, 0), grass, bank, water, DECK_TOP_RGB, DECK_SIDE_RGB, DECK_BOTTOM_RGB],
             dtype=np.float32,
         )
-        tex = _Textures(*tiles, albedo, (tree - grass).astype(np.float32))
+        tex = _Textures(fine_t, canopy_t, ripple_t, sparkle_t, albedo,
+                        (tree - grass).astype(np.float32))
         _TEXTURES[world] = tex
     return tex
 

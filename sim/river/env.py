@@ -226,7 +226,8 @@ class RiverFollowEnv(gym.Env):
         self._done = False
         return self._observe(), self._info(0.0, None, float(near.arc_m), float(near.lateral_m))
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray | tuple[int, ...] | list[int]
+             ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = validate_action(action)
         if self._done or self.world is None or self.pose is None:
             raise RuntimeError("the episode is over (or never started): call reset() first")

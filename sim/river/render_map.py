@@ -46,7 +46,7 @@ def render_map(
     img = cv2.resize(lut[classes], size, interpolation=cv2.INTER_AREA)[::-1].copy()
     height = img.shape[0]
 
-    def px(north: np.ndarray, east: np.ndarray) -> np.ndarray:
+    def px(north: np.ndarray | float, east: np.ndarray | float) -> np.ndarray:
         x = (np.asarray(east) - world.raster_origin[1]) * px_per_m
         y = height - (np.asarray(north) - world.raster_origin[0]) * px_per_m
         return np.stack([x, y], axis=-1)

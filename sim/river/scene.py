@@ -58,6 +58,10 @@ NOISE_TILE = 256
 """Side of the periodic noise tiles (cells)."""
 
 
+def _triple(v: np.ndarray) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
 
@@ -98,8 +102,8 @@ def _periodic_noise(rng: np.random.Generator, size: int, scale_cells: float) -> 
     white = rng.standard_normal((size, size))
     f = np.fft.fftfreq(size)
     fx, fy = np.meshgrid(f, f)
-    n = np.fft.ifft2(np.fft.fft2(white) * np.exp(-((fx**2 + fy**2) * (scale_cells * np.pi) ** 2)))
-    n = n.real
+    n = np.fft.ifft2(np.fft.fft2(white)
+                     * np.exp(-((fx**2 + fy**2) * (scale_cells * np.pi) ** 2))).real
     return ((n - n.min()) / (n.max() - n.min() + 1e-12)).astype(np.float32)
 
 
@@ -434,7 +438,7 @@ class Look:
     def sample(rng: np.random.Generator) -> Look:
         return Look(
             exposure=_log_uniform(rng, 0.75, 1.6),
-            white_balance=tuple(float(g) for g in rng.uniform(0.85, 1.15, 3)),
+            white_balance=_triple(rng.uniform(0.85, 1.15, 3)),
             gamma=float(rng.uniform(0.7, 1.2)),
             contrast=float(rng.uniform(0.7, 1.3)),
             saturation=float(rng.uniform(0.5, 1.4)),
@@ -783,7 +787,10 @@ def apply_look(img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndar
                                                        look.jpeg_quality])
         if not ok:
             raise RuntimeError("OpenCV could not JPEG-encode a render")
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+        decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        if decoded is None:
+            raise RuntimeError("OpenCV could not decode its own JPEG of a render")
+        out = decoded[..., ::-1]
     return np.ascontiguousarray(out)
 
 

@@ -147,7 +147,8 @@ class Bridge:
     top_m: float
     """Height of the deck's top above ground."""
 
-    def local(self, north: np.ndarray, east: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def local(self, north: np.ndarray | float,
+              east: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Coordinates (along-river, across-river) relative to the deck centre."""
         psi = np.deg2rad(self.yaw_deg)
         c, s = np.cos(psi), np.sin(psi)
@@ -386,7 +387,8 @@ class RiverWorld:
 
     # --- queries -----------------------------------------------------------------------------
 
-    def _cells(self, north: np.ndarray, east: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _cells(self, north: np.ndarray | float,
+               east: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         fi = (np.asarray(north, dtype=np.float64) - self.raster_origin[0]) * (1.0 / RASTER_RES_M)
         fj = (np.asarray(east, dtype=np.float64) - self.raster_origin[1]) * (1.0 / RASTER_RES_M)
         return fi, fj
@@ -425,8 +427,9 @@ class RiverWorld:
         """Whether fractional cell coordinates are water (bool); overwrites its inputs."""
         return self._water_flat.take(self._flat_index(fi, fj))
 
-    def is_water(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
-        """Whether points lie over the river (vectorised; the horizontal river volume)."""
+    def is_water(self, north: np.ndarray | float, east: np.ndarray | float) -> np.ndarray | bool:
+        """Whether points lie over the river (vectorised; the horizontal river volume); a
+        ``bool`` for scalar coordinates."""
         if np.ndim(north) == 0 and np.ndim(east) == 0:  # scalar fast path (the env's step)
             rows, cols = self.raster_shape
             i = (float(north) - self.raster_origin[0]) / RASTER_RES_M
