@@ -80,7 +80,8 @@ class SegmenterArgs:
     batch_size: int = 24
     """Images per optimiser step."""
     lr: float = 3e-3
-    """Peak Adam learning rate (10 % linear warm-up, cosine decay to 5 % of it)."""
+    """Peak Adam learning rate (a linear warm-up over the first tenth of the steps, cosine
+    decay to a twentieth of it)."""
     width: int = 16
     """Channels of the first encoder stage (later stages 2x, 3x, 4x)."""
     seed: int = 0
