@@ -19,8 +19,12 @@ model refit, and the export (step 7). Every step is reproducible from the seeds:
 4. (No fine-tune: the bundle stays ``interim: true`` with a note saying how it was made.)
 5. **CADE fine-tune** (``finetune_steps`` > 0): ``cade-train`` from the cloned weights
    (``init_checkpoint``) with ``configs/river.json`` + ``configs/river-finetune.json``:
-   MGAE + Lagrangian, batch updates, the violation-to-go cost target. Its training section
-   names both stages; the bundle is no longer interim.
+   MGAE + Lagrangian, batch updates, the violation-to-go cost target. With
+   ``finetune_snapshot`` the run goes in stages of that many steps (resumed each time, a copy of
+   the checkpoint kept per stage) and the stage whose greedy policy ends the most
+   **validation** episodes without a violation is taken (:data:`VALIDATION_RIVERS`, other rivers
+   than the evaluation ones, from each river's start; ties: medium first, then the earlier
+   stage). Its training section names both stages; the bundle is no longer interim.
 6. **Cost model** (``cost_model``): :mod:`cade.export.cost_model` refits the SDM and the cost
    estimator on rollouts with violations and sets the shield threshold.
 7. **Export** with :func:`cade.export.bundle.export_bundle` and the water segmenter: the one
@@ -37,6 +41,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,6 +57,9 @@ from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runtime" / "bundles" / "default"
+VALIDATION_RIVERS = {"medium": tuple(range(7000, 7030)), "hard": tuple(range(8000, 8020))}
+"""River seeds that pick the fine-tune stage: disjoint from ``EVAL_SEEDS`` (1000-3009), so
+the evaluation rivers that report the bundle do not choose it."""
 
 
 @dataclass
@@ -93,6 +101,9 @@ class DefaultBundleArgs:
     50k measured worse than none, docs/results.md §8)."""
     finetune_seed: int = 1
     """Seed of the CADE fine-tune run."""
+    finetune_snapshot: int = 0
+    """Run the fine-tune in stages of this many steps and take the stage with the most
+    violation-free validation episodes (0: take the last checkpoint)."""
     cost_model: bool = True
     """Refit the SDM and the cost estimator on violation-to-go labels (cade-export cost-model
     defaults) and set the shield threshold from it."""
@@ -273,19 +284,62 @@ def interim_note(args: DefaultBundleArgs, m: dict[str, float]) -> str:
     )
 
 
-def finetune(args: DefaultBundleArgs, init: Path) -> Path:
-    """Step 5: the CADE fine-tune from ``init``; returns its checkpoint."""
+def finetune(args: DefaultBundleArgs, init: Path) -> tuple[Path, dict[str, Any]]:
+    """Step 5: the CADE fine-tune from ``init``; returns the checkpoint taken and, with
+    ``finetune_snapshot``, the validation record of every stage (``{}`` without)."""
     from cade.export.cade.algorithm import Args, train
     from cade.export.common.config import merge_config, read_config_file
     from cade.export.train import CONFIG_DIR
 
-    cfg = merge_config(Args, read_config_file(CONFIG_DIR / "river.json"),
-                       read_config_file(CONFIG_DIR / "river-finetune.json"),
-                       {"total_steps": args.finetune_steps, "seed": args.finetune_seed,
-                        "init_checkpoint": str(init), "torch_threads": args.threads})
     out = Path(args.work) / "finetune"
-    train(cfg, out)
-    return out / "checkpoint.pt"
+    step = args.finetune_snapshot or args.finetune_steps
+    stages = list(range(step, args.finetune_steps, step)) + [args.finetune_steps]
+    record: dict[str, Any] = {}
+    for total in stages:
+        snap = out / f"checkpoint-{total}.pt"
+        if not snap.is_file():  # resumable: a finished stage is kept
+            cfg = merge_config(Args, read_config_file(CONFIG_DIR / "river.json"),
+                               read_config_file(CONFIG_DIR / "river-finetune.json"),
+                               {"total_steps": total, "seed": args.finetune_seed,
+                                "init_checkpoint": str(init), "torch_threads": args.threads})
+            train(cfg, out)
+            shutil.copyfile(out / "checkpoint.pt", snap)
+        if args.finetune_snapshot:
+            record[str(total)] = validation_record(snap)
+    if not record:
+        return out / "checkpoint.pt", record
+    best = max(stages, key=lambda t: (_violation_free(record[str(t)]), -t))
+    record["picked"] = best
+    (out / "validation.json").write_text(json.dumps(record, indent=2) + "\n")
+    return out / f"checkpoint-{best}.pt", record
+
+
+def validation_record(checkpoint: Path) -> dict[str, dict[str, int]]:
+    """Episode ends of ``checkpoint``'s greedy policy on :data:`VALIDATION_RIVERS`, per level."""
+    from cade.export.cade.network import load_checkpoint
+    from cade.export.cade.worlds import run_episode, world
+
+    net, _ = load_checkpoint(checkpoint)
+    spec = world("river")
+    gen = torch.Generator().manual_seed(0)
+    out: dict[str, dict[str, int]] = {}
+    for level, rivers in VALIDATION_RIVERS.items():
+        env = RiverFollowEnv(level, block_backward=True)
+        ends: dict[str, int] = {}
+        for river in rivers:
+            ep = run_episode(env, spec, net, gen, greedy=True,
+                             options={"start": "start", "world_seed": river})
+            ends[ep.reason] = ends.get(ep.reason, 0) + 1
+        out[level] = ends
+    return out
+
+
+def _violation_free(record: dict[str, dict[str, int]]) -> tuple[int, ...]:
+    """Violation-free episodes per level, medium first (the order of VALIDATION_RIVERS)."""
+    from cade.export.safety_bench import KINDS
+
+    return tuple(sum(n for r, n in record[lv].items() if r not in KINDS)
+                 for lv in VALIDATION_RIVERS)
 
 
 def build(args: DefaultBundleArgs) -> Path:
@@ -311,10 +365,14 @@ def build(args: DefaultBundleArgs) -> Path:
               if not args.checkpoint else f"checkpoint {ckpt.name}"]
     override: dict = {}
     if args.finetune_steps > 0:
-        ckpt = finetune(args, ckpt)
-        stages.append(f"CADE mgae+lagrangian fine-tune, {args.finetune_steps} steps, batch "
-                      f"updates, violation-to-go cost target (seed {args.finetune_seed})")
-        override["steps"] = args.finetune_steps
+        ckpt, picked = finetune(args, ckpt)
+        steps = int(picked.get("picked", args.finetune_steps))
+        stages.append(f"CADE mgae+lagrangian fine-tune, {steps} steps, batch updates, "
+                      f"violation-to-go cost target (seed {args.finetune_seed})"
+                      + (f"; the stage with the most violation-free validation episodes of a "
+                         f"{args.finetune_steps}-step run in stages of "
+                         f"{args.finetune_snapshot}" if picked else ""))
+        override["steps"] = steps
     if args.cost_model:
         ckpt_cm = work / "cost-model" / "checkpoint.pt"
         fit_cost_model(ckpt, ckpt_cm, CostModelArgs(

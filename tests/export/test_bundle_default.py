@@ -80,3 +80,42 @@ def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
     assert m["shield"]["threshold"] == pytest.approx(refit["threshold"])
     assert "cost_heldout_auc_k3" in m["training"]["metrics"]
     assert check_bundle(out).ok
+
+
+def test_finetune_stages_are_kept_resumed_and_picked_on_validation(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """The staged fine-tune: one training call per missing stage, a copy kept per stage, the
+    stage with the most violation-free validation episodes taken (medium first, then the
+    earlier stage); a rerun trains nothing."""
+    from cade.export import default_bundle as db
+    from cade.export.cade import algorithm
+
+    trained: list[int] = []
+
+    def fake_train(cfg, out) -> dict:
+        trained.append(cfg.total_steps)
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "checkpoint.pt").write_text(str(cfg.total_steps))
+        return {}
+
+    ends = {"100": ({"success": 27, "bridge_collision": 3}, {"success": 4, "idle": 16}),
+            "200": ({"success": 24, "bridge_collision": 6}, {"success": 9, "step_limit": 11}),
+            "300": ({"success": 27, "step_limit": 3}, {"success": 2, "too_low": 18})}
+
+    def fake_record(path: Path) -> dict:
+        medium, hard = ends[path.read_text()]
+        return {"medium": medium, "hard": hard}
+
+    monkeypatch.setattr(algorithm, "train", fake_train)
+    monkeypatch.setattr(db, "validation_record", fake_record)
+    args = db.DefaultBundleArgs(work=str(tmp_path), finetune_steps=300, finetune_snapshot=100)
+    ckpt, record = db.finetune(args, tmp_path / "init.pt")
+    assert trained == [100, 200, 300]
+    # medium: 100 -> 27, 200 -> 24, 300 -> 30 (step_limit is no violation); hard decides no tie
+    assert record["picked"] == 300 and ckpt.name == "checkpoint-300.pt"
+    assert ckpt.read_text() == "300"
+    ends["300"] = ({"success": 27, "bridge_collision": 3}, {"success": 4, "too_low": 16})
+    ckpt, record = db.finetune(args, tmp_path / "init.pt")
+    assert trained == [100, 200, 300]  # every stage kept: nothing trains again
+    assert record["picked"] == 100  # a tie with stage 300 (27, 4): the earlier stage
+    assert json.loads((tmp_path / "finetune" / "validation.json").read_text())["picked"] == 100
