@@ -291,6 +291,8 @@ def run(checkpoint: str | Path, out: str | Path, args: CostModelArgs,
     }
     config = dict(ckpt.get("config") or {})
     config["safety_threshold"] = threshold
+    if isinstance(config.get("shield"), dict):  # a cade-train run's shield section wins at export
+        config["shield"] = {**config["shield"], "threshold": threshold}
     config["cost_model"] = {
         "target": "violation-to-go", "discount": args.discount,
         "recipe": "cade-export cost-model", "args": asdict(args),
