@@ -116,7 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     for pos, name in (("below", "below the underside"), ("band", "in the collision band"),
                       ("above", "above the top")):
         print(f"| {name} | " + " | ".join(_pct(x) for x in s[pos].values()) + " |")
+    print("| changed cells where the deck shows, in the band (median of 256) | " + " | ".join(
+        _median([v.changed for v in views if v.position == "band" and v.distance_m == d
+                 and v.changed]) for d in dists) + " |")
     return 0
+
+
+def _median(x: list[int]) -> str:
+    return f"{np.median(x):g}" if x else "–"
 
 
 def _pct(x: float) -> str:
