@@ -55,6 +55,7 @@ from cade.manifest import Interim
 from cade.progress import progress
 from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.follower import RiverFollower
+from cade.sim.river.world import CRUISE_ALTITUDE_M
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "runtime" / "bundles" / "default"
 VALIDATION_RIVERS = {"medium": tuple(range(7000, 7030)), "hard": tuple(range(8000, 8020))}
@@ -82,6 +83,8 @@ class DefaultBundleArgs:
     """Step limit of a demonstration episode."""
     explore: float = 0.15
     """Probability that a demonstration step executes a random action."""
+    cruise_altitude_m: float = CRUISE_ALTITUDE_M
+    """Altitude the scripted follower holds between bridges in the demonstrations."""
     window: int = 8
     """Steps per behaviour-cloning window (GRU starts from zero at each window)."""
     epochs: int = 8
@@ -144,7 +147,7 @@ def collect(args: DefaultBundleArgs) -> Demos:
     returns, costs = [], []
     for _ in progress(range(args.episodes), desc="demonstrations", unit="episode"):
         obs, _ = env.reset()
-        follower = RiverFollower(env.world, env.step_sizes)
+        follower = RiverFollower(env.world, env.step_sizes, args.cruise_altitude_m)
         prev, ret, first = np.array(NOOP), 0.0, True
         while True:
             expert = follower.act(env.pose)
@@ -275,8 +278,9 @@ def interim_note(args: DefaultBundleArgs, m: dict[str, float]) -> str:
         f"Interim: behaviour cloning of the scripted river follower (cade.sim.river.follower, "
         f"which "
         f"reads the river geometry) on {int(m['demo_transitions'])} RiverFollow-v0 "
-        f"{args.difficulty} steps ({args.episodes} episodes, {args.explore:.0%} random "
-        f"exploration steps, seed {args.seed}); SDM and cost estimator fitted on the same data. "
+        f"{args.difficulty} steps ({args.episodes} episodes, cruise altitude "
+        f"{args.cruise_altitude_m:g} m, {args.explore:.0%} random exploration steps, seed "
+        f"{args.seed}); SDM and cost estimator fitted on the same data. "
         f"Greedy policy on the {args.eval_episodes} first evaluation episodes: EpR "
         f"{m['eval_EpR_mean']:.1f}, EpC {m['eval_EpC_mean']:.2f}, success "
         f"{m['eval_success_rate']:.0%}. Not a CADE-trained policy; replace with "

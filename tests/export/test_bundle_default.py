@@ -119,3 +119,24 @@ def test_finetune_stages_are_kept_resumed_and_picked_on_validation(tmp_path: Pat
     assert trained == [100, 200, 300]  # every stage kept: nothing trains again
     assert record["picked"] == 100  # a tie with stage 300 (27, 4): the earlier stage
     assert json.loads((tmp_path / "finetune" / "validation.json").read_text())["picked"] == 100
+
+
+def test_demonstrations_hold_the_chosen_cruise_altitude(monkeypatch) -> None:
+    """``cruise_altitude_m`` reaches the scripted follower (default: the world's cruise
+    altitude)."""
+    from cade.export import default_bundle as db
+    from cade.sim.river.world import CRUISE_ALTITUDE_M
+
+    built: list[float] = []
+    real = db.RiverFollower
+
+    def follower(world, steps, cruise):
+        built.append(cruise)
+        return real(world, steps, cruise)
+
+    monkeypatch.setattr(db, "RiverFollower", follower)
+    for alt in (2.0, None):
+        kw = {} if alt is None else {"cruise_altitude_m": alt}
+        d = db.collect(db.DefaultBundleArgs(episodes=1, max_steps=5, explore=0.0, **kw))
+        assert len(d.obs) >= 1
+    assert built == [2.0, CRUISE_ALTITUDE_M]
