@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -28,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from cade.exit_codes import ExitCode  # noqa: E402
 from cade.runtime.zenoh_io import free_tcp_port  # noqa: E402
 from cade.sim.river.world import RiverWorld  # noqa: E402
-from tests.px4.sitl import start_px4  # noqa: E402
+from tests.px4.sitl import camera_rate, start_px4  # noqa: E402
 
 BIN = Path(sys.executable).parent
 DEFAULT_RIVERS = ("medium:2021,medium:2022,medium:2023,medium:2024,medium:2025,easy:1003,"
@@ -43,7 +44,7 @@ def fly(out: Path, difficulty: str, seed: int, duration: float, speed: float,
     river = ["--difficulty", difficulty, "--seed", str(seed)]
     yaw = RiverWorld.generate(seed, difficulty).start_pose().yaw_deg
     cam = subprocess.Popen([str(BIN / "cade-sim"), "camera", "--mavlink", px4.gcs_url, *river,
-                            "--rate", "20", "--listen", f"tcp/127.0.0.1:{zport}",
+                            "--rate", camera_rate(speed), "--listen", f"tcp/127.0.0.1:{zport}",
                             "--no-multicast"], stdout=subprocess.DEVNULL,
                            stderr=(out / "camera.log").open("w"))
     t0 = time.monotonic()
@@ -75,7 +76,11 @@ def fly(out: Path, difficulty: str, seed: int, duration: float, speed: float,
         if s.get("success") else None,
         "violations": len(s.get("violations", [])),
         "episode_end": s.get("episode_end"), "policy_steps": summary["stats"]["waypoints"],
+        "step_timeouts": summary["stats"]["step_timeouts"],
+        "retargets": summary["stats"]["retargets"],
+        "flight_s": round(s["flight_s"], 1) if s else None,
         "deadline_misses": summary["stats"]["deadline_misses"],
+        "load_average": [round(x, 1) for x in os.getloadavg()],
         "holds": sorted({f for t in holds for f in t["faults"]}), "n_holds": len(holds),
     }
 
@@ -96,11 +101,12 @@ def main() -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     (args.out / "flights.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"{'river':<13} {'segments':>8} {'end s':>6} {'viol':>4} {'steps':>5} {'holds':>5}  end")
+    print(f"{'river':<13} {'segments':>8} {'end s':>6} {'viol':>4} {'steps':>5} {'t/o':>4} "
+          f"{'holds':>5} {'load':>5}  end")
     for r in rows:
         print(f"{r['river']:<13} {r['segments']:>8} {str(r['time_to_end_s']):>6} "
-              f"{r['violations']:>4} {r['policy_steps']:>5} {r['n_holds']:>5}  "
-              f"{r['episode_end']} {r['holds']}")
+              f"{r['violations']:>4} {r['policy_steps']:>5} {r['step_timeouts']:>4} "
+              f"{r['n_holds']:>5} {r['load_average'][0]:>5}  {r['episode_end']} {r['holds']}")
     return 0
 
 

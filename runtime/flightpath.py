@@ -108,3 +108,12 @@ def arrived(leg: Leg, now: float, vehicle: Pose | None, radius_m: float, tol_deg
     d = math.dist((vehicle.north, vehicle.east, vehicle.altitude),
                   (e.north + f * sn, e.east + f * se, e.altitude))
     return d <= radius_m and abs(wrap_deg(vehicle.yaw_deg - e.yaw_deg)) <= tol_deg
+
+
+def step_trigger(leg: Leg, started: float, now: float, vehicle: Pose | None, radius_m: float,
+                 tol_deg: float, timeout_s: float) -> str | None:
+    """Why the policy steps now: ``"arrived"`` (:func:`arrived`), ``"timeout"`` (the step began
+    ``timeout_s`` or more ago), or None (keep flying the current leg)."""
+    if arrived(leg, now, vehicle, radius_m, tol_deg):
+        return "arrived"
+    return "timeout" if now - started >= timeout_s else None

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from cade.contract import Pose, wrap_deg
-from cade.runtime.flightpath import Leg, SpeedLimits, arrived
+from cade.runtime.flightpath import Leg, SpeedLimits, step_trigger
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.record import LEGACY_FAULTS, RecordSink, View
 from cade.runtime.record import Fault as DecisionFault
@@ -138,6 +138,8 @@ class LiveStats:
     decisions: int = 0
     waypoints: int = 0
     retargets: int = 0
+    step_timeouts: int = 0
+    """Policy steps decided because ``waypoint_timeout_s`` passed (not arrived)."""
     deadline_misses: int = 0
     stale_ticks: int = 0
     hold_ticks: int = 0
@@ -150,7 +152,8 @@ class LiveStats:
 
     def to_dict(self) -> dict[str, Any]:
         return {"ticks": self.ticks, "decisions": self.decisions, "waypoints": self.waypoints,
-                "retargets": self.retargets, "deadline_misses": self.deadline_misses,
+                "retargets": self.retargets, "step_timeouts": self.step_timeouts,
+                "deadline_misses": self.deadline_misses,
                 "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
                 "offboard_restarts": self.offboard_restarts,
                 "operator_requests": self.operator_requests,
@@ -328,10 +331,11 @@ class LiveRunner:
                 self.state.accept_control(False)
             self._publish_status(force=True)
 
-    def _record(self, d: Decision, new_wp: bool, retarget: bool, now: float) -> None:
+    def _record(self, d: Decision, trigger: str | None, retarget: bool, now: float) -> None:
         line: dict[str, Any] = {
             **d.record(),
-            "t_sim": now, "new_waypoint": new_wp, "retarget": retarget,
+            "t_sim": now, "new_waypoint": trigger is not None, "trigger": trigger,
+            "retarget": retarget,
             "setpoint": _pose_dict(self.vehicle.commanded),
             "vehicle": self.vehicle.telemetry.to_dict(), "watchdog": str(self.flight_state),
         }
@@ -419,15 +423,19 @@ class LiveRunner:
             self.plan = self._replan(now)  # vehicle may still be braking onto the hold point)
         plan = self.plan
         assert plan is not None
-        new_wp = fresh or arrived(plan.leg, now, self.vehicle.telemetry.pose, c.acceptance_m,
-                                  c.acceptance_deg) or now - plan.started >= c.waypoint_timeout_s
-        if new_wp or frame_new:
-            self._decide(frame, new_wp, now, faults)
+        trigger = "start" if fresh else step_trigger(
+            plan.leg, plan.started, now, self.vehicle.telemetry.pose, c.acceptance_m,
+            c.acceptance_deg, c.waypoint_timeout_s)
+        if trigger == "timeout":
+            self.stats.step_timeouts += 1
+        if trigger is not None or frame_new:
+            self._decide(frame, trigger, now, faults)
         self._stream(now)
 
-    def _decide(self, frame: Any, new_wp: bool, now: float, faults: set[Fault]) -> None:
+    def _decide(self, frame: Any, trigger: str | None, now: float, faults: set[Fault]) -> None:
         plan = self.plan
         assert plan is not None
+        new_wp = trigger is not None
         epoch = self.send.epoch  # the decision may only send while this holds
         self.loop.pose = plan.leg.end if new_wp else plan.base
         try:
@@ -455,7 +463,7 @@ class LiveRunner:
             self.plan = Plan(plan.base, leg, d.action, plan.started, epoch, d.frame.t_capture)
             self.stats.retargets += 1
             retarget = True
-        self._record(d, new_wp, retarget, now)
+        self._record(d, trigger, retarget, now)
 
     def _stream(self, now: float) -> None:
         """Send the current leg's setpoint (refused by the send path unless NOMINAL at its

@@ -125,6 +125,9 @@ class DecisionLine(TypedDict):
     """Live flight: the loop's clock (simulation seconds)."""
     new_waypoint: NotRequired[bool]
     """Live flight: the policy stepped for a new waypoint (else a shield re-check)."""
+    trigger: NotRequired[str | None]
+    """Live flight: why the policy stepped (``start``, ``arrived``, ``timeout``); None for a
+    re-check."""
     retarget: NotRequired[bool]
     """Live flight: the re-check picked another action and re-targeted the waypoint."""
     setpoint: NotRequired[PoseLine | None]

@@ -54,20 +54,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=positive_float, help="flight time (sim s), then hold")
     p.add_argument("--time-scale", type=positive_float, default=1.0,
                    help="sim seconds per wall second (match the stand-in's --speedup)")
-    p.add_argument("--waypoint-timeout", type=positive_float, default=1.5,
+    p.add_argument("--waypoint-timeout", type=positive_float, default=LiveConfig.waypoint_timeout_s,
                    help="policy steps again after this many seconds without arriving")
-    p.add_argument("--acceptance", type=positive_float, default=0.4, metavar="M",
+    p.add_argument("--acceptance", type=positive_float, default=LiveConfig.acceptance_m,
+                   metavar="M",
                    help="decide the next step when the vehicle is this close to the waypoint")
-    p.add_argument("--acceptance-deg", type=positive_float, default=3.0, metavar="DEG",
+    p.add_argument("--acceptance-deg", type=positive_float, default=LiveConfig.acceptance_deg,
+                   metavar="DEG",
                    help="... and its heading this close to the waypoint's")
-    p.add_argument("--lookahead", type=float, default=0.5, metavar="M",
+    p.add_argument("--lookahead", type=float, default=LiveConfig.lookahead_m, metavar="M",
                    help="the setpoint runs on this far past a waypoint while the next step is "
                    "decided (0: stop at each waypoint)")
-    p.add_argument("--max-speed", type=positive_float, default=2.5, metavar="M_S",
+    p.add_argument("--max-speed", type=positive_float, default=SpeedLimits.xy_m_s, metavar="M_S",
                    help="horizontal speed between waypoints (keep below PX4's MPC_XY_VEL_MAX)")
-    p.add_argument("--max-climb", type=positive_float, default=1.0, metavar="M_S",
+    p.add_argument("--max-climb", type=positive_float, default=SpeedLimits.z_m_s, metavar="M_S",
                    help="vertical speed between waypoints (keep below PX4's MPC_Z_VEL_MAX_*)")
-    p.add_argument("--max-yaw-rate", type=positive_float, default=45.0, metavar="DEG_S",
+    p.add_argument("--max-yaw-rate", type=positive_float, default=SpeedLimits.yaw_deg_s,
+                   metavar="DEG_S",
                    help="yaw rate between waypoints (keep below PX4's MPC_YAWRAUTO_MAX)")
     p.add_argument("--frame-age-limit", type=positive_float, default=0.5,
                    help="watchdog: hold when the newest frame is older (s)")

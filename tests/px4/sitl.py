@@ -26,6 +26,16 @@ START_TIMEOUT_S = 30.0
 SPEED_FACTOR = float(os.environ.get("CADE_PX4_SPEED", "2"))
 """PX4_SIM_SPEED_FACTOR of the test flights (SIH runs the physics this much faster than wall
 time; measured here: 0.99x at 1, 3.8x at 4 on a loaded 2-core machine)."""
+CAMERA_HZ = 20.0
+"""Camera frames per simulated second (the runtime's loop rate)."""
+
+
+def camera_rate(speed: float) -> str:
+    """``cade-sim camera --rate`` (frames per wall second) for a flight at ``speed``: the camera
+    must keep its rate in simulated time (at 20 frames per wall second and speed 2 the policy
+    saw the river at 10 Hz and flew a different, worse flight: 39 of 60 segments and a bridge
+    collision on medium 2021, against 49 and none at 40 frames per wall second)."""
+    return f"{CAMERA_HZ * speed:g}"
 
 
 def launcher() -> Path:
@@ -128,6 +138,7 @@ class Px4:
 
 def start_px4(tmp: Path, speed: float = SPEED_FACTOR) -> Px4:
     """Start PX4 SIH in ``tmp/px4`` and wait for "Ready for takeoff"."""
+    tmp = tmp.resolve()  # PX4 does not create a relative working folder
     exe = usable_launcher(tmp)
     work = tmp / "px4"
     work.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ import pytest
 from cade.runtime.record import read_records
 from cade.runtime.zenoh_io import free_tcp_port
 from cade.sim.river.world import RiverWorld
-from tests.px4.sitl import ModeWatcher, Px4, launcher, start_px4
+from tests.px4.sitl import ModeWatcher, Px4, camera_rate, launcher, start_px4
 
 pytestmark = pytest.mark.timeout(240)
 BIN = Path(sys.executable).parent
@@ -61,7 +61,8 @@ class Flight:
         river = ["--difficulty", DIFFICULTY, "--seed", str(SEED)]
         yaw = RiverWorld.generate(SEED, DIFFICULTY).start_pose().yaw_deg
         self.camera = subprocess.Popen(
-            [str(BIN / "cade-sim"), "camera", "--mavlink", px4.gcs_url, *river, "--rate", "20",
+            [str(BIN / "cade-sim"), "camera", "--mavlink", px4.gcs_url, *river, "--rate",
+             camera_rate(px4.speed),
              "--listen", f"tcp/127.0.0.1:{zport}", "--no-multicast"],
             stdout=subprocess.DEVNULL, stderr=(tmp / "camera.log").open("w"))
         self.runtime = subprocess.Popen(

@@ -1,0 +1,59 @@
+"""Continuous flight between waypoints: why the policy steps (``step_trigger``), and the live
+loop counting the steps that ended on the timeout and recording each step's trigger."""
+
+from __future__ import annotations
+
+from cade.contract import Pose
+from cade.runtime.flightpath import Leg, SpeedLimits, step_trigger
+from cade.runtime.live import LiveConfig, LiveRunner
+from cade.runtime.state import RuntimeState
+from tests.runtime.test_supervisor import (
+    FakeSource,
+    FakeVehicle,
+    HandClock,
+    ListRecorder,
+    StallingLoop,
+)
+
+START = Pose(0.0, 0.0, 5.0, 0.0)
+WP = Pose(1.0, 0.0, 5.0, 10.0)
+
+
+def test_step_trigger_arrived_timeout_or_keep_flying() -> None:
+    leg = Leg.plan(START, WP, 0.0, SpeedLimits(xy_m_s=2.5, yaw_deg_s=45.0), lookahead_m=0.5)
+    assert leg.duration == 0.4
+    at_wp = Pose(1.0, 0.05, 5.0, 9.0)
+
+    def trig(now: float, vehicle: Pose | None) -> str | None:
+        return step_trigger(leg, 0.0, now, vehicle, 0.4, 3.0, 1.5)
+
+    assert trig(0.2, at_wp) is None  # the setpoint has not reached the waypoint yet
+    assert trig(0.45, at_wp) == "arrived"
+    assert trig(0.45, Pose(1.0, 0.05, 5.0, 4.0)) is None  # heading still 6 deg off
+    assert trig(1.49, Pose(1.0, 0.05, 5.0, 4.0)) is None
+    assert trig(1.5, Pose(1.0, 0.05, 5.0, 4.0)) == "timeout"  # the step took too long
+    assert trig(1.5, at_wp) == "arrived"  # arriving wins over the timeout
+    assert trig(2.0, None) == "timeout"  # no telemetry: only the timeout steps
+
+
+def test_the_live_loop_counts_timeouts_and_records_each_trigger() -> None:
+    """A vehicle that never moves: the first step at once (``start``), then one step per
+    timeout; a vehicle that sits on the waypoint: ``arrived``."""
+    clock = HandClock()
+    v, loop, rec = FakeVehicle(), StallingLoop(), ListRecorder()
+    runner = LiveRunner(loop, FakeSource(), v, RuntimeState(), rec,  # type: ignore[arg-type]
+                        LiveConfig(waypoint_timeout_s=0.5), clock=clock)
+    v.commanded = loop.pose
+    runner.phase = runner.phase.FLYING
+    for _ in range(23):  # 1.1 s of ticks at 20 Hz, the vehicle stays at the start
+        runner.tick()
+        clock.t += 0.05
+    steps = [x["trigger"] for x in rec.lines if x.get("new_waypoint")]
+    assert steps == ["start", "timeout", "timeout"]
+    assert runner.stats.step_timeouts == 2 == runner.stats.to_dict()["step_timeouts"]
+    assert all(x["trigger"] is None for x in rec.lines if not x.get("new_waypoint"))
+    assert runner.plan is not None
+    v.pose = runner.plan.leg.end  # now it sits on the waypoint
+    clock.t += 0.3  # the setpoint reached it
+    runner.tick()
+    assert rec.lines[-1]["trigger"] == "arrived" and runner.stats.step_timeouts == 2
