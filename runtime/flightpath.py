@@ -24,12 +24,14 @@ class SpeedLimits:
     """Speeds of the moving setpoint (simulation time). Keep them within the autopilot's own
     limits (PX4: ``MPC_XY_VEL_MAX``, ``MPC_Z_VEL_MAX_UP``/``_DN``, ``MPC_YAWRAUTO_MAX``)."""
 
-    xy_m_s: float = 2.5
-    """Horizontal speed (measured against PX4 SIH: 2.5 m/s flies a 1 m step in ~0.45 s)."""
+    xy_m_s: float = 3.5
+    """Horizontal speed (measured against PX4 SIH: a 1 m step takes 0.40 s median at 3.5 m/s,
+    0.45 s at 2.5-3 m/s; see docs/flight.md)."""
     z_m_s: float = 1.0
     """Vertical speed."""
     yaw_deg_s: float = 45.0
-    """Yaw rate."""
+    """Yaw rate of the setpoint (PX4 SIH turns slower by itself: a 10 deg step is within 3 deg
+    after ~0.85 s; a 20 deg/s setpoint made no step faster)."""
 
     def __post_init__(self) -> None:
         for name in ("xy_m_s", "z_m_s", "yaw_deg_s"):
@@ -110,10 +112,32 @@ def arrived(leg: Leg, now: float, vehicle: Pose | None, radius_m: float, tol_deg
     return d <= radius_m and abs(wrap_deg(vehicle.yaw_deg - e.yaw_deg)) <= tol_deg
 
 
+def overshot(leg: Leg, now: float, vehicle: Pose | None, radius_m: float, tol_deg: float) -> bool:
+    """The vehicle flew past the end of the look-ahead run-on (by more than ``radius_m`` along
+    the leg, the setpoint already stopped there) with its heading within ``tol_deg``: it will
+    not arrive before the timeout (PX4 brakes past a stopping setpoint and comes back slowly),
+    and waiting does not bring the view closer to the waypoint's, so the next step may be
+    decided now, from where the timeout would have decided it."""
+    if vehicle is None or leg.beyond <= 0 or now < leg.t0 + leg.duration + leg.beyond:
+        return False
+    e = leg.end
+    stop, _ = leg.setpoint(leg.t0 + leg.duration + leg.beyond)
+    dn, de = stop.north - e.north, stop.east - e.east
+    run = math.hypot(dn, de)
+    if run <= 0:
+        return False
+    along = ((vehicle.north - stop.north) * dn + (vehicle.east - stop.east) * de) / run
+    return (along > radius_m and abs(vehicle.altitude - e.altitude) <= radius_m
+            and abs(wrap_deg(vehicle.yaw_deg - e.yaw_deg)) <= tol_deg)
+
+
 def step_trigger(leg: Leg, started: float, now: float, vehicle: Pose | None, radius_m: float,
                  tol_deg: float, timeout_s: float) -> str | None:
-    """Why the policy steps now: ``"arrived"`` (:func:`arrived`), ``"timeout"`` (the step began
-    ``timeout_s`` or more ago), or None (keep flying the current leg)."""
+    """Why the policy steps now: ``"arrived"`` (:func:`arrived`), ``"overshoot"``
+    (:func:`overshot`), ``"timeout"`` (the step began ``timeout_s`` or more ago), or None (keep
+    flying the current leg)."""
     if arrived(leg, now, vehicle, radius_m, tol_deg):
         return "arrived"
+    if overshot(leg, now, vehicle, radius_m, tol_deg):
+        return "overshoot"
     return "timeout" if now - started >= timeout_s else None

@@ -2,7 +2,7 @@
 
     cade-runtime --zenoh [CONFIG] --mavsdk udpin://0.0.0.0:14540 [--bundle DIR] [--out DIR]
                  [--rate 20] [--altitude 5] [--duration S] [--time-scale K] [--gt-mask]
-                 [--max-speed 2] [--acceptance 0.6] [--http 127.0.0.1:8080 ...]
+                 [--max-speed 3.5] [--acceptance 0.5] [--http 127.0.0.1:8080 ...]
                  [--land-at-end] [--start-yaw DEG] [shield flags] [zenoh flags]
 
 :class:`LiveRunner` does I/O only: it reads the newest frame, the vehicle's telemetry and the
@@ -16,9 +16,11 @@ sending, and no transition happened since its decision began).
 Every tick (``rate_hz``, simulation time), while NOMINAL:
 
 * when the vehicle arrived at the current waypoint (:func:`cade.runtime.flightpath.arrived`:
-  the moving setpoint reached it and the vehicle is within ``acceptance_m``), or
-  ``waypoint_timeout_s`` passed, the policy steps once (its GRU advances, as in training) and
-  the next waypoint is ``apply_action(current waypoint, action)`` (:class:`DecisionLoop`);
+  the moving setpoint reached it and the vehicle is within ``acceptance_m``), flew past the
+  stopped run-on with its heading right (:func:`cade.runtime.flightpath.overshot`), or
+  ``waypoint_timeout_s`` passed (:func:`cade.runtime.flightpath.step_trigger`), the policy
+  steps once (its GRU advances, as in training) and the next waypoint is
+  ``apply_action(current waypoint, action)`` (:class:`DecisionLoop`);
 * otherwise, on a new frame, the shield re-checks the pending action with the newest
   observation (no GRU step); when it now picks another action, the current waypoint is
   re-targeted to ``apply_action(base, new action)`` from the same base;
@@ -98,10 +100,11 @@ class LiveConfig:
     waypoint_timeout_s: float = 1.5
     """The policy steps again after this long even if the vehicle did not arrive (a step
     takes 0.4-0.95 s against PX4 SIH at the default speeds)."""
-    acceptance_m: float = 0.4
+    acceptance_m: float = 0.5
     """The next step is decided when the vehicle is this close (3-D) to the waypoint: the
     policy then sees the river from near where it was trained to (at 0.8 m it over-steered
-    in a sharp bend against PX4 and the stand-in)."""
+    in a sharp bend against PX4 and the stand-in; PX4 SIH's own tracking error is ~0.2 m
+    across the track and +-0.25 m in altitude, so 0.4 m made a fifth of the steps time out)."""
     acceptance_deg: float = 3.0
     """... and its heading this close to the waypoint's (the camera's view turns with it: at
     10 deg the policy over-steered in turns against PX4)."""
@@ -140,6 +143,8 @@ class LiveStats:
     retargets: int = 0
     step_timeouts: int = 0
     """Policy steps decided because ``waypoint_timeout_s`` passed (not arrived)."""
+    step_overshoots: int = 0
+    """Policy steps decided because the vehicle flew past the run-on (``flightpath.overshot``)."""
     deadline_misses: int = 0
     stale_ticks: int = 0
     hold_ticks: int = 0
@@ -153,7 +158,7 @@ class LiveStats:
     def to_dict(self) -> dict[str, Any]:
         return {"ticks": self.ticks, "decisions": self.decisions, "waypoints": self.waypoints,
                 "retargets": self.retargets, "step_timeouts": self.step_timeouts,
-                "deadline_misses": self.deadline_misses,
+                "step_overshoots": self.step_overshoots, "deadline_misses": self.deadline_misses,
                 "stale_ticks": self.stale_ticks, "hold_ticks": self.hold_ticks,
                 "offboard_restarts": self.offboard_restarts,
                 "operator_requests": self.operator_requests,
@@ -428,6 +433,8 @@ class LiveRunner:
             c.acceptance_deg, c.waypoint_timeout_s)
         if trigger == "timeout":
             self.stats.step_timeouts += 1
+        elif trigger == "overshoot":
+            self.stats.step_overshoots += 1
         if trigger is not None or frame_new:
             self._decide(frame, trigger, now, faults)
         self._stream(now)

@@ -71,7 +71,8 @@ def parser() -> argparse.ArgumentParser:
                    help="vertical speed between waypoints (keep below PX4's MPC_Z_VEL_MAX_*)")
     p.add_argument("--max-yaw-rate", type=positive_float, default=SpeedLimits.yaw_deg_s,
                    metavar="DEG_S",
-                   help="yaw rate between waypoints (keep below PX4's MPC_YAWRAUTO_MAX)")
+                   help="yaw rate of the setpoint between waypoints (PX4 offboard turns at its "
+                   "attitude controller's pace; MPC_YAWRAUTO_MAX limits its auto modes only)")
     p.add_argument("--frame-age-limit", type=positive_float, default=0.5,
                    help="watchdog: hold when the newest frame is older (s)")
     p.add_argument("--land-after", type=positive_float, default=10.0,

@@ -4,7 +4,7 @@ loop counting the steps that ended on the timeout and recording each step's trig
 from __future__ import annotations
 
 from cade.contract import Pose
-from cade.runtime.flightpath import Leg, SpeedLimits, step_trigger
+from cade.runtime.flightpath import Leg, SpeedLimits, overshot, step_trigger
 from cade.runtime.live import LiveConfig, LiveRunner
 from cade.runtime.state import RuntimeState
 from tests.runtime.test_supervisor import (
@@ -34,6 +34,24 @@ def test_step_trigger_arrived_timeout_or_keep_flying() -> None:
     assert trig(1.5, Pose(1.0, 0.05, 5.0, 4.0)) == "timeout"  # the step took too long
     assert trig(1.5, at_wp) == "arrived"  # arriving wins over the timeout
     assert trig(2.0, None) == "timeout"  # no telemetry: only the timeout steps
+    # flown past the run-on (stop at 1.5 m) with the heading right: step now, not at 1.5 s
+    assert trig(0.7, Pose(2.1, 0.1, 5.0, 9.0)) == "overshoot"
+    assert trig(0.7, Pose(1.8, 0.1, 5.0, 9.0)) == "arrived"  # still within the radius
+
+
+def test_overshot_only_past_the_stopped_run_on_with_the_heading_right() -> None:
+    leg = Leg.plan(START, WP, 0.0, SpeedLimits(xy_m_s=2.5, yaw_deg_s=45.0), lookahead_m=0.5)
+    stop_t = leg.duration + leg.beyond  # 0.6: the setpoint stops at 1.5 m
+    past = Pose(2.1, 0.0, 5.0, 10.0)
+    assert overshot(leg, stop_t, past, 0.4, 3.0)
+    assert not overshot(leg, stop_t - 0.05, past, 0.4, 3.0)  # the setpoint still runs on
+    assert not overshot(leg, stop_t, Pose(1.85, 0.0, 5.0, 10.0), 0.4, 3.0)  # within 0.4 m
+    assert not overshot(leg, stop_t, Pose(2.1, 0.0, 5.0, 4.0), 0.4, 3.0)  # heading 6 deg off
+    assert not overshot(leg, stop_t, Pose(2.1, 0.0, 5.6, 10.0), 0.4, 3.0)  # 0.6 m too high
+    assert not overshot(leg, stop_t, Pose(0.5, 0.0, 5.0, 10.0), 0.4, 3.0)  # behind: not past
+    assert not overshot(leg, stop_t, None, 0.4, 3.0)
+    turn = Leg.plan(START, Pose(0.0, 0.0, 5.0, 10.0), 0.0, SpeedLimits(), lookahead_m=0.5)
+    assert not overshot(turn, 5.0, Pose(2.0, 0.0, 5.0, 10.0), 0.4, 3.0)  # no run-on: no rule
 
 
 def test_the_live_loop_counts_timeouts_and_records_each_trigger() -> None:
