@@ -415,8 +415,18 @@ class LiveRunner:
         self._flush_events()
 
     def _replan(self, now: float) -> Plan:
-        """A plan that starts where the vehicle was told to be (after the climb or a hold)."""
+        """A plan that starts where the vehicle was told to be (after the climb or a hold).
+
+        After a hold: at the hold point's north and east, but at the altitude and heading of
+        the last waypoint. The hold point is the *measured* pose when the hold began, and
+        PX4's altitude wanders +-0.25 m around its setpoint and its heading trails a turn by
+        up to 10 deg: re-basing the lattice there made every hold shift the rest of the
+        flight by that error (after holds on a loaded machine, a flight went under a bridge
+        deck at 5.5 m instead of 5 m and hit it)."""
         start = self.send.hold_pose if self.plan is not None else None
+        if start is not None and self.plan is not None:
+            last = self.plan.leg.end
+            start = Pose(start.north, start.east, last.altitude, last.yaw_deg)
         start = start or self.vehicle.commanded or self.loop.pose
         self.loop.pose = start
         return Plan(start, Leg(start, start, now, 0.0), None, now, self.send.epoch)

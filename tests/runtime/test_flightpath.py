@@ -75,3 +75,31 @@ def test_the_live_loop_counts_timeouts_and_records_each_trigger() -> None:
     clock.t += 0.3  # the setpoint reached it
     runner.tick()
     assert rec.lines[-1]["trigger"] == "arrived" and runner.stats.step_timeouts == 2
+
+
+def test_after_a_hold_the_lattice_keeps_its_altitude_and_heading() -> None:
+    """The hold is commanded at the measured pose; the flight resumes from its north and east
+    but at the last waypoint's altitude and heading, not at PX4's tracking error of the moment
+    the hold began."""
+    from cade.runtime.supervisor import Command
+
+    clock = HandClock()
+    v, loop, rec = FakeVehicle(), StallingLoop(), ListRecorder()
+    runner = LiveRunner(loop, FakeSource(), v, RuntimeState(), rec,  # type: ignore[arg-type]
+                        LiveConfig(), clock=clock)
+    v.commanded = loop.pose
+    runner.phase = runner.phase.FLYING
+    runner.tick()  # the first step: a waypoint 1 m ahead at 5 m, heading 0
+    assert runner.plan is not None and runner.plan.leg.end == Pose(1.0, 0.0, 5.0, 0.0)
+    v.pose = Pose(0.6, 0.1, 5.3, 4.0)  # on the way: 0.3 m high, heading 4 deg off
+    runner.send.update(runner.now(), commands=[Command.HOLD])
+    assert v.commands[-1] == ("hold", v.pose)  # the hold itself: where the vehicle is
+    clock.t += 0.05
+    runner.tick()
+    runner.send.update(runner.now(), commands=[Command.RESUME])
+    clock.t += 0.05
+    runner.tick()  # resumed: the next step at once, from the re-based lattice
+    assert runner.plan is not None
+    assert runner.plan.base == Pose(0.6, 0.1, 5.0, 0.0)
+    assert runner.plan.leg.end == Pose(1.6, 0.1, 5.0, 0.0)
+    assert [x["trigger"] for x in rec.lines if "trigger" in x][-1] == "start"
