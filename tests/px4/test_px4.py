@@ -120,11 +120,12 @@ def test_closed_loop_flight_is_continuous_and_scored(tmp_path: Path, px4: Px4,
     assert f.finish(120) == 0, f.stderr
     assert "stopped: duration reached" in f.stdout
     steps = [r for r in f.decisions() if r["new_waypoint"]]
-    gaps = [b["t_sim"] - a["t_sim"] for a, b in zip(steps, steps[1:], strict=False)]
-    timeouts = [g for g in gaps if g >= 1.5 - 0.05]  # --waypoint-timeout
+    triggers = [r["trigger"] for r in steps]
     # the steps follow each other as the vehicle arrives (was: half of them ended on the
     # 3 s timeout); a loaded machine adds some (holds, missed ticks), measured 1-6 of 20-60
-    assert len(steps) >= 15 and len(timeouts) <= len(gaps) // 4, gaps
+    assert len(steps) >= 15 and triggers.count("timeout") <= len(steps) // 4, triggers
+    assert set(triggers) <= {"start", "arrived", "overshoot", "timeout"}
+    assert f.summary()["stats"]["step_timeouts"] == triggers.count("timeout")
     score_json = tmp_path / "score.json"
     score = subprocess.run([str(BIN / "cade-sim"), "score", str(f.out / "decisions.jsonl"),
                             "--difficulty", DIFFICULTY, "--seed", str(SEED), "--json",
