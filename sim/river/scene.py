@@ -80,6 +80,14 @@ NO_BANK_FRACTION = 0.35
 """Fraction of scenes whose vegetation reaches the water (no sand/mud strip)."""
 BANK_VIEW_FRACTION = 0.2
 """Fraction of views from beside the river (over the bank, looking along or across it)."""
+STANDING_VIEW_FRACTION = 0.2
+"""Fraction of views of a person on the bank (the commonest view of river photographs): the
+camera STANDING_HEIGHT_M up, STANDING_BACK_M back from the water's edge, pitch
+STANDING_PITCH_DEG, looking across or along the river, its own bank at the bottom of the
+frame."""
+STANDING_HEIGHT_M = (1.5, 12.0)
+STANDING_BACK_M = (1.0, 15.0)
+STANDING_PITCH_DEG = (-3.0, 20.0)
 BANK_PALETTE = ((176, 156, 118), (116, 98, 76), (142, 136, 126), (96, 84, 70))
 """Sand, mud, gravel, wet mud."""
 GRASS_PALETTE = ((92, 122, 56), (150, 142, 88), (62, 88, 42), (118, 132, 70))
@@ -347,6 +355,17 @@ def _sample_bridge(rng: np.random.Generator, w: float) -> Bridge:
     )
 
 
+def towards_river(rng: np.random.Generator, side: float, lo_deg: float, hi_deg: float
+                  ) -> float:
+    """Yaw, relative to the river's heading, of a camera beside the river on ``side`` (+1:
+    the +y side) that looks towards the water: ``lo_deg``-``hi_deg`` off the river's
+    direction, downstream or (half the time) upstream."""
+    off = math.radians(rng.uniform(lo_deg, hi_deg))
+    if rng.random() < 0.5:
+        off = math.pi - off
+    return -side * off
+
+
 @dataclass(frozen=True)
 class View:
     """Camera pose and intrinsics: position over the scene, yaw, pitch, roll, field of view."""
@@ -376,10 +395,19 @@ class View:
         centre = float(scene.centre(np.array([x]))[0])
         y = centre + w * rng.uniform(-1.1, 1.1)
         if rng.random() < BANK_VIEW_FRACTION:  # from beside the river, turned towards it
-            side = rng.choice([-1.0, 1.0])
+            side = float(rng.choice([-1.0, 1.0]))
             y = centre + side * w * rng.uniform(1.0, 2.0)
-            rel_yaw = -side * rng.uniform(0.0, math.radians(70.0)) + (
-                math.pi if rng.random() < 0.5 else 0.0) * side
+            rel_yaw = towards_river(rng, side, 0.0, 70.0)
+        elif rng.random() < STANDING_VIEW_FRACTION / (1 - BANK_VIEW_FRACTION):
+            side = float(rng.choice([-1.0, 1.0]))
+            edge = float(scene.half_width(np.array([x]))[0]) + scene.bank_width_m * 0.5
+            for back in (rng.uniform(*STANDING_BACK_M), 3.0, 1.0, 0.0):  # out of the trees
+                y = centre + side * (edge + back)
+                if scene.canopy(np.array([x]), np.array([y]))[0] <= 0.0:
+                    break
+            alt = float(rng.uniform(*STANDING_HEIGHT_M))
+            pitch = rng.uniform(*STANDING_PITCH_DEG)
+            rel_yaw = towards_river(rng, side, 10.0, 90.0)
         if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:
             y = centre + 0.8 * (y - centre)  # not inside a tree: over the water's edge
             if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:

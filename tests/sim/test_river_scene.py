@@ -116,3 +116,31 @@ def test_bridge_deck_and_canopy_hide_the_water_under_them() -> None:
     label = sc.render_labels(wooded, _nadir(60.0), 120, 120)[0].reshape(120, 120)
     assert (label[:, 55:65] == sc.WATER).all()
     assert (label[:, :3] == sc.CANOPY).mean() > 0.9 and (label == sc.GROUND).mean() < 0.05
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_a_camera_beside_the_river_looks_towards_the_water(side: float) -> None:
+    """Bank and standing views (either side, down- or upstream) face the river: over a
+    straight river along +x, the view direction's y component points back to the centre,
+    and a near-level camera on the bank sees water."""
+    rng = np.random.default_rng(1)
+    s = _scene(meander=((0.0, 0.01, 0.0),) * 3, width_wave=(0.0, 0.01, 0.0),
+               canopy_threshold=9.0, canopy_bank_boost=0.0, bridge=None)
+    for _ in range(40):
+        rel = sc.towards_river(rng, side, 0.0, 70.0)
+        assert math.sin(rel) * side < 0.0
+        view = sc.View(0.0, side * 1.5 * s.half_width_m, 0.3 * s.half_width_m, rel,
+                       math.radians(3.0), 0.0, math.radians(80.0))
+        assert (sc.render_labels(s, view, 24, 16)[0] == sc.WATER).any()
+
+
+def test_some_views_stand_on_the_bank_at_person_height() -> None:
+    rng = np.random.default_rng(0)
+    standing = 0
+    for _ in range(300):
+        s = sc.Scene.sample(rng)
+        v = sc.View.sample(rng, s)
+        beside = abs(v.y_m - float(s.centre(np.array([v.x_m]))[0])) > float(
+            s.half_width(np.array([v.x_m]))[0])
+        standing += beside and v.altitude_m <= sc.STANDING_HEIGHT_M[1]
+    assert 0.1 < standing / 300 < 0.3
