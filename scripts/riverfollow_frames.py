@@ -32,7 +32,7 @@ STEPS = 160
 EVERY = 5
 
 
-def flight_frames(sim: Path, river: str, out: Path) -> list[str]:
+def river_flight_frames(sim: Path, river: str, out: Path) -> list[str]:
     difficulty, seed = river.split(":")
     name = f"{difficulty}{seed}"
     with tempfile.TemporaryDirectory() as tmp:
@@ -70,7 +70,7 @@ def main(argv: list[str]) -> int:
             if not link.exists():
                 link.symlink_to(p.resolve())
     sim = Path(sys.executable).with_name("cade-sim")
-    stems = [s for river in RIVERS for s in flight_frames(sim, river, out)]
+    stems = [s for river in RIVERS for s in river_flight_frames(sim, river, out)]
     split = json.loads(split_path.read_text())
     mixed = {"seed": split["seed"], "train": sorted(split["train"] + stems),
              "test": split["test"]}

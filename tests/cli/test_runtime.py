@@ -18,14 +18,16 @@ from tests.runtime.bundle_factory import make_bundle, policy_onnx
 from tests.runtime.media import write_images, write_masks, write_video
 
 
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_bundle(tmp_path_factory.mktemp("b") / "bundle")
+@pytest.fixture
+def bundle(small_bundle: Path) -> Path:
+    """The session's small test bundle (tests/conftest.py)."""
+    return small_bundle
 
 
-@pytest.fixture(scope="module")
-def video(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_video(tmp_path_factory.mktemp("v") / "clip.mp4", frames=12)
+@pytest.fixture
+def video(clip: Path) -> Path:
+    """The session's 12-frame test clip (tests/conftest.py)."""
+    return clip
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
