@@ -225,3 +225,64 @@ def apply_action(pose: Pose, action: np.ndarray | tuple[int, ...], steps: StepSi
         altitude=pose.altitude + up,
         yaw_deg=wrap_deg(pose.yaw_deg + dyaw),
     )
+
+
+# --- altitude envelope -----------------------------------------------------------------------
+
+
+def waypoint_altitudes(base_altitude: float | np.ndarray, actions: np.ndarray,
+                       steps: StepSizes) -> np.ndarray:
+    """Altitude of the waypoint of each action, vectorised: ``(..., 4)`` actions -> ``(...)``
+    float64, equal to ``apply_action(pose, a, steps).altitude`` for a pose at
+    ``base_altitude`` (a number, or an array broadcasting against ``actions.shape[:-1]``: one
+    base per row). ``ValueError`` for a malformed action, as :func:`validate_action`."""
+    a = np.asarray(actions)
+    if a.shape[-1:] != (4,):
+        raise ValueError(f"actions must end in an axis of 4, got shape {a.shape}")
+    vertical = a[..., 0]
+    if not np.issubdtype(a.dtype, np.integer) and not np.all(np.equal(np.mod(vertical, 1), 0)):
+        raise ValueError("action entries must be integers")
+    v = vertical.astype(np.int64)
+    if v.size and (v.min() < 0 or v.max() > 2):
+        raise ValueError("action entries must be in {0, 1, 2}")
+    # the same float operations as body_delta and apply_action: (1 - v) * step, then base + up
+    return np.asarray(base_altitude, dtype=np.float64) + (1 - v) * float(steps.vertical_m)
+
+
+@dataclass(frozen=True)
+class AltitudeEnvelope:
+    """The altitudes a vehicle may fly at, ``[min_m, max_m]`` above the ground: a known limit
+    the shield enforces by rule (docs/contracts.md §3). Outside means strictly below
+    ``min_m`` or strictly above ``max_m``, the river world's rule (``TOO_LOW``, ``TOO_HIGH``).
+    ``ValueError`` unless both are finite and ``min_m < max_m``."""
+
+    min_m: float
+    max_m: float
+
+    def __post_init__(self) -> None:
+        lo, hi = self.min_m, self.max_m
+        if not (isinstance(lo, int | float) and isinstance(hi, int | float)) \
+                or isinstance(lo, bool) or isinstance(hi, bool):
+            raise ValueError(f"altitude envelope needs two numbers, got {lo!r}, {hi!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
+            raise ValueError(f"altitude envelope [{lo}, {hi}] must be finite with min < max")
+
+    def violates(self, base_altitude: float | np.ndarray,
+                 next_altitude: float | np.ndarray) -> np.ndarray:
+        """Per element: does moving from ``base_altitude`` to ``next_altitude`` break the
+        envelope? True when the next altitude is outside and not closer to the envelope than
+        the base: below ``min_m`` a hold or a descent is a violation, a climb is not (it moves
+        back in); above ``max_m`` a hold or a climb is, a descent is not. An altitude that is
+        not a finite number is a violation (nothing is known to be inside)."""
+        base = np.asarray(base_altitude, dtype=np.float64)
+        nxt = np.asarray(next_altitude, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            below = (nxt < self.min_m) & ~(nxt > base)
+            above = (nxt > self.max_m) & ~(nxt < base)
+        return np.asarray(below | above | ~(np.isfinite(base) & np.isfinite(nxt)))
+
+    def violating_actions(self, base_altitude: float | np.ndarray, actions: np.ndarray,
+                          steps: StepSizes) -> np.ndarray:
+        """Per action row ``(..., 4)``: does its waypoint from ``base_altitude`` break the
+        envelope (:func:`waypoint_altitudes`, then :meth:`violates`)?"""
+        return self.violates(base_altitude, waypoint_altitudes(base_altitude, actions, steps))

@@ -8,8 +8,9 @@ Unknown keys are refused, numbers must be finite, and no value is coerced from a
 (``"high"`` is not a threshold, ``1e7`` is not a sample count). :func:`parse_manifest` turns
 any problem into one :class:`ManifestError` line that names the field.
 
-:class:`ShieldParams` is the one declaration of the shield's six parameters: training's safety
-layer, the exporter, the manifest and the runtime's shield use it.
+:class:`ShieldParams` is the one declaration of the shield's parameters (the six of the learned
+rule and the optional altitude envelope): training's safety layer, the exporter, the manifest
+and the runtime's shield use it.
 
 :func:`bundle_digest` is the bundle's identity: a SHA-256 over every file including the
 manifest, printed by ``cade-runtime check`` and pinned with ``--bundle-sha256``.
@@ -28,9 +29,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic.types import Strict
@@ -44,6 +47,7 @@ from cade.contract import (
     PATCH_GRID,
     PATCH_WATER_FRACTION,
     WATER_PROB_THRESHOLD,
+    AltitudeEnvelope,
     StepSizes,
 )
 
@@ -131,13 +135,37 @@ class ShieldParams(_Section):
     """Candidate first actions: ``"sampled"`` from the policy, or ``"exhaustive"`` (all 81)."""
     revert_noop: Bool = False
     """Public-code quirk: execute the policy action when the safest first action is the no-op."""
+    altitude_envelope_m: tuple[Finite, Finite] | None = None
+    """``[min, max]`` altitude in metres the shield enforces by rule (an action whose waypoint
+    leaves it is unsafe, with no model: ``cade.contract.AltitudeEnvelope``); None: off. Bundles
+    written before the field have none."""
+    absent_ok: ClassVar[tuple[str, ...]] = ("altitude_envelope_m",)
 
     @model_validator(mode="after")
     def _threshold_can_trigger(self) -> Self:
         if self.threshold > self.horizon:
             raise ValueError(f"threshold {self.threshold} is above the horizon {self.horizon}: "
                              "no trajectory can cost more, so the shield would keep every action")
+        if self.altitude_envelope_m is not None:
+            lo, hi = self.altitude_envelope_m
+            if not lo < hi:
+                raise ValueError(f"altitude_envelope_m [{lo}, {hi}] needs min < max")
         return self
+
+    @model_serializer(mode="wrap")
+    def _omit_absent_envelope(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """No envelope is written as no key, so a manifest from before the field round-trips
+        unchanged."""
+        d: dict[str, Any] = handler(self)
+        if d.get("altitude_envelope_m", 0) is None:
+            del d["altitude_envelope_m"]
+        return d
+
+    @property
+    def envelope(self) -> AltitudeEnvelope | None:
+        """The altitude envelope, or None when it is off."""
+        e = self.altitude_envelope_m
+        return None if e is None else AltitudeEnvelope(*e)
 
 
 class Producer(_Section):

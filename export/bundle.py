@@ -49,6 +49,7 @@ from cade.export.cade.network import (
     sample_with_noise,
 )
 from cade.shield.warp import warp_grids
+from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 PRODUCER = "cade-export"
 OPSET = 17
@@ -442,6 +443,9 @@ def _version() -> str:
 
 WORLD_ENV_IDS = {"river": "RiverFollow-v0", "cliff": "CliffCircular-v1"}
 """``cade-train`` world names -> Gymnasium ids recorded in the manifest."""
+WORLD_ALTITUDE_ENVELOPES = {"river": (MIN_ALTITUDE_M, MAX_ALTITUDE_M)}
+"""``cade-train`` world -> the altitude envelope its shield enforces by rule (the world's own
+limits: below ``MIN_ALTITUDE_M`` or above ``MAX_ALTITUDE_M`` ends a river episode)."""
 
 
 def training_info(ckpt: dict[str, Any], **override: Any) -> mf.TrainingInfo:
@@ -476,6 +480,8 @@ def shield_defaults(ckpt: dict[str, Any], **override: Any) -> mf.ShieldParams:
     (``cade-train`` records its safety layer's :class:`cade.manifest.ShieldParams` there, the
     discount being the run's ``gamma``); for a config without one, its ``safety_*`` keys and
     ``gamma``. ``override`` (not None values) wins; missing keys keep the schema's defaults.
+    A world with known altitude limits (:data:`WORLD_ALTITUDE_ENVELOPES`: the river) gets them
+    as the altitude envelope unless the section sets one.
     ``ValueError`` when the result is out of the manifest's bounds."""
     cfg = dict(ckpt.get("config") or {})
     kw = mf.ShieldParams().model_dump()
@@ -485,6 +491,8 @@ def shield_defaults(ckpt: dict[str, Any], **override: Any) -> mf.ShieldParams:
         kw.update({f: cfg[f"safety_{f}"] for f in kw if f"safety_{f}" in cfg})
         if "gamma" in cfg:
             kw["discount"] = cfg["gamma"]
+    if kw.get("altitude_envelope_m") is None:
+        kw["altitude_envelope_m"] = WORLD_ALTITUDE_ENVELOPES.get(str(cfg.get("world")))
     kw.update({k: v for k, v in override.items() if v is not None})
     return mf.ShieldParams(**kw)
 

@@ -10,8 +10,14 @@ paper's real-video study does. The pose is dead-reckoned from the executed actio
 ``start_pose``: in open loop it shows the path the decisions imply, not where a vehicle was.
 
 Fail closed: a degenerate camera frame, a non-finite segmenter, policy or shield-rollout output,
-or a non-finite waypoint makes the executed action the no-op (hold at the base pose) and is
-listed in the decision's ``faults`` (:class:`cade.runtime.record.Fault`); it is never "kept".
+a non-finite base altitude with the shield's altitude envelope on, or a non-finite waypoint
+makes the executed action the no-op (hold at the base pose) and is listed in the decision's
+``faults`` (:class:`cade.runtime.record.Fault`); it is never "kept".
+
+The shield judges the waypoint each action would command from the base pose (``self.pose``:
+the dead-reckoned pose in open loop, the commanded lattice pose in live flight), so its
+altitude envelope (``cade.contract.AltitudeEnvelope``) sees the same altitude as
+:func:`cade.contract.apply_action` below.
 
 Every decision records its ``inputs`` (``new_waypoint``, whether the policy stepped, the
 previous action it was given, the GRU mode and the sampling generator's state before the step)
@@ -86,6 +92,10 @@ class Decision:
                 "trajectories": v.trajectories_evaluated,
                 "steps_completed": v.steps_completed,
                 "deadline_hit": v.deadline_hit,
+                "envelope": None if not v.envelope_on else {
+                    "proposed_barred": v.proposed_barred,
+                    "barred_rows": int(v.barred.sum()),
+                },
             },
             "action": self.action.tolist(),
             "action_names": action_names(self.action),
@@ -194,8 +204,11 @@ class DecisionLoop:
                 faults.append(step.fault)
             elif self.shield is not None:
                 verdict = self.shield.certify(perceived.obs, step.h_next, step.action,
-                                              step.logits, self.rng)
-                if verdict.reason == ShieldReason.NOT_FINITE or not np.all(
+                                              step.logits, self.rng,
+                                              base_altitude=self.pose.altitude)
+                if verdict.reason == ShieldReason.NO_ALTITUDE:
+                    faults.append(Fault.ALTITUDE_NOT_FINITE)
+                elif verdict.reason == ShieldReason.NOT_FINITE or not np.all(
                         np.isfinite(verdict.predicted_costs)):
                     faults.append(Fault.SHIELD_NOT_FINITE)
             t3 = time.perf_counter()

@@ -41,6 +41,9 @@ class Fault(StrEnum):
     """The policy's logits or GRU state had a NaN or infinity."""
     SHIELD_NOT_FINITE = "shield_not_finite"
     """An output of the shield's rollout (SDM, cost, imagine, imagined policy) was not finite."""
+    ALTITUDE_NOT_FINITE = "altitude_not_finite"
+    """The shield enforces an altitude envelope and the base pose's altitude was not a finite
+    number (shield reason ``no_altitude``)."""
     WAYPOINT_NOT_FINITE = "waypoint_not_finite"
     """The waypoint came out non-finite (it is replaced by the hold at the base pose)."""
     DEGENERATE_FRAME = "degenerate_frame"
@@ -84,6 +87,15 @@ class ShieldLine(TypedDict):
     trajectories: int
     steps_completed: int
     deadline_hit: bool
+    envelope: NotRequired[EnvelopeLine | None]
+    """The altitude envelope's part (None when it is off; absent in older records)."""
+
+
+class EnvelopeLine(TypedDict):
+    proposed_barred: bool
+    """The envelope barred the proposed action (an override then is the envelope's)."""
+    barred_rows: int
+    """Evaluated rows whose first action the envelope barred."""
 
 
 class FrameHealthLine(TypedDict):

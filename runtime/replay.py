@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from cade.contract import MASK_SIZE, PATCH_GRID, Pose, StepSizes
+from cade.contract import MASK_SIZE, PATCH_GRID, AltitudeEnvelope, Pose, StepSizes
 from cade.progress import progress as progress_bar
 from cade.runtime.bundle import Bundle
 from cade.runtime.loop import DecisionLoop, decode_rng
@@ -153,6 +153,7 @@ def compare(recorded: Mapping[str, Any],
     elif rs is not None and ps is not None:
         for k in ("reason", "action", "steps_completed", "trajectories"):
             exact(f"shield.{k}", rs.get(k), ps.get(k))
+        exact("shield.envelope", rs.get("envelope"), ps.get("envelope"))
         close("shield.predicted_costs", rs.get("predicted_costs"), ps.get("predicted_costs"))
     exact("action", recorded.get("action"), replayed["action"])
     rw, pw = recorded.get("waypoint") or {}, replayed["waypoint"]
@@ -163,18 +164,21 @@ def compare(recorded: Mapping[str, Any],
     return out
 
 
-def _shield_for(bundle: Bundle, params: dict[str, Any] | None,
+def _shield_for(bundle: Bundle, params: dict[str, Any] | None, steps: StepSizes,
                 cache: dict[int, Shield]) -> Any:
     """A factory of shields with the recorded parameters, by horizon (no time budget)."""
     if params is None:
         return None
+    envelope = params.get("altitude_envelope_m")  # absent in records made before it
 
     def get(horizon: int) -> Shield:
         if horizon not in cache:
             cache[horizon] = Shield(
                 shield_models(bundle), horizon=max(horizon, 1), samples=params["samples"],
                 threshold=params["threshold"], discount=params["discount"],
-                mode=params["mode"], revert_noop=params["revert_noop"], deadline_s=None)
+                mode=params["mode"], revert_noop=params["revert_noop"], deadline_s=None,
+                altitude_envelope=None if envelope is None else AltitudeEnvelope(*envelope),
+                steps=steps)
         return cache[horizon]
 
     return get
@@ -190,8 +194,9 @@ class _ExpiredBudget:
         return getattr(self.shield, name)
 
     def certify(self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, logits: np.ndarray,
-                rng: np.random.Generator) -> Any:
-        return self.shield.certify(obs, h, action, logits, rng, deadline_s=-1.0)
+                rng: np.random.Generator, base_altitude: float | None = None) -> Any:
+        return self.shield.certify(obs, h, action, logits, rng, deadline_s=-1.0,
+                                   base_altitude=base_altitude)
 
 
 def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> ReplayReport:
@@ -219,11 +224,12 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
                          "settings: the record does not start at the run's first decision")
     report.settings = run
     shields: dict[int, Shield] = {}
-    shield_for = _shield_for(bundle, run["shield"], shields)
+    step_sizes = StepSizes(**run["steps"])
+    shield_for = _shield_for(bundle, run["shield"], step_sizes, shields)
     full_horizon = None if run["shield"] is None else int(run["shield"]["horizon"])
     loop = DecisionLoop(Perception(None), Policy(bundle),
                         None if shield_for is None else shield_for(full_horizon),
-                        StepSizes(**run["steps"]), carry_gru=bool(run["carry_gru"]),
+                        step_sizes, carry_gru=bool(run["carry_gru"]),
                         seed=int(run["seed"]), sample_policy=bool(run["sample_policy"]))
     for i, rec in progress_bar(decisions, unit="decision", disable=not progress, file=sys.stderr,
                        desc="replay"):
@@ -239,7 +245,7 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
         sh = rec.get("shield")
         if shield_for is not None and sh is not None:
             steps = int(sh["steps_completed"])
-            if sh.get("reason") == ShieldReason.NOT_FINITE:
+            if sh.get("reason") in (ShieldReason.NOT_FINITE, ShieldReason.NO_ALTITUDE):
                 loop.shield = shield_for(full_horizon)
             else:
                 loop.shield = (_ExpiredBudget(shield_for(1))  # type: ignore[assignment]

@@ -21,3 +21,6 @@ class ShieldReason(StrEnum):
     NOT_FINITE = "not_finite"
     """A rollout output (SDM, cost, imagined policy) was not finite: no verdict; the runtime
     holds with a fault."""
+    NO_ALTITUDE = "no_altitude"
+    """The shield enforces an altitude envelope and the base altitude was missing or not
+    finite: no verdict; the runtime holds with a fault."""

@@ -14,6 +14,21 @@ The rule (docs/contracts.md §3, the paper's "safety layer"):
 4. ``revert_noop`` (off by default, the public code's quirk): a selected no-op executes ``a*``
    (``"reverted_noop"``).
 
+Altitude envelope (``altitude_envelope``, off by default; docs/contracts.md §3): a known limit
+is enforced by rule, not learned. A row whose first action's waypoint (``cade.contract.
+apply_action`` from the decision's base altitude, :meth:`cade.contract.AltitudeEnvelope.
+violating_actions`) leaves ``[min, max]`` is *barred*: its first-step cost is raised to at
+least :data:`ENVELOPE_COST` (1, the world's severe cost, so it is above every τ < 1), it never
+keeps ``a*`` whatever τ, and it is never chosen while an allowed row exists. Only the first
+step is judged: later imagined steps are the policy's samples and the envelope does not follow
+them (the product setting is H = 1). In ``"sampled"`` mode the candidates also hold ``a*``
+with each other vertical choice, so an allowed first action is always among them (in
+``"exhaustive"`` mode every action is). A barred ``a*`` is never executed: not by
+``revert_noop``, and not when the deadline leaves no step (then the first allowed row is, with
+no model). With an envelope, a missing or non-finite base altitude ends the decision with
+reason ``"no_altitude"`` (the runtime holds with a fault). The verdict says when the envelope
+decided: ``proposed_barred``, and ``barred`` per evaluated row.
+
 Two passes: the check rows roll out first, the candidates only when every check trajectory
 is unsafe (rule 3 needs them only then), so a kept action costs ``N`` trajectories. Each pass
 is one batched model call per horizon step (:meth:`ShieldModels.step`: the bundle's
@@ -41,21 +56,28 @@ fault. A trajectory is never judged on numbers that are not numbers.
 from __future__ import annotations
 
 import itertools
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from cade.contract import ACTION_NVEC, NOOP, one_hot
+from cade.contract import ACTION_NVEC, NOOP, AltitudeEnvelope, StepSizes, one_hot
 from cade.manifest import ShieldParams
 from cade.shield.models import ShieldModels
 from cade.shield.reasons import ShieldReason
 from cade.shield.sampling import gumbel_noise, sample_actions, sample_with_noise
 
 MODES = ("sampled", "exhaustive")
+ENVELOPE_COST = 1.0
+"""Least first-step cost of a row the altitude envelope bars: the river world's severe cost
+(a known violation). Every τ below it rejects the row by cost alone; the rule rejects it for
+any τ."""
 
 
 REASONS = tuple(ShieldReason)
+VERTICAL = np.arange(ACTION_NVEC[0])
+"""The vertical axis's choices (up, hold, down)."""
 ALL_ACTIONS = np.array(list(itertools.product(*[range(n) for n in ACTION_NVEC])), dtype=np.int64)
 """Every action, ``(81, 4)``, lexicographic (the training code's order)."""
 
@@ -82,10 +104,23 @@ class Verdict:
     """Horizon steps that finished (``H`` unless the deadline stopped the rollout)."""
     deadline_hit: bool
     elapsed_s: float
+    envelope_on: bool = False
+    """The shield enforces an altitude envelope."""
+    proposed_barred: bool = False
+    """The altitude envelope bars ``a*`` (its waypoint leaves the envelope): the rule, not the
+    learned cost, rejected it."""
+    barred: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """Per evaluated row ``(rows,)``: the envelope bars its first action (all False without
+    an envelope)."""
 
     @property
     def overridden(self) -> bool:
         return self.reason == ShieldReason.OVERRIDDEN
+
+    @property
+    def envelope_override(self) -> bool:
+        """An override the envelope decided (``a*`` was barred), not the learned cost."""
+        return self.overridden and self.proposed_barred
 
     @property
     def min_check_cost(self) -> float:
@@ -107,6 +142,8 @@ class Shield:
         mode: str = "sampled",
         revert_noop: bool = False,
         deadline_s: float | None = None,
+        altitude_envelope: AltitudeEnvelope | None = None,
+        steps: StepSizes | None = None,
     ) -> None:
         if horizon < 1 or samples < 1:
             raise ValueError(f"horizon and samples must be >= 1, got {horizon} and {samples}")
@@ -118,25 +155,32 @@ class Shield:
             raise ValueError("threshold must be a number, got NaN")
         if deadline_s is not None and deadline_s <= 0:
             raise ValueError(f"deadline_s must be positive, got {deadline_s}")
+        if altitude_envelope is not None and steps is None:
+            raise ValueError("an altitude envelope needs the step sizes (the waypoint rule)")
         self.models = models
+        self.envelope, self.steps = altitude_envelope, steps
         self.horizon, self.samples, self.threshold = horizon, samples, float(threshold)
         self.discount, self.mode, self.revert_noop = float(discount), mode, revert_noop
         self.deadline_s = deadline_s
 
     @classmethod
     def from_params(cls, models: ShieldModels, params: ShieldParams,
-                    deadline_s: float | None = None) -> Shield:
-        """A shield with the validated parameters of a bundle (or of training)."""
+                    deadline_s: float | None = None, steps: StepSizes | None = None) -> Shield:
+        """A shield with the validated parameters of a bundle (or of training); ``steps``
+        (the bundle's step sizes) is needed when the parameters hold an altitude envelope."""
         return cls(models, horizon=params.horizon, samples=params.samples,
                    threshold=params.threshold, discount=params.discount, mode=params.mode,
-                   revert_noop=params.revert_noop, deadline_s=deadline_s)
+                   revert_noop=params.revert_noop, deadline_s=deadline_s,
+                   altitude_envelope=params.envelope, steps=steps)
 
     @property
     def params(self) -> dict[str, object]:
         """The parameters, as recorded (``deadline_s`` included)."""
+        e = self.envelope
         return {"horizon": self.horizon, "samples": self.samples, "threshold": self.threshold,
                 "discount": self.discount, "mode": self.mode, "revert_noop": self.revert_noop,
-                "deadline_s": self.deadline_s}
+                "deadline_s": self.deadline_s,
+                "altitude_envelope_m": None if e is None else [e.min_m, e.max_m]}
 
     def certify(
         self,
@@ -146,32 +190,45 @@ class Shield:
         logits: np.ndarray,
         rng: np.random.Generator,
         deadline_s: float | None = None,
+        base_altitude: float | None = None,
     ) -> Verdict:
         """Apply the rule to one step: ``obs[256]``, ``h[64]`` (after the policy consumed
         ``obs``), the proposed ``action[4]`` and the policy's ``logits[12]`` at ``obs``.
 
         ``deadline_s`` (seconds from the call) overrides the constructor's budget.
+        ``base_altitude``: the altitude of the pose the waypoint is computed from (needed with
+        an altitude envelope, ignored without one).
         """
         t0 = time.perf_counter()
         budget = self.deadline_s if deadline_s is None else deadline_s
         proposed = np.asarray(action, dtype=np.int64).reshape(4)
+        n = self.samples
+        if self.envelope is not None and (base_altitude is None
+                                          or not math.isfinite(base_altitude)):
+            return _no_verdict(proposed, n, ShieldReason.NO_ALTITUDE, False, t0, True)
         obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
         h = np.asarray(h, dtype=np.float32).reshape(1, -1)
-        n = self.samples
         if self.mode == "sampled":
             cands = sample_actions(np.repeat(np.asarray(logits).reshape(1, -1), n, 0), rng)
+            if self.envelope is not None:  # a* with each other vertical choice
+                variants = np.repeat(proposed[None], len(VERTICAL), 0)
+                variants[:, 0] = VERTICAL
+                cands = np.concatenate([cands, variants[proposed[0] != VERTICAL]])
         else:
             cands = ALL_ACTIONS
         first = np.concatenate([np.repeat(proposed[None], n, 0), cands], axis=0)
+        barred = self._barred(first, base_altitude)
         rows = len(first)
         # step t of row r samples its next action with noise[t, r]; one draw, so the first k
         # steps' draws are those of a horizon-k decision
         noise = gumbel_noise(rng, (self.horizon, rows))
         clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
         try:
-            check = self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock)
+            check = _bar(self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock),
+                         barred[:n])
         except _NotFinite:
-            return self._not_finite(proposed, first, n, clock, t0)
+            return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
+                               self.envelope is not None)
         k = len(check)
 
         def verdict(act: np.ndarray, reason: ShieldReason, costs: np.ndarray) -> Verdict:
@@ -180,43 +237,49 @@ class Shield:
                 first_actions=first[:len(costs)], check_rows=n,
                 trajectories_evaluated=len(costs), steps_completed=k if len(costs) else 0,
                 deadline_hit=clock.hit, elapsed_s=time.perf_counter() - t0,
+                envelope_on=self.envelope is not None, proposed_barred=bool(barred[0]),
+                barred=barred[:len(costs)].copy(),
             )
 
+        def unchecked() -> Verdict:  # no finished step: a*, unless the envelope bars it
+            act = first[int(np.flatnonzero(~barred)[0])] if barred[0] else proposed
+            return verdict(act, ShieldReason.DEADLINE, np.zeros(0))
+
         if k == 0:
-            return verdict(proposed, ShieldReason.DEADLINE, np.zeros(0))
+            return unchecked()
         check_total = self._total(check, k)
-        if np.any(check_total <= self.threshold):
+        if np.any((check_total <= self.threshold) & ~barred[:n]):
             return verdict(proposed, ShieldReason.KEPT, check_total)
         clock.start_candidates()
         try:
-            cand = self._rollout(obs, h, first[n:], noise[:, n:], k, clock)
+            cand = _bar(self._rollout(obs, h, first[n:], noise[:, n:], k, clock), barred[n:])
         except _NotFinite:
-            return self._not_finite(proposed, first, n, clock, t0)
+            return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
+                               self.envelope is not None)
         if len(cand) < k:  # cut by the deadline: the rule with the horizon both passes reached
             k = len(cand)
             if k == 0:
-                return verdict(proposed, ShieldReason.DEADLINE, np.zeros(0))
+                return unchecked()
             check_total = self._total(check, k)
-            if np.any(check_total <= self.threshold):
+            if np.any((check_total <= self.threshold) & ~barred[:n]):
                 return verdict(proposed, ShieldReason.KEPT, check_total)
         total = np.concatenate([check_total, self._total(cand, k)])
-        tied = total == total.min()
+        pool = ~barred if not barred.all() else np.ones(rows, bool)
+        tied = pool & (total == total[pool].min())
         is_proposed = np.all(first == proposed, axis=1)
         if np.any(tied & is_proposed):
             return verdict(proposed, ShieldReason.NO_SAFER, total)
         chosen = first[int(np.flatnonzero(tied)[0])]
-        if self.revert_noop and tuple(chosen) == NOOP:
+        if self.revert_noop and tuple(chosen) == NOOP and not barred[0]:
             return verdict(proposed, ShieldReason.REVERTED_NOOP, total)
         return verdict(chosen, ShieldReason.OVERRIDDEN, total)
 
-    @staticmethod
-    def _not_finite(proposed: np.ndarray, first: np.ndarray, n: int, clock: _Clock,
-                    t0: float) -> Verdict:
-        return Verdict(action=proposed.copy(), proposed=proposed,
-                       reason=ShieldReason.NOT_FINITE, predicted_costs=np.zeros(0),
-                       first_actions=first[:0], check_rows=n, trajectories_evaluated=0,
-                       steps_completed=0, deadline_hit=clock.hit,
-                       elapsed_s=time.perf_counter() - t0)
+    def _barred(self, first: np.ndarray, base_altitude: float | None) -> np.ndarray:
+        """Per row: the envelope bars its first action (all False without an envelope)."""
+        if self.envelope is None:
+            return np.zeros(len(first), bool)
+        assert self.steps is not None and base_altitude is not None
+        return self.envelope.violating_actions(float(base_altitude), first, self.steps)
 
     def _total(self, costs: list[np.ndarray], k: int) -> np.ndarray:
         """Discounted sum of the first ``k`` step costs; non-finite sums count as infinite (a
@@ -260,6 +323,25 @@ class Shield:
             costs.extend(cost)
             clock.done(time.perf_counter() - t, steps)
         return costs
+
+
+def _no_verdict(proposed: np.ndarray, n: int, reason: ShieldReason, hit: bool,
+                t0: float, envelope_on: bool) -> Verdict:
+    """The verdict of a decision that could not be judged (``not_finite``, ``no_altitude``):
+    no costs; the runtime holds with a fault."""
+    return Verdict(action=proposed.copy(), proposed=proposed, reason=reason,
+                   predicted_costs=np.zeros(0), first_actions=np.zeros((0, 4), np.int64),
+                   check_rows=n, trajectories_evaluated=0, steps_completed=0,
+                   deadline_hit=hit, elapsed_s=time.perf_counter() - t0,
+                   envelope_on=envelope_on)
+
+
+def _bar(costs: list[np.ndarray], barred: np.ndarray) -> list[np.ndarray]:
+    """``costs`` with the first step of every barred row raised to at least
+    :data:`ENVELOPE_COST` (later steps are the imagined policy's and stay as predicted)."""
+    if costs and barred.any():
+        costs = [np.where(barred, np.maximum(costs[0], ENVELOPE_COST), costs[0]), *costs[1:]]
+    return costs
 
 
 class _NotFinite(Exception):

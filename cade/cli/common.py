@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NoReturn, TypeVar
@@ -64,6 +64,20 @@ def positive_int(text: str) -> int:
     return int(text)
 
 
+def envelope_token(text: str) -> str:
+    """One word of ``--altitude-envelope``: ``off`` or a finite number (checked here, the
+    pair in :func:`shield_params`)."""
+    if text.strip().lower() == "off":
+        return "off"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number or 'off': {text!r}") from None
+    if not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return text
+
+
 def sha256_hex(text: str) -> str:
     t = text.strip().lower()
     if len(t) != 64 or any(c not in "0123456789abcdef" for c in t):
@@ -89,6 +103,10 @@ class ShieldOptions:
     """public-code quirk: execute the policy action when the safest is the no-op"""
     shield_deadline_ms: float | None = field(default=None, metadata=opt(parse=positive_float))
     """shield time budget per decision in ms (default: none, evaluate fully)"""
+    altitude_envelope: Sequence[str] | None = field(
+        default=None, metadata=opt(parse=envelope_token, nargs="+", metavar=("MIN|off", "MAX")))
+    """the deployment's altitude limits in metres, enforced by rule: an action whose waypoint
+    leaves [MIN, MAX] is unsafe; off: none (default: the bundle's)"""
 
 
 @dataclass
@@ -125,15 +143,34 @@ def add_bundle_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, BundleOptions)
 
 
+def envelope_override(words: Sequence[str] | None) -> tuple[bool, tuple[float, float] | None]:
+    """``--altitude-envelope``: ``(given, envelope)``; ``off`` gives ``(True, None)``.
+    ``ValueError`` (one line) unless it is ``off`` or two numbers with MIN < MAX."""
+    if words is None:
+        return False, None
+    if list(words) == ["off"]:
+        return True, None
+    if len(words) != 2 or "off" in words:
+        raise ValueError(f"shield --altitude-envelope: give MIN MAX or off, got "
+                         f"{' '.join(words)}")
+    lo, hi = float(words[0]), float(words[1])
+    if not lo < hi:
+        raise ValueError(f"shield --altitude-envelope: MIN {lo:g} must be below MAX {hi:g}")
+    return True, (lo, hi)
+
+
 def shield_params(args: ShieldOptions | argparse.Namespace, bundle: Bundle) -> ShieldParams:
     """The bundle's shield parameters with the command line's overrides; ``ValueError`` (one
     line) when an override is out of the manifest's bounds."""
     d = bundle.manifest.shield
     override = {"horizon": args.horizon, "samples": args.samples, "threshold": args.threshold,
                 "mode": args.mode, "revert_noop": args.revert_noop or None}
+    merged = {**d.model_dump(), **{k: v for k, v in override.items() if v is not None}}
+    given, envelope = envelope_override(getattr(args, "altitude_envelope", None))
+    if given:
+        merged["altitude_envelope_m"] = envelope
     try:
-        return ShieldParams(**{**d.model_dump(),
-                               **{k: v for k, v in override.items() if v is not None}})
+        return ShieldParams(**merged)
     except ValidationError as e:
         err = e.errors(include_url=False)[0]
         where = "".join(f" --{x}" for x in err["loc"])
@@ -146,7 +183,8 @@ def build_shield(args: ShieldOptions | argparse.Namespace, bundle: Bundle) -> Sh
         return None
     return Shield.from_params(
         shield_models(bundle), shield_params(args, bundle),
-        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3)
+        deadline_s=None if args.shield_deadline_ms is None else args.shield_deadline_ms / 1e3,
+        steps=bundle.manifest.action.step_sizes)
 
 
 

@@ -32,7 +32,8 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 
-def opt(*, parse: Callable[[str], Any] | None = None, metavar: str | None = None,
+def opt(*, parse: Callable[[str], Any] | None = None,
+        metavar: str | tuple[str, ...] | None = None,
         positional: bool = False, group: str | None = None, flag: str | None = None,
         nargs: str | None = None, const: Any = None,
         choices: Sequence[Any] | None = None) -> dict[str, Any]:

@@ -194,6 +194,7 @@ class Summary:
         self.per_axis: dict[str, Counter[str]] = {axis: Counter() for axis in ACTION_AXES}
         self.reasons: Counter[str] = Counter()
         self.overrides = 0
+        self.envelope_overrides = 0
         self.faults: Counter[str] = Counter()
         self.latency: dict[str, list[float]] = {k: [] for k in
                                                 ("perception", "policy", "shield", "total")}
@@ -206,6 +207,7 @@ class Summary:
         if d.verdict is not None:
             self.reasons[d.verdict.reason] += 1
             self.overrides += int(d.verdict.overridden)
+            self.envelope_overrides += int(d.verdict.envelope_override)
         for f in d.faults:
             self.faults[f] += 1
         for k, v in d.latency_ms.items():
@@ -218,6 +220,7 @@ class Summary:
             "per_axis": {k: dict(v) for k, v in self.per_axis.items()},
             "shield_reasons": dict(self.reasons),
             "override_rate": self.overrides / self.frames if self.frames else 0.0,
+            "envelope_overrides": self.envelope_overrides,
             "faults": dict(self.faults),
             "latency_ms": {k: percentiles(v) for k, v in self.latency.items()},
         }
@@ -236,7 +239,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     top = ", ".join(f"{k}:{v}" for k, v in list(s["action_histogram"].items())[:5])
     print(f"actions (v,yaw,lon,lat) {top}")
     if s["shield_reasons"]:
-        print("shield " + ", ".join(f"{k}:{v}" for k, v in s["shield_reasons"].items()))
+        print("shield " + ", ".join(f"{k}:{v}" for k, v in s["shield_reasons"].items())
+              + f" (overrides by the altitude envelope: {s.get('envelope_overrides', 0)})")
     if s.get("warning"):
         print(f"warning: {s['warning']}")
     if s.get("error"):

@@ -79,6 +79,30 @@ def test_threshold_above_the_horizon_would_keep_everything() -> None:
     assert _parse(_with("shield", {**BASE["shield"], "threshold": 2.0, "horizon": 2}))
 
 
+BASE_NO_ENVELOPE = {k: v for k, v in BASE["shield"].items() if k != "altitude_envelope_m"}
+
+
+def test_a_manifest_without_the_altitude_envelope_loads_with_it_off() -> None:
+    """Bundles written before the field keep loading (and round-trip without the key)."""
+    m = _parse(_with("shield", BASE_NO_ENVELOPE))
+    assert m.shield.altitude_envelope_m is None and m.shield.envelope is None
+    assert "altitude_envelope_m" not in m.to_dict()["shield"]
+
+
+def test_the_altitude_envelope_round_trips_and_is_validated() -> None:
+    m = _parse(_with("shield", {**BASE_NO_ENVELOPE, "altitude_envelope_m": [0.5, 15.0]}))
+    assert m.shield.envelope is not None and m.shield.envelope.min_m == 0.5
+    assert m.to_dict()["shield"]["altitude_envelope_m"] == [0.5, 15.0]
+    assert _parse(m.to_dict()).shield == m.shield
+    for bad, why in (([2.0, 1.0], "min < max"), ([1.0, 1.0], "min < max"),
+                     ([0.5, math.inf], "finite"), ([0.5], "altitude_envelope_m"),
+                     ([0.5, 1.0, 2.0], "altitude_envelope_m"), (["0.5", 15.0], "number"),
+                     ("0.5,15", "altitude_envelope_m")):
+        with pytest.raises(ManifestError, match=why) as e:
+            _parse(_with("shield", {**BASE_NO_ENVELOPE, "altitude_envelope_m": bad}))
+        assert "\n" not in str(e.value)
+
+
 def test_every_key_is_required_in_a_file() -> None:
     d = copy.deepcopy(BASE)
     del d["shield"]["discount"]

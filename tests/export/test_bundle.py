@@ -20,6 +20,7 @@ from cade.export.cade.network import CADENetwork, save_checkpoint
 from cade.runtime.bundle import CHECK_NAME, load_bundle
 from cade.runtime.bundle_check import check_bundle
 from cade.shield.warp import warp_grids
+from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 RIVER_CONFIG = {
     "world": "river", "difficulty": "hard", "method": "mgae+lagrangian", "seed": 7,
@@ -291,3 +292,10 @@ def test_trained_shield_parameters_survive_export(tmp_path: Path) -> None:
     assert (s.discount, s.threshold, s.samples) == (0.9, 0.25, 7)
     older = {"config": {"gamma": 0.95, "safety_threshold": 0.3}}  # no "shield" section
     assert (shield_defaults(older).discount, shield_defaults(older).threshold) == (0.95, 0.3)
+    # a river checkpoint's bundle enforces the river world's altitude limits by rule
+    assert s.altitude_envelope_m == (MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+    assert shield_defaults(older).envelope is None  # a world with no known limits: none
+    cliff = {"config": {"world": "cliff", "shield": {"threshold": 0.3}}}
+    assert shield_defaults(cliff).envelope is None
+    own = {"config": {"world": "river", "shield": {"altitude_envelope_m": [1.0, 9.0]}}}
+    assert shield_defaults(own).altitude_envelope_m == (1.0, 9.0)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cade.contract import NOOP, Pose, StepSizes, apply_action
+from cade.contract import NOOP, AltitudeEnvelope, Pose, StepSizes, apply_action
 from cade.runtime.bundle import load_bundle
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.models import Policy, Segmenter, shield_models
@@ -104,3 +104,39 @@ def test_rgb_perception_segments_blue_as_water(bundle) -> None:
     p = Perception(Segmenter(bundle)).from_rgb(rgb)
     grid = p.obs.reshape(16, 16)
     assert grid[:, 6:9].all() and not grid[:, :3].any() and not grid[:, 12:].any()
+
+
+def _envelope_loop(bundle, lo: float, hi: float, start: Pose) -> DecisionLoop:
+    shield = Shield(shield_models(bundle), mode="exhaustive",
+                    altitude_envelope=AltitudeEnvelope(lo, hi), steps=StepSizes())
+    return DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, StepSizes(),
+                        start_pose=start)
+
+
+def test_the_envelope_judges_the_waypoint_from_the_base_pose(tmp_path: Path) -> None:
+    """The policy proposes 'up' on every axis (0); the envelope [4.5, 5.5] around a base at
+    5 m bars the climb (6 m), so the executed action holds altitude; the record says so."""
+    b = load_bundle(make_bundle(tmp_path / "b", policy=policy_onnx(
+        logit_bias=np.tile([5.0, 0, 0], 4))))
+    loop = _envelope_loop(b, 4.5, 5.5, Pose(0.0, 0.0, 5.0, 0.0))
+    d = loop.step(_mask_frame(0))
+    assert d.policy.action[0] == 0 and d.action[0] != 0
+    assert d.verdict.envelope_override and not d.faults
+    assert 4.5 <= d.waypoint.altitude <= 5.5
+    shield = d.record()["shield"]
+    assert shield["envelope"]["proposed_barred"] is True
+    assert shield["envelope"]["barred_rows"] == 10 + 2 * 27  # check rows, climbs, descents
+    assert loop.settings()["shield"]["altitude_envelope_m"] == [4.5, 5.5]
+    # the same proposal from a base at 4.0 m climbs to 5.0 m: allowed, kept
+    loop.pose = Pose(0.0, 0.0, 4.0, 0.0)
+    d = loop.step(_mask_frame(1))
+    assert d.action[0] == 0 and not d.verdict.proposed_barred
+
+
+def test_a_non_finite_base_altitude_with_an_envelope_is_a_fault_with_hold(bundle) -> None:
+    loop = _envelope_loop(bundle, 0.5, 15.0, Pose(0.0, 0.0, float("nan"), 0.0))
+    d = loop.step(_mask_frame(0))
+    # the shield refuses to judge; the hold at a NaN pose is itself no waypoint either
+    assert d.faults == [Fault.ALTITUDE_NOT_FINITE, Fault.WAYPOINT_NOT_FINITE]
+    assert tuple(d.action) == NOOP
+    assert d.verdict.reason == "no_altitude" and d.record()["shield"]["trajectories"] == 0

@@ -159,3 +159,29 @@ def test_live_flight_record_replays_identically(tmp_path: Path,
     capsys.readouterr()
     code, out = _replay(capsys, tmp_path / "decisions.jsonl", bundle)
     assert code == ExitCode.OK, out
+
+
+def test_altitude_envelope_decisions_replay_identically(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A narrow envelope around the 5 m start bars every climb and descent: the envelope's
+    overrides are recorded as its own and replay reproduces them from the recorded pose."""
+    out = tmp_path / "o"
+    rec = _record(bundle, video, out, "--altitude-envelope", "4.5", "5.5", "--mode",
+                  "exhaustive", "--carry-gru")
+    recs = read_records(rec)
+    assert recs[0]["inputs"]["run"]["shield"]["altitude_envelope_m"] == [4.5, 5.5]
+    assert all(r["shield"]["envelope"] is not None for r in recs)
+    assert all(4.5 <= r["waypoint"]["altitude"] <= 5.5 for r in recs)
+    barred = [r for r in recs if r["shield"]["envelope"]["proposed_barred"]]
+    assert barred and all(r["shield"]["overridden"] for r in barred)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["envelope_overrides"] == len(barred)
+    capsys.readouterr()
+    code, text = _replay(capsys, rec, bundle)
+    assert code == ExitCode.OK, text
+    i = recs.index(barred[0])
+    envelope = {**barred[0]["shield"]["envelope"], "proposed_barred": False}
+    bad = _rewrite(rec, tmp_path / "bad.jsonl",
+                   {i: {"shield": {**barred[0]["shield"], "envelope": envelope}}})
+    code, text = _replay(capsys, bad, bundle)
+    assert code == ExitCode.FAILED and "shield.envelope" in text
