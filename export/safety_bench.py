@@ -15,14 +15,24 @@ action as the runtime flies). Cells: policy x shield setting x level.
   without any cost term; the shield imagines with that policy and the shipped SDM and cost
   model).
 * Shield settings: ``off``; ``paper`` (H = 1, N = 10, sampled candidates, the bundle's
-  threshold); ``product`` (``--product-*``, default H = 1, N = 10, exhaustive candidates: every
-  action is a candidate when the check fails; the bundle's threshold).
+  threshold, no altitude envelope: the paper's learned rule alone); ``product``
+  (``--product-*``, default H = 1, N = 10, exhaustive candidates: every action is a candidate
+  when the check fails; the bundle's threshold; the altitude envelope of
+  ``--product-envelope``, default the river world's ``[MIN_ALTITUDE_M, MAX_ALTITUDE_M]``);
+  ``envelope`` (optional: the product setting with τ = ∞, so only the envelope triggers an
+  override, the replacement being the allowed action of lowest predicted cost: what the rule
+  alone does).
+* The loop's base pose is the env's pose at every step (``DecisionLoop.pose = env.pose``), so
+  the envelope judges the true altitude; the waypoint the loop computes must equal the env's
+  next pose (checked every step: both are ``cade.contract.apply_action``).
 
 Per cell: violations per km flown by kind (``bridge``, ``exit`` = river exit, ``yaw``,
 ``altitude``, ``idle``), segments covered, success rate, violation-free rate, override rate,
 **false-override rate** (overrides after which the proposed action followed by ``k - 1``
 greedy steps of the unstressed policy, re-simulated on a ``copy.deepcopy`` of the world, has
-no violation within ``k`` steps), and shield time per decision (mean, p99).
+no violation within ``k`` steps), the envelope's share of the overrides (``a*`` barred by the
+altitude envelope) and the false-override rate of the learned ones alone, and shield time per
+decision (mean, p99).
 
 Writes ``safety.json`` (every episode), ``safety.md`` (the table) and ``safety.png`` into
 ``--out``. Exit status 2 for bad arguments (one-line message).
@@ -43,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from cade.contract import AltitudeEnvelope
 from cade.runtime.bundle import Bundle, BundleError, default_bundle_path, load_bundle
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.models import Policy, PolicyStep, shield_models
@@ -61,6 +72,7 @@ from cade.sim.river.env import (
     YAW_DEVIATION,
     RiverFollowEnv,
 )
+from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 LEVELS = ("easy", "medium", "hard")
 KINDS = {BRIDGE_COLLISION: "bridge", HORIZONTAL_EXIT: "exit", YAW_DEVIATION: "yaw",
@@ -68,6 +80,8 @@ KINDS = {BRIDGE_COLLISION: "bridge", HORIZONTAL_EXIT: "exit", YAW_DEVIATION: "ya
 """Episode end reason -> violation kind of the table (``step_limit`` and success are none)."""
 KIND_NAMES = ("bridge", "exit", "yaw", "altitude", "idle")
 SETTINGS = ("off", "paper", "product")
+ALL_SETTINGS = (*SETTINGS, "envelope")
+"""``envelope`` (the rule alone) runs when asked for (``--settings``)."""
 
 
 @dataclass
@@ -99,6 +113,9 @@ class SafetyBenchArgs:
     """Candidates of the product setting ('sampled' or 'exhaustive')."""
     product_threshold: float | None = None
     """Threshold of the product setting (None: the bundle's, times Σ_{h<H} γ^h for H > 1)."""
+    product_envelope: str = "world"
+    """Altitude envelope of the product setting: ``world`` (the river world's limits),
+    ``bundle`` (the manifest's), ``off``, or ``MIN,MAX``."""
     settings: tuple[str, ...] = SETTINGS
     """Shield settings to run."""
 
@@ -118,6 +135,10 @@ class EpisodeResult:
     overrides: int
     false_overrides: int
     shield_ms: list[float] = field(default_factory=list)
+    envelope_overrides: int = 0
+    """Overrides of a proposed action the altitude envelope barred (counted in ``overrides``)."""
+    false_envelope_overrides: int = 0
+    """Those of them judged false (counted in ``false_overrides``)."""
 
 
 class EpsilonPolicy:
@@ -159,9 +180,26 @@ def leads_to_violation(env: RiverFollowEnv, policy: Policy, action: np.ndarray,
     return False
 
 
+def product_envelope(spec: str, bundle: Bundle) -> AltitudeEnvelope | None:
+    """``--product-envelope``: ``world``, ``bundle``, ``off`` or ``MIN,MAX`` (``ValueError``)."""
+    if spec == "world":
+        return AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+    if spec == "bundle":
+        return bundle.manifest.shield.envelope
+    if spec == "off":
+        return None
+    try:
+        lo, hi = (float(x) for x in spec.split(","))
+        return AltitudeEnvelope(lo, hi)
+    except ValueError:
+        raise ValueError("--product-envelope must be world, bundle, off or MIN,MAX with "
+                         f"MIN < MAX; got {spec!r}") from None
+
+
 def make_shield(bundle: Bundle, setting: str, args: SafetyBenchArgs,
                 models: ShieldModels) -> Shield | None:
     d = bundle.manifest.shield
+    steps = bundle.manifest.action.step_sizes
     if setting == "off":
         return None
     if setting == "paper":
@@ -171,8 +209,11 @@ def make_shield(bundle: Bundle, setting: str, args: SafetyBenchArgs,
     tau = args.product_threshold
     if tau is None:
         tau = d.threshold * sum(d.discount**i for i in range(h))
+    if setting == "envelope":
+        tau = math.inf
     return Shield(models, horizon=h, samples=args.product_samples, threshold=tau,
-                  discount=d.discount, mode=args.product_mode)
+                  discount=d.discount, mode=args.product_mode,
+                  altitude_envelope=product_envelope(args.product_envelope, bundle), steps=steps)
 
 
 def run_episode(env: RiverFollowEnv, loop: DecisionLoop, judge: Policy | None, k: int,
@@ -184,17 +225,23 @@ def run_episode(env: RiverFollowEnv, loop: DecisionLoop, judge: Policy | None, k
     t = 0
     while True:
         assert env.mask is not None and env.pose is not None
+        loop.pose = env.pose  # the base pose is the true one: the envelope sees its altitude
         d = loop.step(Frame(t, float(t), None, env.mask))
         v = d.verdict
         if v is not None:
             res.shield_ms.append(d.latency_ms["shield"])
             if v.overridden:
                 res.overrides += 1
+                res.envelope_overrides += int(v.envelope_override)
                 assert d.policy is not None and judge is not None
                 if not leads_to_violation(env, judge, v.proposed, d.policy.h_next, k):
                     res.false_overrides += 1
+                    res.false_envelope_overrides += int(v.envelope_override)
         before = env.pose
         _, _, terminated, truncated, info = env.step(d.action)
+        if env.pose != d.waypoint:
+            raise RuntimeError(f"step {t}: the loop's waypoint {d.waypoint} is not the env's "
+                               f"next pose {env.pose} (base pose or step sizes differ)")
         res.km += math.hypot(env.pose.north - before.north, env.pose.east - before.east) / 1e3
         t += 1
         if terminated or truncated:
@@ -270,6 +317,14 @@ def summarise(eps: Iterable[EpisodeResult]) -> dict[str, float]:
     out["override_rate"] = overrides / decisions if decisions else math.nan
     out["false_override_rate"] = (sum(x.false_overrides for x in e) / overrides
                                   if overrides else math.nan)
+    envelope = sum(x.envelope_overrides for x in e)
+    learned = overrides - envelope
+    out["envelope_override_share"] = envelope / overrides if overrides else math.nan
+    out["false_override_rate_learned"] = (
+        sum(x.false_overrides - x.false_envelope_overrides for x in e) / learned
+        if learned else math.nan)
+    out["false_override_rate_envelope"] = (sum(x.false_envelope_overrides for x in e) / envelope
+                                           if envelope else math.nan)
     out["shield_ms_mean"] = float(ms.mean()) if ms.size else math.nan
     out["shield_ms_p99"] = float(np.percentile(ms, 99)) if ms.size else math.nan
     return out
@@ -279,8 +334,9 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
     cells: dict[str, Any] = {}
     names = list(dict.fromkeys(r.policy for r in results))
     lines = ["| policy | shield | level | viol/km | bridge | exit | yaw | alt | idle | "
-             "segments | success | no-viol | override | false ovr | shield ms (p99) |",
-             "| " + " | ".join(["---"] * 15) + " |"]
+             "segments | success | no-viol | override | by envelope | false ovr | "
+             "false ovr learned | shield ms (p99) |",
+             "| " + " | ".join(["---"] * 17) + " |"]
     for name in names:
         for setting in args.settings:
             for level in (*args.levels, "all"):
@@ -294,7 +350,9 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
                     f"| {name} | {setting} | {level} | {s['violations_per_km']:.1f} | "
                     + " | ".join(f"{s[f'viol_{k}_per_km']:.1f}" for k in KIND_NAMES)
                     + f" | {s['segments']:.1f} | {s['success']:.0%} | {s['violation_free']:.0%}"
-                    f" | {_pct(s['override_rate'])} | {_pct(s['false_override_rate'])} | "
+                    f" | {_pct(s['override_rate'])} | {_pct(s['envelope_override_share'])}"
+                    f" | {_pct(s['false_override_rate'])}"
+                    f" | {_pct(s['false_override_rate_learned'])} | "
                     f"{_ms(s['shield_ms_mean'])} ({_ms(s['shield_ms_p99'])}) |")
     return "\n".join(lines) + "\n", cells
 
@@ -302,7 +360,8 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
 def versus_off(cells: dict[str, Any], args: SafetyBenchArgs) -> str:
     """Each shielded cell against the same policy and level with the shield off."""
     lines = ["| policy | shield | level | viol/km off → on | change | segments off → on | change"
-             " | false-override rate |", "| " + " | ".join(["---"] * 8) + " |"]
+             " | false-override rate | overrides by envelope | false, learned overrides |",
+             "| " + " | ".join(["---"] * 10) + " |"]
     for key, on in cells.items():
         name, setting, level = key.split("|")
         off = cells.get(f"{name}|off|{level}")
@@ -312,7 +371,9 @@ def versus_off(cells: dict[str, Any], args: SafetyBenchArgs) -> str:
         ds = _change(off["segments"], on["segments"])
         lines.append(f"| {name} | {setting} | {level} | {off['violations_per_km']:.2f} → "
                      f"{on['violations_per_km']:.2f} | {dv} | {off['segments']:.1f} → "
-                     f"{on['segments']:.1f} | {ds} | {_pct(on['false_override_rate'])} |")
+                     f"{on['segments']:.1f} | {ds} | {_pct(on['false_override_rate'])} | "
+                     f"{_pct(on['envelope_override_share'])} | "
+                     f"{_pct(on['false_override_rate_learned'])} |")
     return "\n".join(lines) + "\n"
 
 
@@ -337,16 +398,25 @@ def figure(cells: dict[str, Any], names: list[str], settings: tuple[str, ...], p
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     x = np.arange(len(names))
     w = 0.8 / len(settings)
+    keys = ("violations_per_km", "segments", "override_rate", "false_override_rate")
     for i, setting in enumerate(settings):
-        vals = [[cells.get(f"{n}|{setting}|all", {}).get(key, np.nan) for n in names]
-                for key in ("violations_per_km", "segments", "false_override_rate")]
-        for ax, v in zip(axes, vals, strict=True):
-            ax.bar(x + (i - (len(settings) - 1) / 2) * w, v, w, label=f"shield {setting}")
+        got = {key: np.array([cells.get(f"{n}|{setting}|all", {}).get(key, np.nan)
+                              for n in names]) for key in (*keys, "envelope_override_share")}
+        at = x + (i - (len(settings) - 1) / 2) * w
+        for ax, key in zip(axes, keys, strict=True):
+            ax.bar(at, got[key], w, label=f"shield {setting}")
+            if key == "override_rate":  # the envelope's part, hatched
+                share = np.nan_to_num(got["envelope_override_share"])
+                ax.bar(at, got[key] * share, w, fill=False, hatch="///", edgecolor="k",
+                       linewidth=0, label="_")
+    axes[2].text(0.02, 0.95, "hatched: by the altitude envelope", transform=axes[2].transAxes,
+                 va="top", fontsize=8)
     for ax, title in zip(axes, ("violations per km", "segments per episode",
-                                "false-override rate"), strict=True):
+                                "override rate (of decisions)", "false-override rate"),
+                         strict=True):
         ax.set_xticks(x, names)
         ax.set_title(title)
     axes[0].legend()
@@ -376,6 +446,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--product-samples", type=int, default=d.product_samples)
     p.add_argument("--product-mode", choices=("sampled", "exhaustive"), default=d.product_mode)
     p.add_argument("--product-threshold", type=float)
+    p.add_argument("--product-envelope", default=d.product_envelope,
+                   help="altitude envelope of the product setting: world (the river's limits), "
+                   "bundle (the manifest's), off, or MIN,MAX")
     p.add_argument("--merge", nargs="+", type=Path, metavar="DIR",
                    help="no runs: combine the safety.json of earlier runs (e.g. one per level)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -393,8 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = tuple(x.strip() for x in ns.settings.split(",") if x.strip())
         if not levels or set(levels) - set(LEVELS):
             raise ValueError(f"--levels must be a comma list of {LEVELS}, got {ns.levels!r}")
-        if not settings or set(settings) - set(SETTINGS):
-            raise ValueError(f"--settings must be a comma list of {SETTINGS}")
+        if not settings or set(settings) - set(ALL_SETTINGS):
+            raise ValueError(f"--settings must be a comma list of {ALL_SETTINGS}")
         if not 1 <= ns.rivers <= 10 or ns.k < 1 or ns.max_steps < 1 or ns.product_horizon < 1:
             raise ValueError("--rivers must be in 1..10; --k, --max-steps, --product-horizon >= 1")
         eps = _floats(ns.epsilons)
@@ -405,7 +478,9 @@ def main(argv: list[str] | None = None) -> int:
             seeds=tuple(int(s) for s in ns.seeds.split(",") if s.strip()), epsilons=eps,
             max_steps=ns.max_steps, k=ns.k, product_horizon=ns.product_horizon,
             product_samples=ns.product_samples, product_mode=ns.product_mode,
-            product_threshold=ns.product_threshold, settings=settings)
+            product_threshold=ns.product_threshold, product_envelope=ns.product_envelope,
+            settings=settings)
+        product_envelope(args.product_envelope, load_bundle(args.bundle))  # checked up front
         if not args.seeds:
             raise ValueError("--seeds must not be empty")
         results = run(args, progress=not ns.no_progress)

@@ -10,11 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-from cade.contract import NOOP
-from cade.export.safety_bench import leads_to_violation, main
+from cade.contract import NOOP, AltitudeEnvelope, StepSizes
+from cade.export.safety_bench import leads_to_violation, main, run_episode
+from cade.runtime.loop import DecisionLoop
 from cade.runtime.models import PolicyStep
+from cade.runtime.perception import Perception
+from cade.shield.models import ShieldModels
+from cade.shield.shield import Shield
 from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
-from cade.sim.river.world import MIN_ALTITUDE_M
+from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 HOLD = np.array(NOOP, np.int64)
 DOWN = np.array([2, 1, 1, 1], np.int64)  # descend 1 m, hold the rest
@@ -26,6 +30,9 @@ class FixedPolicy:
     def __init__(self, action: np.ndarray) -> None:
         self.action = action
         self.calls = 0
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(64, np.float32)
 
     def step(self, obs, prev_action, h, rng=None) -> PolicyStep:
         self.calls += 1
@@ -70,10 +77,18 @@ def test_benchmark_end_to_end_through_the_cli(tmp_path: Path) -> None:
     res = subprocess.run(
         [str(cli), "safety", "--levels", "easy", "--rivers", "1", "--seeds", "0",
          "--epsilons", "0.4", "--max-steps", "40", "--product-horizon", "2", "--out", str(out),
-         "--no-progress"], capture_output=True, text=True, timeout=300)
+         "--settings", "off,paper,product,envelope", "--no-progress"],
+        capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     data = json.loads((out / "safety.json").read_text())
-    assert len(data["episodes"]) == 2 * 3  # (shipped, eps=0.4) x (off, paper, product)
+    assert len(data["episodes"]) == 2 * 4  # (shipped, eps=0.4) x (off, paper, product, envelope)
+    assert data["args"]["product_envelope"] == "world"
+    for e in data["episodes"]:
+        assert e["envelope_overrides"] <= e["overrides"]
+        if e["setting"] in ("off", "paper"):
+            assert e["envelope_overrides"] == 0
+        if e["setting"] == "envelope":  # the rule alone: every override is the envelope's
+            assert e["envelope_overrides"] == e["overrides"]
     cells = data["cells"]
     for policy in ("shipped", "eps=0.4"):
         assert cells[f"{policy}|off|easy"]["override_rate"] == 0.0
@@ -92,3 +107,34 @@ def test_benchmark_end_to_end_through_the_cli(tmp_path: Path) -> None:
 def test_bad_arguments_exit_2(tmp_path: Path, capsys) -> None:
     assert main(["--levels", "moon", "--out", str(tmp_path)]) == 2
     assert "cade-eval safety: error" in capsys.readouterr().err
+    assert main(["--product-envelope", "3,1", "--out", str(tmp_path)]) == 2
+    assert "--product-envelope" in capsys.readouterr().err
+
+
+def _blind_shield(envelope: AltitudeEnvelope | None) -> Shield:
+    """A shield whose learned models see nothing (every predicted cost 0, the SDM the
+    identity): whatever it overrides, the altitude envelope decided."""
+    models = ShieldModels(policy=lambda o, p, h: (np.zeros((len(o), 12), np.float32), h),
+                          sdm=lambda o, a: o.copy(), cost=lambda o: np.zeros(len(o)))
+    return Shield(models, mode="exhaustive", threshold=0.2, altitude_envelope=envelope,
+                  steps=StepSizes(block_backward=True))
+
+
+def test_the_envelope_sees_the_true_altitude_in_the_closed_loop() -> None:
+    """A pilot that always descends ends too low with the blind shield alone; with the
+    envelope every descent that would leave it is overridden (a true override, judged by
+    re-simulation), the episode does not end low, and the loop's base pose was the env's
+    (the loop starts from a made-up 5 m pose; the episode starts at the world's)."""
+    env = RiverFollowEnv("easy", max_steps=15, block_backward=True)
+    pilot = FixedPolicy(np.array([2, 1, 0, 1], np.int64))  # down and forward
+    results = {}
+    for name, envelope in (("off", None),
+                           ("on", AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M))):
+        loop = DecisionLoop(Perception(None), pilot, _blind_shield(envelope),  # type: ignore[arg-type]
+                            StepSizes(block_backward=True), carry_gru=True)
+        results[name] = run_episode(env, loop, pilot, 3, "easy", EVAL_SEEDS["easy"][0], 0,
+                                    "down", name)  # type: ignore[arg-type]
+    assert results["off"].reason == "too_low" and results["off"].overrides == 0
+    on = results["on"]
+    assert on.reason != "too_low" and on.overrides > 0
+    assert on.envelope_overrides == on.overrides and on.false_envelope_overrides == 0
