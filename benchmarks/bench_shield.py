@@ -2,6 +2,7 @@
 network sizes when none is shipped.
 
     python benchmarks/bench_shield.py [--bundle DIR] [--offsets-only] [--decisions 2000]
+                                      [--no-envelope]
 
 ``--offsets-only`` benchmarks a copy of the bundle without ``imagine.onnx`` and whose
 ``sdm.onnx`` keeps only the ``offsets`` output, so the shield composes policy, SDM and cost
@@ -12,6 +13,10 @@ Budget (docs/contracts.md §7): p99 <= 2 ms for N = 10 trajectories, H = 10 on o
 case runs twice: ``kept`` (a check trajectory is safe, so only the N check trajectories roll
 out: the usual decision) and ``override`` (every check trajectory unsafe, so the N candidates roll
 out too: 2N trajectories, the worst case).
+
+The shields enforce the river world's altitude envelope (as a river bundle's do), judged from
+a base altitude of 2 m (the shipped policy's cruise: nothing is barred, so ``kept`` stays the
+usual path); ``--no-envelope`` measures the learned rule alone.
 
 Prints wall-clock and CPU-time (this thread) percentiles: on a shared, loaded machine the wall
 figures include time spent descheduled; the CPU figures are what the decision costs a core.
@@ -35,6 +40,7 @@ from cade.progress import progress
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
 
+from cade.contract import AltitudeEnvelope  # noqa: E402
 from cade.runtime.bundle import (  # noqa: E402
     default_bundle_path,  # noqa: E402
     load_bundle,
@@ -42,6 +48,7 @@ from cade.runtime.bundle import (  # noqa: E402
 )
 from cade.runtime.models import Policy, shield_models  # noqa: E402
 from cade.shield.shield import Shield  # noqa: E402
+from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M  # noqa: E402
 
 BUDGET_MS = 2.0
 """Shield decision p99 budget (docs/contracts.md §7)."""
@@ -95,9 +102,13 @@ def main() -> None:
     ap.add_argument("--offsets-only", action="store_true",
                     help="prune sdm.onnx to its offsets output first (bundle directories only)")
     ap.add_argument("--decisions", type=int, default=2000)
+    ap.add_argument("--no-envelope", action="store_true",
+                    help="no altitude envelope (the learned rule alone)")
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle, args.offsets_only)
-    print(f"bundle: {label}")
+    envelope = None if args.no_envelope else AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+    print(f"bundle: {label}; altitude envelope: "
+          f"{'off' if envelope is None else [envelope.min_m, envelope.max_m]}")
     policy = Policy(bundle)
     rng = np.random.default_rng(0)
     observations = (rng.random((64, 256)) > 0.5).astype(np.float32)
@@ -110,12 +121,13 @@ def main() -> None:
         for path, threshold in PATHS.items():
             if mode == "exhaustive" and path == "kept":
                 continue  # identical to sampled: the check pass does not depend on the mode
-            shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=threshold)
+            shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=threshold,
+                            altitude_envelope=envelope, steps=bundle.manifest.action.step_sizes)
             wall, cpu = [], []
             for i in progress(range(args.decisions), leave=False, desc=f"{mode} {path} H={h}"):
                 o, s = observations[i % 64], steps[i % 64]
                 t0, c0 = time.perf_counter(), time.thread_time()
-                v = shield.certify(o, s.h_next, s.action, s.logits, rng)
+                v = shield.certify(o, s.h_next, s.action, s.logits, rng, base_altitude=2.0)
                 cpu.append(time.thread_time() - c0)
                 wall.append(time.perf_counter() - t0)
             w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up
