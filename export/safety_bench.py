@@ -407,11 +407,11 @@ def figure(cells: dict[str, Any], names: list[str], settings: tuple[str, ...], p
                               for n in names]) for key in (*keys, "envelope_override_share")}
         at = x + (i - (len(settings) - 1) / 2) * w
         for ax, key in zip(axes, keys, strict=True):
-            ax.bar(at, got[key], w, label=f"shield {setting}")
+            ax.bar(at, got[key], w, color=f"C{i}", label=f"shield {setting}")
             if key == "override_rate":  # the envelope's part, hatched
                 share = np.nan_to_num(got["envelope_override_share"])
                 ax.bar(at, got[key] * share, w, fill=False, hatch="///", edgecolor="k",
-                       linewidth=0, label="_")
+                       linewidth=0)
     axes[2].text(0.02, 0.95, "hatched: by the altitude envelope", transform=axes[2].transAxes,
                  va="top", fontsize=8)
     for ax, title in zip(axes, ("violations per km", "segments per episode",
