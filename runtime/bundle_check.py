@@ -157,6 +157,11 @@ def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckRep
                f"{m.producer.version}, models {sorted(bundle.sessions)}")
     report.add("hashes", True, f"{len(m.files)} files match manifest.json")
     report.add("digest", True, f"sha256 {bundle.digest} (pin with --bundle-sha256)")
+    sh = m.shield
+    envelope = "off" if sh.envelope is None else \
+        f"[{sh.envelope.min_m:g}, {sh.envelope.max_m:g}] m (enforced by rule)"
+    report.add("shield", True, f"H={sh.horizon} N={sh.samples} threshold {sh.threshold:g} "
+               f"discount {sh.discount:g} {sh.mode}; altitude envelope {envelope}")
     if m.interim.is_interim:
         report.add("interim", True, f"INTERIM bundle: {m.interim.note}")
     rng = np.random.default_rng(0)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cade.manifest import BundleError, Manifest
+from cade.manifest import BundleError, Manifest, ShieldParams
 from cade.runtime.bundle import load_bundle, sha256_file
 from cade.runtime.bundle_check import check_bundle
 from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx, sdm_onnx
@@ -199,6 +199,15 @@ def test_check_uses_recorded_outputs(tmp_path: Path) -> None:
         r = check_bundle(root)
         assert r.ok is ok, r.text()
         assert "recorded inputs" in r.text() or "differs from recorded" in r.text()
+
+
+def test_check_reports_the_altitude_envelope(good: Path, tmp_path: Path) -> None:
+    assert "altitude envelope off" in check_bundle(good).text()
+    root = make_bundle(tmp_path / "b", segmenter=False,
+                       shield=ShieldParams(altitude_envelope_m=(0.5, 15.0)))
+    r = check_bundle(root)
+    assert r.ok and "altitude envelope [0.5, 15] m (enforced by rule)" in r.text()
+    assert load_bundle(root).manifest.shield.envelope is not None
 
 
 def test_check_report_fails_on_bad_bundle(tmp_path: Path) -> None:
