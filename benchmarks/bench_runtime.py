@@ -95,9 +95,8 @@ def main() -> None:
     print(f"video: {video.name if video == SAMPLE else 'generated'}")
     frames = [f for _, f in zip(range(args.frames), VideoSource(video), strict=False)]
     print(f"frames: {len(frames)} of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}")
-    d = bundle.manifest.shield
-    shield = Shield(shield_models(bundle), d.horizon, d.samples, d.threshold, d.discount, d.mode)
     steps = bundle.manifest.action.step_sizes
+    shield = Shield.from_params(shield_models(bundle), bundle.manifest.shield, steps=steps)
     if bundle.has_segmenter:
         loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, steps)
         lat, cpu = timed(loop, frames)

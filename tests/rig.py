@@ -111,10 +111,9 @@ class Rig:
         self.rt_session = open_session(rt_settings)
         bundle = load_bundle(opts.bundle)
         seg = None if opts.gt_mask else Segmenter(bundle)
-        d = bundle.manifest.shield
-        shield = Shield(shield_models(bundle), horizon=d.horizon, samples=d.samples,
-                        threshold=d.threshold, discount=d.discount, mode=d.mode,
-                        revert_noop=d.revert_noop) if opts.shield else None
+        shield = Shield.from_params(shield_models(bundle), bundle.manifest.shield,
+                                    steps=bundle.manifest.action.step_sizes) \
+            if opts.shield else None
         loop = DecisionLoop(Perception(seg), Policy(bundle), shield,
                             bundle.manifest.action.step_sizes, carry_gru=True)
         self.settings = rt_settings

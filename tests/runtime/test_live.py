@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from cade.manifest import ShieldParams
 from cade.runtime.record import read_records
 from cade.runtime.state import RuntimeState
 from cade.runtime.supervisor import Fault, FlightState, SupervisorConfig
@@ -411,3 +412,28 @@ def test_readyz_checks_the_vehicle_link_only_in_live_flight() -> None:
         state.set_vehicle_link(True)
         r = c.get("/readyz")
         assert r.status_code == 200 and r.json()["checks"]["vehicle_link"] is True
+
+
+def test_the_altitude_envelope_judges_the_commanded_lattice_pose(tmp_path: Path) -> None:
+    """A policy that always climbs, flown with the envelope [4.5, 5.5] m around the 5 m
+    take-off: every climb (to 6 m from the commanded 5 m lattice pose) is barred, so the
+    shield holds the altitude; the record says the envelope decided."""
+    bias = np.zeros(12)
+    bias[[0, 4, 6, 10]] = 10.0  # climb, yaw hold, forward, lateral hold
+    bundle = make_bundle(tmp_path / "b", policy=policy_onnx(logit_bias=bias),
+                         shield=ShieldParams(altitude_envelope_m=(4.5, 5.5)))
+    rig = Rig(tmp_path / "run", RigOptions(
+        bundle, difficulty="easy", seed=1003, speedup=SPEEDUP, gt_mask=True, shield=True,
+        watchdog=SupervisorConfig(frame_age_limit_s=FRAME_AGE_LIMIT_S))).start()
+    try:
+        rig.wait_flying()
+        rig.wait_until(lambda: rig.runner.stats.waypoints >= 4, 30, "four waypoints")
+        altitude = rig.link.telemetry.pose.altitude
+    finally:
+        rig.close()
+    decisions = [r for r in rig.records() if "obs" in r and r.get("shield")]
+    assert decisions and all(r["shield"]["envelope"]["proposed_barred"] for r in decisions)
+    assert all(r["policy"]["action"][0] == 0 and r["action"][0] != 0 for r in decisions)
+    assert all(r["pose"]["altitude"] == 5.0 for r in decisions)  # the lattice, not telemetry
+    assert all(4.5 <= r["waypoint"]["altitude"] <= 5.5 for r in decisions)
+    assert abs(altitude - 5.0) < 0.5
