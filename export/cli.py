@@ -47,6 +47,16 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def _comma_list(typ: type) -> Any:
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(typ(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            msg = f"not a comma list of {typ.__name__}: {text!r}"
+            raise argparse.ArgumentTypeError(msg) from None
+    return parse
+
+
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()
                        ) -> None:
     """One ``--flag`` per field of ``cls`` with its type, default and docstring."""
@@ -63,6 +73,11 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
         if typ is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
                                 help=docs.get(f.name, ""))
+        elif typing.get_origin(typ) is tuple:  # "tuple[float, ...]": a comma list
+            parser.add_argument(flag, type=_comma_list(typing.get_args(typ)[0]),
+                                default=default, metavar=f.name.upper(),
+                                help=docs.get(f.name, "") + " (comma list; default: "
+                                + ",".join(f"{x:g}" for x in default) + ")")
         else:
             parser.add_argument(flag, type=typ, default=default, metavar=f.name.upper(),
                                 help=docs.get(f.name, "") + " (default: %(default)s)")
@@ -133,9 +148,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         "violation-to-go labels; prints the held-out classifier report")
     cm.add_argument("checkpoint", type=Path, help="river checkpoint (cade-train output)")
     cm.add_argument("--out", type=Path, required=True, help="checkpoint to write")
-    cm.add_argument("--epsilons", default="0,0.2,0.4,0.6",
-                    help="per-episode random-action probabilities (comma list)")
-    add_dataclass_args(cm, CostModelArgs, skip=("epsilons",))
+    add_dataclass_args(cm, CostModelArgs)
 
     c = sub.add_parser("parity", help="compare a bundle with the checkpoint it came from")
     c.add_argument("bundle", type=Path)
@@ -214,14 +227,16 @@ def _cmd_default_bundle(ns: argparse.Namespace) -> int:
 def _cmd_cost_model(ns: argparse.Namespace) -> int:
     from cade.export.cost_model import CostModelArgs, run
 
-    kw = {f.name: getattr(ns, f.name) for f in fields(CostModelArgs) if f.name != "epsilons"}
-    eps = tuple(float(x) for x in ns.epsilons.split(",") if x.strip())
-    if not eps or any(not 0.0 <= e <= 1.0 for e in eps):
-        raise ValueError(f"--epsilons must be a comma list in [0, 1], got {ns.epsilons!r}")
-    result = run(ns.checkpoint, ns.out, CostModelArgs(epsilons=eps, **kw))
-    for k, rep in result["heldout"]["sdm_prediction"].items():
+    kw = {f.name: getattr(ns, f.name) for f in fields(CostModelArgs)}
+    result = run(ns.checkpoint, ns.out, CostModelArgs(**kw))
+    for k in ("k=1", "k=3", "k=5"):
+        rep = result["heldout"]["sdm_prediction"][k]
         print(f"held-out {k}: ROC AUC {rep['auc']:.3f}, precision {rep['precision']:.3f}, "
               f"recall {rep['recall']:.3f} (SDM prediction, threshold {result['threshold']:.3f})")
+    cf = result["heldout"]["sdm_prediction"].get("counterfactual")
+    if cf:
+        print(f"held-out counterfactual precision {cf['precision']:.3f}, recall "
+              f"{cf['recall']:.3f} ({cf['firing']} of {result['heldout']['steps']} steps fire)")
     print(f"wrote {ns.out}")
     return 0
 

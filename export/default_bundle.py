@@ -107,6 +107,10 @@ class DefaultBundleArgs:
     finetune_snapshot: int = 0
     """Run the fine-tune in stages of this many steps and take the stage with the most
     violation-free validation episodes (0: take the last checkpoint)."""
+    finetune_config: str | None = None
+    """A config file layered over ``configs/river-finetune.json`` for the fine-tune (e.g.
+    ``configs/river-finetune-conservative.json``: a tenth of the learning rate, a tenth of the
+    KL target); None: that file alone."""
     cost_model: bool = True
     """Refit the SDM and the cost estimator on violation-to-go labels (cade-export cost-model
     defaults) and set the shield threshold from it."""
@@ -302,8 +306,9 @@ def finetune(args: DefaultBundleArgs, init: Path) -> tuple[Path, dict[str, Any]]
     for total in stages:
         snap = out / f"checkpoint-{total}.pt"
         if not snap.is_file():  # resumable: a finished stage is kept
+            extra = read_config_file(Path(args.finetune_config)) if args.finetune_config else {}
             cfg = merge_config(Args, read_config_file(CONFIG_DIR / "river.json"),
-                               read_config_file(CONFIG_DIR / "river-finetune.json"),
+                               read_config_file(CONFIG_DIR / "river-finetune.json"), extra,
                                {"total_steps": total, "seed": args.finetune_seed,
                                 "init_checkpoint": str(init), "torch_threads": args.threads})
             train(cfg, out)
@@ -318,8 +323,10 @@ def finetune(args: DefaultBundleArgs, init: Path) -> tuple[Path, dict[str, Any]]
     return out / f"checkpoint-{best}.pt", record
 
 
-def validation_record(checkpoint: Path) -> dict[str, dict[str, int]]:
-    """Episode ends of ``checkpoint``'s greedy policy on :data:`VALIDATION_RIVERS`, per level."""
+def validation_record(checkpoint: Path, rivers_by_level: dict[str, tuple[int, ...]] | None = None
+                      ) -> dict[str, dict[str, int]]:
+    """Episode ends of ``checkpoint``'s greedy policy (no shield, from each river's start) on
+    ``rivers_by_level`` (default :data:`VALIDATION_RIVERS`), per level."""
     from cade.export.cade.network import load_checkpoint
     from cade.export.cade.worlds import run_episode, world
 
@@ -327,7 +334,7 @@ def validation_record(checkpoint: Path) -> dict[str, dict[str, int]]:
     spec = world("river")
     gen = torch.Generator().manual_seed(0)
     out: dict[str, dict[str, int]] = {}
-    for level, rivers in VALIDATION_RIVERS.items():
+    for level, rivers in (rivers_by_level or VALIDATION_RIVERS).items():
         env = RiverFollowEnv(level, block_backward=True)
         ends: dict[str, int] = {}
         for river in rivers:
@@ -344,6 +351,14 @@ def _violation_free(record: dict[str, dict[str, int]]) -> tuple[int, ...]:
 
     return tuple(sum(n for r, n in record[lv].items() if r not in KINDS)
                  for lv in VALIDATION_RIVERS)
+
+
+def _config_text(path: str) -> str:
+    """``key value, ...`` of a config file, for the manifest's method line."""
+    from cade.export.common.config import read_config_file
+
+    return ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+                     for k, v in read_config_file(Path(path)).items())
 
 
 def build(args: DefaultBundleArgs) -> Path:
@@ -365,14 +380,17 @@ def build(args: DefaultBundleArgs) -> Path:
             run(SegmenterArgs(out=str(seg_ckpt.parent), seed=args.seed))
         source = SegmenterSource(checkpoint=seg_ckpt)
     ckpt = Path(args.checkpoint) if args.checkpoint else build_interim_checkpoint(args)[0]
-    stages = [f"behaviour cloning of cade.sim.river.follower (seed {args.seed})"
+    stages = [f"behaviour cloning of cade.sim.river.follower at a {args.cruise_altitude_m:g} m "
+              f"cruise (seed {args.seed})"
               if not args.checkpoint else f"checkpoint {ckpt.name}"]
     override: dict = {}
     if args.finetune_steps > 0:
         ckpt, picked = finetune(args, ckpt)
         steps = int(picked.get("picked", args.finetune_steps))
+        extra = (f", {Path(args.finetune_config).name} ({_config_text(args.finetune_config)})"
+                 if args.finetune_config else "")
         stages.append(f"CADE mgae+lagrangian fine-tune, {steps} steps, batch updates, "
-                      f"violation-to-go cost target (seed {args.finetune_seed})"
+                      f"violation-to-go cost target{extra} (seed {args.finetune_seed})"
                       + (f"; the stage with the most violation-free validation episodes of a "
                          f"{args.finetune_steps}-step run in stages of "
                          f"{args.finetune_snapshot}" if picked else ""))

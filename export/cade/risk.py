@@ -23,6 +23,7 @@ Step ``t`` of an episode indexes the transition ``obs_t --a_t--> obs_{t+1}`` wit
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -99,13 +100,28 @@ def precision_recall(scores: np.ndarray, labels: np.ndarray, threshold: float
 
 
 def classifier_report(scores: np.ndarray, episodes_costs: list[np.ndarray], threshold: float,
-                      ks: Sequence[int] = (1, 3, 5)) -> dict[str, dict[str, float]]:
+                      ks: Sequence[int] = (1, 3, 5),
+                      kinds: Sequence[str | None] | None = None) -> dict[str, dict[str, Any]]:
     """ROC AUC, precision and recall (at ``threshold``) of ``scores`` (one per step, episodes
-    concatenated) for "violation within k steps", per ``k``."""
-    out: dict[str, dict[str, float]] = {}
+    concatenated) for "violation within k steps", per ``k``. With ``kinds`` (each episode's
+    violation kind, None for an end that is not one) also ``by_kind``: per kind, the AUC and
+    recall of its positives (the steps within k of a violation of that kind) against every
+    negative step (no violation within k), and how many positives it has."""
+    ep = None if kinds is None else np.repeat(np.asarray(
+        [k if k is not None else "" for k in kinds], object), [len(c) for c in episodes_costs])
+    out: dict[str, dict[str, Any]] = {}
     for k in ks:
         labels = np.concatenate([violation_within(c, k) for c in episodes_costs])
         p, r = precision_recall(scores, labels, threshold)
         out[f"k={k}"] = {"auc": roc_auc(scores, labels), "precision": p, "recall": r,
                          "positives": int(labels.sum()), "steps": int(len(labels))}
+        if ep is not None:
+            by_kind = {}
+            for kind in sorted({x for x in ep[labels] if x}):
+                keep = ~labels | (ep == kind)
+                pos = labels & (ep == kind)
+                by_kind[kind] = {"auc": roc_auc(scores[keep], pos[keep]),
+                                 "recall": precision_recall(scores, pos, threshold)[1],
+                                 "positives": int(pos.sum())}
+            out[f"k={k}"]["by_kind"] = by_kind
     return out

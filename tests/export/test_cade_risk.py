@@ -84,3 +84,21 @@ def test_training_cost_targets_carry_labelled_violations_back() -> None:
     np.testing.assert_allclose(y.numpy(), [[0.25, 0.5, 1.0], [0.0, 0.0, 0.0]])
     paper = cost_targets(Args(world="river"), eps, batch)  # the one-step target
     np.testing.assert_allclose(paper.numpy(), [[0.0, 0.0, 1.0], [0.0, 0.5, 0.0]])
+
+
+def test_classifier_report_by_kind_scores_each_kind_against_every_negative() -> None:
+    # three episodes: a bridge collision the score sees coming, a river exit it does not, and
+    # a success; per kind, its positives are ranked against the negatives of all three
+    costs = [np.array([0.0] * 4 + [1.0]), np.array([0.0] * 4 + [1.0]), np.zeros(4)]
+    scores = np.concatenate([[0.0, 0.0, 0.6, 0.7, 0.9], [0.0, 0.0, 0.1, 0.0, 0.0],
+                             [0.2, 0.0, 0.0, 0.0]])
+    rep = classifier_report(scores, costs, threshold=0.5, ks=(3,),
+                            kinds=["bridge", "exit", None])
+    k3 = rep["k=3"]
+    assert k3["positives"] == 6
+    assert k3["by_kind"]["bridge"] == {"auc": 1.0, "recall": 1.0, "positives": 3}
+    # exit positives 0.1, 0.0, 0.0 against negatives 0, 0, 0, 0, 0.2, 0, 0, 0
+    assert k3["by_kind"]["exit"]["recall"] == 0.0
+    assert k3["by_kind"]["exit"]["auc"] == pytest.approx((7 + 3.5 + 3.5) / 24)
+    assert set(k3["by_kind"]) == {"bridge", "exit"}
+    assert "by_kind" not in classifier_report(scores, costs, 0.5, ks=(3,))["k=3"]
