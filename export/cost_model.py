@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 from cade.contract import NOOP, AltitudeEnvelope, StepSizes
+from cade.export.bundle import WORLD_ALTITUDE_ENVELOPES
 from cade.export.cade.network import (
     CADENetwork,
     jaccard_loss,
@@ -72,7 +73,6 @@ from cade.export.safety_bench import KINDS, leads_to_violation
 from cade.progress import progress as progress_bar
 from cade.shield.shield import ALL_ACTIONS, ENVELOPE_COST
 from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
-from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
 
 HELDOUT_SEED_OFFSET = 10_000
 """Held-out rollouts use generator seeds ``seed + HELDOUT_SEED_OFFSET + i``."""
@@ -101,7 +101,7 @@ class CostModelArgs:
     drifts that reach the banks and the heading limit); 1: a new draw per step."""
     envelope: bool = True
     """Act as the deployed system does with the shield's altitude envelope
-    (``cade.contract.AltitudeEnvelope`` at the river's ``[MIN_ALTITUDE_M, MAX_ALTITUDE_M]``): an
+    (``cade.contract.AltitudeEnvelope``, the river's ``[MIN_ALTITUDE_M, MAX_ALTITUDE_M]``): an
     action (the policy's or a random one) whose waypoint leaves it is replaced by one drawn
     uniformly among the allowed actions, so altitude ends are the rule's and the rollouts go
     on to banks, bridges and turns. The learned model then carries what the rule cannot know."""
@@ -188,8 +188,8 @@ class Rollouts:
 
 
 def river_envelope() -> AltitudeEnvelope:
-    """The river world's altitude envelope (what ``cade-export bundle`` writes)."""
-    return AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+    """The river world's altitude envelope, the one ``cade-export bundle`` writes."""
+    return AltitudeEnvelope(*WORLD_ALTITUDE_ENVELOPES["river"])
 
 
 def redraw(action: np.ndarray, altitude: float, envelope: AltitudeEnvelope, steps: StepSizes,
@@ -397,7 +397,8 @@ def choose_threshold(net: CADENetwork, r: Rollouts, args: CostModelArgs) -> floa
     if args.threshold_rule == "f1":
         labels = np.concatenate([violation_within(c, args.threshold_k) for c in r.episode_costs])
         return best_f1_threshold(s, labels)
-    return precision_threshold(s, r.counterfactual, args.target_precision)
+    # nothing reaching the target fires nothing; the manifest takes τ up to the horizon (1)
+    return min(precision_threshold(s, r.counterfactual, args.target_precision), 1.0)
 
 
 def fit(net: CADENetwork, r: Rollouts, args: CostModelArgs, progress: bool = True

@@ -28,6 +28,10 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
     assert m.training.env == "RiverFollow-v0"
     if m.interim.is_interim:
         assert "behaviour cloning" in m.interim.note
+    else:  # a CADE fine-tune from the clone: the method names both
+        assert "behaviour cloning" in m.training.method and "fine-tune" in m.training.method
+    assert m.shield.altitude_envelope_m == (0.5, 15.0)  # the river world's, by rule
+    assert 0.0 < m.shield.threshold < 1.0
     assert m.segmenter is not None and m.segmenter.heldout_iou is not None
     trained_on = m.segmenter.trained_on
     assert trained_on is not None and trained_on["renders"]["frames"] > 1000
@@ -67,13 +71,18 @@ def test_default_bundle_recipe_tiny_budget(tmp_path: Path) -> None:
         [sys.executable, "-m", "cade.export.cli", "default-bundle", "--out", str(out),
          "--work", str(tmp_path / "work"), "--segmenter-checkpoint", str(seg_dir / "segmenter.pt"),
          "--episodes", "2", "--max-steps", "40", "--epochs", "1", "--eval-episodes", "1",
-         "--finetune-steps", "300", "--cost-episodes", "4", "--cost-heldout-episodes", "3"],
+         "--finetune-steps", "300", "--finetune-config",
+         str(Path(__file__).resolve().parents[2] / "configs" / "river-finetune-conservative.json"),
+         "--cost-episodes", "4", "--cost-heldout-episodes", "3"],
         capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads((out / "manifest.json").read_text())
     assert not m["interim"]["is_interim"]
     assert "behaviour cloning" in m["training"]["method"]
     assert "fine-tune, 300 steps" in m["training"]["method"]
+    method = m["training"]["method"]
+    assert "river-finetune-conservative.json (lr 0.0001, target_kl 0.005)" in method
+    assert m["shield"]["altitude_envelope_m"] == [0.5, 15.0]
     assert m["training"]["steps"] == 300
     assert m["segmenter"]["heldout_iou"] == 0.5
     refit = json.loads((tmp_path / "work" / "cost-model" / "cost-model.json").read_text())
