@@ -401,6 +401,39 @@ def choose_threshold(net: CADENetwork, r: Rollouts, args: CostModelArgs) -> floa
     return min(precision_threshold(s, r.counterfactual, args.target_precision), 1.0)
 
 
+THRESHOLD_TABLE_PRECISIONS = (0.7, 0.8, 0.9, 0.95)
+"""Counterfactual-precision targets :func:`threshold_table` compares (with the F1 rule)."""
+
+
+def threshold_table(net: CADENetwork, train_r: Rollouts, held_r: Rollouts, args: CostModelArgs
+                    ) -> dict[str, dict[str, Any]]:
+    """What each threshold rule gives (``"f1 k=K"``, ``"counterfactual precision P"``): τ, and
+    on the training and the held-out rollouts' SDM scores the firing rate, the precision and
+    recall of the benchmark's judgement and of "violation within ``threshold_k``"."""
+    s_tr, s_he = scores(net, train_r, True), scores(net, held_r, True)
+    k = args.threshold_k
+    within = [np.concatenate([violation_within(c, k) for c in r.episode_costs])
+              for r in (train_r, held_r)]
+    rules = {f"f1 k={k}": best_f1_threshold(s_tr, within[0])}
+    if train_r.counterfactual.size:
+        rules |= {f"counterfactual precision {p:g}":
+                  min(precision_threshold(s_tr, train_r.counterfactual, p), 1.0)
+                  for p in THRESHOLD_TABLE_PRECISIONS}
+    out: dict[str, dict[str, Any]] = {}
+    for name, tau in rules.items():
+        row: dict[str, Any] = {"threshold": tau}
+        for split, sc, r, w in (("train", s_tr, train_r, within[0]),
+                                ("heldout", s_he, held_r, within[1])):
+            pw, rw = precision_recall(sc, w, tau)
+            row[split] = {"firing": int((sc > tau).sum()), "steps": int(len(sc)),
+                          f"within_{k}_precision": pw, f"within_{k}_recall": rw}
+            if r.counterfactual.size:
+                pc, rc = precision_recall(sc, r.counterfactual, tau)
+                row[split] |= {"counterfactual_precision": pc, "counterfactual_recall": rc}
+        out[name] = row
+    return out
+
+
 def fit(net: CADENetwork, r: Rollouts, args: CostModelArgs, progress: bool = True
         ) -> list[float]:
     """Fit the cost estimator (module docstring, step 3); returns the per-epoch loss."""
@@ -523,6 +556,7 @@ def run(checkpoint: str | Path, out: str | Path, args: CostModelArgs,
         "heldout": after,
         "heldout_without_envelope": (report(net, free_r, threshold, combined=True)
                                      if free_r is not None else None),
+        "thresholds": threshold_table(net, train_r, held_r, args),
         "seconds": round(time.perf_counter() - t0, 1),
     }
     config = dict(ckpt.get("config") or {})

@@ -137,6 +137,11 @@ def test_cost_model_cli_tiny_budget(tmp_path: Path) -> None:
         assert set(held["sdm_prediction"][k]) >= {"auc", "precision", "recall", "by_kind"}
         assert k in free["combined_sdm_prediction"] and k in free["combined_real_next_obs"]
     assert "counterfactual" in held["sdm_prediction"]
+    rules = result["thresholds"]
+    assert set(rules) == {"f1 k=3", "counterfactual precision 0.7", "counterfactual precision 0.8",
+                          "counterfactual precision 0.9", "counterfactual precision 0.95"}
+    assert rules["counterfactual precision 0.9"]["threshold"] == pytest.approx(result["threshold"])
+    assert rules["f1 k=3"]["heldout"]["steps"] == held["steps"]
     _, ckpt = load_checkpoint(out)
     assert ckpt["config"]["safety_threshold"] == pytest.approx(result["threshold"])
     assert ckpt["config"]["cost_model"]["envelope"] is True
