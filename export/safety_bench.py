@@ -414,6 +414,7 @@ def figure(cells: dict[str, Any], names: list[str], settings: tuple[str, ...], p
                        linewidth=0)
     axes[2].text(0.02, 0.95, "hatched: by the altitude envelope", transform=axes[2].transAxes,
                  va="top", fontsize=8)
+    axes[3].set_ylim(0.0, 1.0)  # a rate; also when every cell is 0 or has no override
     for ax, title in zip(axes, ("violations per km", "segments per episode",
                                 "override rate (of decisions)", "false-override rate"),
                          strict=True):
