@@ -82,8 +82,13 @@ class SegmenterArgs:
     lr: float = 3e-3
     """Peak Adam learning rate (a linear warm-up over the first tenth of the steps, cosine
     decay to a twentieth of it)."""
-    width: int = 16
-    """Channels of the first encoder stage (later stages 2x, 3x, 4x)."""
+    width: int | None = None
+    """Channels of the first encoder stage (later stages 2x, 3x, 4x). Default: 16, or with
+    ``init`` the checkpoint's width; a larger width than the checkpoint's widens it first
+    (:func:`widen`: the same function, new channels added, then trained)."""
+    loss: str = "bce-dice"
+    """Training loss: ``bce-dice`` (binary cross-entropy + soft Dice) or ``bce-lovasz``
+    (binary cross-entropy + the Lovasz hinge, a convex surrogate of each image's IoU)."""
     seed: int = 0
     """Seed of the network initialisation, augmentation and batch order."""
     threads: int = 1
@@ -145,6 +150,58 @@ class TinyUNet(nn.Module):
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """``rgb[B,3,128,128]`` in [0, 1] -> water probability ``[B,1,128,128]``."""
         return torch.sigmoid(self.logits(rgb))
+
+
+WIDEN_SEGMENTS = {"dec3.0.weight": (4, 3), "dec2.0.weight": (2, 2)}
+"""Input channels of the decoder convolutions as concatenated blocks (in multiples of the
+width): ``dec3`` reads [upsampled 8x8 stage (4w), 16x16 skip (3w)], ``dec2`` [2w, 2w]."""
+
+
+def _channel_index(old: int, new: int, w_old: int, w_new: int,
+                   segments: tuple[int, ...] | None) -> torch.Tensor:
+    """Where the ``old`` channels of one tensor dimension sit among its ``new`` ones."""
+    if old == new:  # a fixed dimension (the 4 input channels, the 1 logit)
+        return torch.arange(old)
+    segments = segments or (old // w_old,)
+    if sum(segments) * w_old != old or sum(segments) * w_new != new:
+        raise ValueError(f"cannot widen a dimension of {old} channels to {new}")
+    starts = np.cumsum((0, *segments[:-1])) * w_new
+    return torch.cat([torch.arange(k * w_old) + int(s)
+                      for k, s in zip(segments, starts, strict=True)])
+
+
+def widen(model: TinyUNet, width: int, seed: int = 0) -> TinyUNet:
+    """A ``TinyUNet(width)`` computing exactly what ``model`` computes (eval mode): its
+    weights copied into the first channels of every block, the new channels' filters freshly
+    initialised (BatchNorm identity) and every weight that reads a new channel zero, so the
+    new channels start unused and training makes use of them. Lets a fine-tuned segmenter
+    grow without losing what it learnt."""
+    if width < model.width:
+        raise ValueError(f"cannot narrow a width-{model.width} segmenter to {width}")
+    torch.manual_seed(seed)
+    wide = TinyUNet(width)
+    old_state, new_state = model.state_dict(), wide.state_dict()
+    for name, old in old_state.items():
+        new = new_state[name]
+        if old.dim() == 0:  # BatchNorm's num_batches_tracked
+            new.copy_(old)
+            continue
+        out_idx = _channel_index(old.shape[0], new.shape[0], model.width, width, None)
+        if name.endswith("running_var"):
+            new.fill_(1.0)
+        elif name.endswith("running_mean"):
+            new.zero_()
+        if old.dim() == 1:
+            new[out_idx] = old
+            continue
+        in_idx = _channel_index(old.shape[1], new.shape[1], model.width, width,
+                                WIDEN_SEGMENTS.get(name))
+        fresh = new.clone()
+        new.zero_()
+        new[:, in_idx] = fresh[:, in_idx]  # new filters read the old channels only
+        new[out_idx.view(-1, 1), in_idx] = old
+    wide.load_state_dict(new_state)
+    return wide
 
 
 def to_model_input(frame_rgb: np.ndarray) -> np.ndarray:
@@ -246,6 +303,36 @@ def soft_dice_loss(prob: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     inter = (prob * target).sum(dim=(1, 2, 3))
     total = prob.sum(dim=(1, 2, 3)) + target.sum(dim=(1, 2, 3))
     return (1.0 - (2 * inter + 1.0) / (total + 1.0)).mean()
+
+
+def lovasz_hinge_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over images of the Lovasz hinge (Berman et al., CVPR 2018): the hinge errors
+    sorted, weighted by the steps of the Jaccard loss along that order, so the loss is a
+    tight convex surrogate of 1 - IoU of each image's thresholded mask."""
+    b = logits.shape[0]
+    z, y = logits.reshape(b, -1), target.reshape(b, -1)
+    errors = 1.0 - z * (2.0 * y - 1.0)
+    errors_sorted, order = torch.sort(errors, dim=1, descending=True)
+    y_sorted = torch.gather(y, 1, order)
+    positives = y_sorted.sum(dim=1, keepdim=True)
+    inter = positives - y_sorted.cumsum(dim=1)
+    union = positives + (1.0 - y_sorted).cumsum(dim=1)
+    jaccard = 1.0 - inter / union
+    steps = torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], dim=1)
+    return (F.relu(errors_sorted) * steps).sum(dim=1).mean()
+
+
+LOSSES = ("bce-dice", "bce-lovasz")
+
+
+def segmentation_loss(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """The training loss ``kind`` (one of :data:`LOSSES`) of water logits against a 0/1 mask."""
+    bce = F.binary_cross_entropy_with_logits(logits, target)
+    if kind == "bce-dice":
+        return bce + soft_dice_loss(torch.sigmoid(logits), target)
+    if kind == "bce-lovasz":
+        return bce + lovasz_hinge_loss(logits, target)
+    raise ValueError(f"--loss must be one of {', '.join(LOSSES)}, got {kind!r}")
 
 
 def predict(model: TinyUNet, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
@@ -353,6 +440,8 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
     Returns the model (eval mode), the metrics and the data."""
     if not 0.0 <= args.real_fraction <= 1.0:
         raise ValueError(f"--real-fraction must be in [0, 1], got {args.real_fraction}")
+    if args.loss not in LOSSES:
+        raise ValueError(f"--loss must be one of {', '.join(LOSSES)}, got {args.loss!r}")
     if args.steps < 1 or args.batch_size < 1:
         raise ValueError("--steps and --batch-size must be >= 1")
     out = Path(args.out)
@@ -364,9 +453,12 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
     t_data = time.perf_counter() - t0
     if args.init:
         model, _ = load_checkpoint(args.init)
+        if args.width is not None and args.width != model.width:
+            d.trained_on["widened_from_width"] = model.width
+            model = widen(model, args.width, args.seed)
         model.train()
     else:
-        model = TinyUNet(args.width)
+        model = TinyUNet(16 if args.width is None else args.width)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, args.steps))
     g = torch.Generator().manual_seed(args.seed)
@@ -390,8 +482,7 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
         x, y = random_crop(x, y, g)
         x, y = augment(x, y, g)
         logits = model.logits(x)
-        loss = F.binary_cross_entropy_with_logits(logits, y) + soft_dice_loss(
-            torch.sigmoid(logits), y)
+        loss = segmentation_loss(logits, y, args.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cade.export import segmenter as seg
 from cade.export import segmenter_data as data
@@ -46,6 +47,49 @@ def test_onnx_export_matches_torch_with_dynamic_batch(tmp_path: Path) -> None:
         got = sess.run(None, {"rgb": x.numpy()})[0]
         with torch.no_grad():
             assert np.max(np.abs(got - net(x).numpy())) < 1e-4
+
+
+def test_widen_keeps_the_function_and_trains_the_new_channels() -> None:
+    torch.manual_seed(0)
+    net = seg.TinyUNet(4)
+    net.train()
+    net(torch.rand(4, 3, 128, 128))  # non-trivial BatchNorm statistics
+    net.eval()
+    wide = seg.widen(net, 6).eval()
+    assert wide.width == 6
+    x = torch.rand(2, 3, 128, 128)
+    with torch.no_grad():
+        assert torch.allclose(wide.logits(x), net.logits(x), atol=1e-5)
+    # the new channels are not dead: after one step the output depends on them
+    wide.train()
+    opt = torch.optim.SGD(wide.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        F.binary_cross_entropy_with_logits(wide.logits(x), (x[:, 2:] > 0.5).float()).backward()
+        opt.step()
+    # dec2 reads [upsampled 2w | skip 2w]: channels 8-11 are the new ones of the first block
+    assert float(wide.dec2[0].weight[:, 8:12].abs().sum()) > 0
+    grad = wide.enc1[0][0].weight.grad
+    assert grad is not None and float(grad[4:].abs().sum()) > 0
+    with pytest.raises(ValueError, match="narrow"):
+        seg.widen(net, 3)
+
+
+def test_lovasz_hinge_is_the_iou_loss_of_confident_masks() -> None:
+    rng = np.random.default_rng(0)
+    y = torch.from_numpy(rng.random((3, 1, 16, 16)) < 0.4).float()
+    pred = y.clone()
+    pred[:, :, :5] = 1.0 - pred[:, :, :5]  # some rows wrong
+    # margins of 2: each wrong pixel's hinge error is 3, each right one's -1 (no loss), so
+    # the loss is 3 (1 - IoU) of the thresholded mask per image
+    got = seg.lovasz_hinge_loss(2.0 * (2.0 * pred - 1.0), y)
+    inter = (pred * y).sum(dim=(1, 2, 3))
+    union = ((pred + y) > 0).float().sum(dim=(1, 2, 3))
+    assert float(got) == pytest.approx(float((3.0 * (1.0 - inter / union)).mean()), rel=1e-5)
+    assert float(seg.lovasz_hinge_loss(5.0 * (2.0 * y - 1.0), y)) == 0.0
+    assert float(seg.lovasz_hinge_loss(torch.zeros_like(y), y)) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="loss"):
+        seg.segmentation_loss(torch.zeros_like(y), y, "dice")
 
 
 def _write_pairs(root: Path, n: int, rng: np.random.Generator) -> None:
@@ -198,7 +242,7 @@ def test_cli_trains_fine_tunes_and_the_bundle_records_the_real_data(tmp_path: Pa
     r = _cli("segmenter", "--out", str(tmp_path / "ft"), "--init",
              str(tmp_path / "real" / "segmenter.pt"), "--split",
              str(tmp_path / "real" / "split.json"), "--renders", "6", "--heldout-renders", "4",
-             "--steps", "20", "--real-fraction", "0.75", *common)
+             "--steps", "20", "--real-fraction", "0.75", *common, "--width", "6")  # widened
     assert r.returncode == 0, r.stderr[-2000:]
     ft = json.loads((tmp_path / "ft" / "metrics.json").read_text())
     assert ft["trained_on"]["renders"]["frames"] == 6
@@ -206,7 +250,8 @@ def test_cli_trains_fine_tunes_and_the_bundle_records_the_real_data(tmp_path: Pa
     assert ft["trained_on"]["real"]["split"] == "split.json"
     assert ft["heldout_renders"]["images"] == 4 and ft["real_test"]["images"] == 6
     model, saved = seg.load_checkpoint(tmp_path / "ft" / "segmenter.pt")
-    assert model.width == 4 and saved["trained_on"] == ft["trained_on"]
+    assert model.width == 6 and ft["trained_on"]["widened_from_width"] == 4
+    assert saved["trained_on"] == ft["trained_on"]
     # into a bundle: the manifest says what the segmenter was trained on
     make_bundle(tmp_path / "bundle")
     r = _cli("set-segmenter", str(tmp_path / "bundle"), "--segmenter-checkpoint",
