@@ -68,7 +68,7 @@ def test_widen_keeps_the_function_and_trains_the_new_channels() -> None:
         F.binary_cross_entropy_with_logits(wide.logits(x), (x[:, 2:] > 0.5).float()).backward()
         opt.step()
     # dec2 reads [upsampled 2w | skip 2w]: channels 8-11 are the new ones of the first block
-    assert float(wide.dec2[0].weight[:, 8:12].abs().sum()) > 0
+    assert float(wide.dec2[0].weight.detach()[:, 8:12].abs().sum()) > 0
     grad = wide.enc1[0][0].weight.grad
     assert grad is not None and float(grad[4:].abs().sum()) > 0
     with pytest.raises(ValueError, match="narrow"):
