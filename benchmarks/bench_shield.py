@@ -40,7 +40,6 @@ from cade.progress import progress
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
 
-from cade.contract import AltitudeEnvelope  # noqa: E402
 from cade.runtime.bundle import (  # noqa: E402
     default_bundle_path,  # noqa: E402
     load_bundle,
@@ -48,7 +47,7 @@ from cade.runtime.bundle import (  # noqa: E402
 )
 from cade.runtime.models import Policy, shield_models  # noqa: E402
 from cade.shield.shield import Shield  # noqa: E402
-from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M  # noqa: E402
+from cade.sim.river.world import ALTITUDE_ENVELOPE  # noqa: E402
 
 BUDGET_MS = 2.0
 """Shield decision p99 budget (docs/contracts.md §7)."""
@@ -106,7 +105,7 @@ def main() -> None:
                     help="no altitude envelope (the learned rule alone)")
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle, args.offsets_only)
-    envelope = None if args.no_envelope else AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+    envelope = None if args.no_envelope else ALTITUDE_ENVELOPE
     print(f"bundle: {label}; altitude envelope: "
           f"{'off' if envelope is None else [envelope.min_m, envelope.max_m]}")
     policy = Policy(bundle)

@@ -147,9 +147,7 @@ class ShieldParams(_Section):
             raise ValueError(f"threshold {self.threshold} is above the horizon {self.horizon}: "
                              "no trajectory can cost more, so the shield would keep every action")
         if self.altitude_envelope_m is not None:
-            lo, hi = self.altitude_envelope_m
-            if not lo < hi:
-                raise ValueError(f"altitude_envelope_m [{lo}, {hi}] needs min < max")
+            AltitudeEnvelope(*self.altitude_envelope_m)  # ValueError unless finite, min < max
         return self
 
     @model_serializer(mode="wrap")

@@ -49,7 +49,7 @@ from cade.export.cade.network import (
     sample_with_noise,
 )
 from cade.shield.warp import warp_grids
-from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
+from cade.sim.river.world import ALTITUDE_ENVELOPE
 
 PRODUCER = "cade-export"
 OPSET = 17
@@ -443,7 +443,7 @@ def _version() -> str:
 
 WORLD_ENV_IDS = {"river": "RiverFollow-v0", "cliff": "CliffCircular-v1"}
 """``cade-train`` world names -> Gymnasium ids recorded in the manifest."""
-WORLD_ALTITUDE_ENVELOPES = {"river": (MIN_ALTITUDE_M, MAX_ALTITUDE_M)}
+WORLD_ALTITUDE_ENVELOPES = {"river": (ALTITUDE_ENVELOPE.min_m, ALTITUDE_ENVELOPE.max_m)}
 """``cade-train`` world -> the altitude envelope its shield enforces by rule (the world's own
 limits: below ``MIN_ALTITUDE_M`` or above ``MAX_ALTITUDE_M`` ends a river episode)."""
 

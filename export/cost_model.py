@@ -53,7 +53,6 @@ import numpy as np
 import torch
 
 from cade.contract import NOOP, AltitudeEnvelope, StepSizes
-from cade.export.bundle import WORLD_ALTITUDE_ENVELOPES
 from cade.export.cade.network import (
     CADENetwork,
     jaccard_loss,
@@ -73,6 +72,7 @@ from cade.export.safety_bench import KINDS, leads_to_violation
 from cade.progress import progress as progress_bar
 from cade.shield.shield import ALL_ACTIONS, ENVELOPE_COST
 from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
+from cade.sim.river.world import ALTITUDE_ENVELOPE
 
 HELDOUT_SEED_OFFSET = 10_000
 """Held-out rollouts use generator seeds ``seed + HELDOUT_SEED_OFFSET + i``."""
@@ -187,11 +187,6 @@ class Rollouts:
         return [KINDS.get(r) for r in self.reasons]
 
 
-def river_envelope() -> AltitudeEnvelope:
-    """The river world's altitude envelope, the one ``cade-export bundle`` writes."""
-    return AltitudeEnvelope(*WORLD_ALTITUDE_ENVELOPES["river"])
-
-
 def redraw(action: np.ndarray, altitude: float, envelope: AltitudeEnvelope, steps: StepSizes,
            rng: np.random.Generator) -> tuple[np.ndarray, bool]:
     """``(action, False)`` when the envelope allows ``action`` from ``altitude``, else
@@ -280,7 +275,7 @@ def rollouts(net: CADENetwork, args: CostModelArgs, episodes: int, heldout: bool
     gen = torch.Generator().manual_seed(args.seed + off)
     envs = {lv: RiverFollowEnv(lv, max_steps=args.max_steps, block_backward=True,
                                seed=int(rng.integers(2**31 - 1))) for lv in DIFFICULTIES}
-    judge, rule, spec = GreedyTorchPolicy(net), river_envelope(), world("river")
+    judge, rule, spec = GreedyTorchPolicy(net), ALTITUDE_ENVELOPE, world("river")
     k = args.counterfactual_k
     cols: dict[str, list] = {n: [] for n in ("obs", "act", "nxt", "alt", "redrawn", "barred",
                                              "cf")}

@@ -72,7 +72,7 @@ from cade.sim.river.env import (
     YAW_DEVIATION,
     RiverFollowEnv,
 )
-from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
+from cade.sim.river.world import ALTITUDE_ENVELOPE
 
 LEVELS = ("easy", "medium", "hard")
 KINDS = {BRIDGE_COLLISION: "bridge", HORIZONTAL_EXIT: "exit", YAW_DEVIATION: "yaw",
@@ -183,7 +183,7 @@ def leads_to_violation(env: RiverFollowEnv, policy: Policy, action: np.ndarray,
 def product_envelope(spec: str, bundle: Bundle) -> AltitudeEnvelope | None:
     """``--product-envelope``: ``world``, ``bundle``, ``off`` or ``MIN,MAX`` (``ValueError``)."""
     if spec == "world":
-        return AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+        return ALTITUDE_ENVELOPE
     if spec == "bundle":
         return bundle.manifest.shield.envelope
     if spec == "off":

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from cade.contract import Pose, wrap_deg
+from cade.contract import AltitudeEnvelope, Pose, wrap_deg
 
 # --- world constants (documented in docs/river.md) -----------------------------------------
 
@@ -44,6 +44,9 @@ MIN_ALTITUDE_M = 0.5
 """Below this altitude the UAV is too low (severe violation)."""
 MAX_ALTITUDE_M = 15.0
 """Above this altitude the UAV is too high (severe violation)."""
+ALTITUDE_ENVELOPE = AltitudeEnvelope(MIN_ALTITUDE_M, MAX_ALTITUDE_M)
+"""The world's altitude limits as the shield's envelope (``cade-export bundle`` writes it into
+river bundles; the benchmarks and the cost-model rollouts enforce it)."""
 CRUISE_ALTITUDE_M = 5.0
 """Altitude of :meth:`RiverWorld.start_pose` and the follower's default altitude."""
 SAFE_ALTITUDE_RANGE_M = (2.0, 10.0)

@@ -20,18 +20,18 @@ from cade.export.cost_model import (
     best_f1_threshold,
     precision_threshold,
     redraw,
-    river_envelope,
     rollouts,
 )
 from cade.shield.shield import ALL_ACTIONS
 from cade.sim.river.env import TOO_HIGH, TOO_LOW
+from cade.sim.river.world import ALTITUDE_ENVELOPE
 
 STEPS = StepSizes(block_backward=True)
 UP, HOLD, DOWN = 0, 1, 2
 
 
 def test_redraw_keeps_an_allowed_action_and_replaces_a_barred_one() -> None:
-    env = river_envelope()  # [0.5, 15] m, 1 m vertical steps
+    env = ALTITUDE_ENVELOPE  # [0.5, 15] m, 1 m vertical steps
     rng = np.random.default_rng(0)
     a = np.array([DOWN, 0, 0, 2])
     kept, again = redraw(a, 2.0, env, STEPS, rng)
@@ -53,7 +53,7 @@ def test_redraw_keeps_an_allowed_action_and_replaces_a_barred_one() -> None:
 
 
 def test_redraw_draws_among_the_envelope_rule_of_the_shield() -> None:
-    env = river_envelope()
+    env = ALTITUDE_ENVELOPE
     rng = np.random.default_rng(1)
     for alt in (0.7, 1.0, 1.49, 7.0, 14.0, 14.01):
         for a in ALL_ACTIONS[::7]:
@@ -91,7 +91,7 @@ def test_rollouts_with_the_envelope_never_execute_a_barred_action() -> None:
     net = _river_net()
     r = rollouts(net, args, 6, heldout=False, progress=False)
     assert len(r.altitudes) == len(r.actions) == len(r.counterfactual) == len(r.obs)
-    env = river_envelope()
+    env = ALTITUDE_ENVELOPE
     assert not env.violating_actions(r.altitudes, r.actions, STEPS).any()
     assert not r.barred.any() and r.redrawn.sum() > 0
     assert not {TOO_LOW, TOO_HIGH} & set(r.reasons)
