@@ -2,7 +2,7 @@
 network sizes when none is shipped.
 
     python benchmarks/bench_shield.py [--bundle DIR] [--offsets-only] [--decisions 2000]
-                                      [--no-envelope]
+                                      [--no-envelope] [--no-water]
 
 ``--offsets-only`` benchmarks a copy of the bundle without ``imagine.onnx`` and whose
 ``sdm.onnx`` keeps only the ``offsets`` output, so the shield composes policy, SDM and cost
@@ -16,7 +16,12 @@ out too: 2N trajectories, the worst case).
 
 The shields enforce the river world's altitude envelope (as a river bundle's do), judged from
 a base altitude of 2 m (the shipped policy's cruise: nothing is barred, so ``kept`` stays the
-usual path); ``--no-envelope`` measures the learned rule alone.
+usual path), and the water rule of 8 frames with the RiverFollow camera (every decision
+remembers its observation, taken 1 m further along than the last, and projects the
+waypoints into all 8 remembered frames, which show them in their near half; the observations
+are random patches with that half water, so the rule bars nothing: its whole cost, ``kept``
+still the usual path);
+``--no-envelope`` and ``--no-water`` leave them out.
 
 Prints wall-clock and CPU-time (this thread) percentiles: on a shared, loaded machine the wall
 figures include time spent descheduled; the CPU figures are what the decision costs a core.
@@ -40,6 +45,7 @@ from cade.progress import progress
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for tests.runtime.bundle_factory (generated bundle)
 
+from cade.contract import CameraModel, Pose  # noqa: E402
 from cade.runtime.bundle import (  # noqa: E402
     default_bundle_path,  # noqa: E402
     load_bundle,
@@ -47,6 +53,7 @@ from cade.runtime.bundle import (  # noqa: E402
 )
 from cade.runtime.models import Policy, shield_models  # noqa: E402
 from cade.shield.shield import Shield  # noqa: E402
+from cade.shield.water import DEFAULT_FRAMES, WaterRule  # noqa: E402
 from cade.sim.river.world import ALTITUDE_ENVELOPE  # noqa: E402
 
 BUDGET_MS = 2.0
@@ -102,15 +109,18 @@ def main() -> None:
                     help="prune sdm.onnx to its offsets output first (bundle directories only)")
     ap.add_argument("--decisions", type=int, default=2000)
     ap.add_argument("--no-envelope", action="store_true",
-                    help="no altitude envelope (the learned rule alone)")
+                    help="no altitude envelope")
+    ap.add_argument("--no-water", action="store_true", help="no water rule")
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle, args.offsets_only)
     envelope = None if args.no_envelope else ALTITUDE_ENVELOPE
     print(f"bundle: {label}; altitude envelope: "
-          f"{'off' if envelope is None else [envelope.min_m, envelope.max_m]}")
+          f"{'off' if envelope is None else [envelope.min_m, envelope.max_m]}; water rule: "
+          f"{'off' if args.no_water else f'{DEFAULT_FRAMES} frames'}")
     policy = Policy(bundle)
     rng = np.random.default_rng(0)
     observations = (rng.random((64, 256)) > 0.5).astype(np.float32)
+    observations[:, 128:] = 1.0  # the near half water: the water rule sees the waypoints wet
     steps = [policy.step(o, (1, 1, 1, 1), policy.initial_state()) for o in observations]
     models = shield_models(bundle)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
@@ -120,13 +130,16 @@ def main() -> None:
         for path, threshold in PATHS.items():
             if mode == "exhaustive" and path == "kept":
                 continue  # identical to sampled: the check pass does not depend on the mode
+            st = bundle.manifest.action.step_sizes
+            water = None if args.no_water else WaterRule(CameraModel(), st, DEFAULT_FRAMES)
             shield = Shield(models, horizon=h, samples=n, mode=mode, threshold=threshold,
-                            altitude_envelope=envelope, steps=bundle.manifest.action.step_sizes)
+                            altitude_envelope=envelope, steps=st, water_rule=water)
             wall, cpu = [], []
             for i in progress(range(args.decisions), leave=False, desc=f"{mode} {path} H={h}"):
                 o, s = observations[i % 64], steps[i % 64]
                 t0, c0 = time.perf_counter(), time.thread_time()
-                v = shield.certify(o, s.h_next, s.action, s.logits, rng, base_altitude=2.0)
+                v = shield.certify(o, s.h_next, s.action, s.logits, rng, base_altitude=2.0,
+                                   base_pose=Pose(float(i), 0.0, 2.0, 0.0))
                 cpu.append(time.thread_time() - c0)
                 wall.append(time.perf_counter() - t0)
             w = np.array(wall[len(wall) // 20:]) * 1e3  # drop warm-up

@@ -227,6 +227,86 @@ def apply_action(pose: Pose, action: np.ndarray | tuple[int, ...], steps: StepSi
     )
 
 
+def waypoint_positions(pose: Pose, actions: np.ndarray,
+                       steps: StepSizes) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal position ``(north, east)`` of the waypoint of each action row ``(..., 4)``,
+    vectorised: equal to ``apply_action(pose, a, steps)``'s ``north`` and ``east`` (the same
+    float operations; actions are assumed valid, as the shield's rows are)."""
+    a = np.asarray(actions, dtype=np.int64)
+    lon = a[..., 2]
+    if steps.block_backward:
+        lon = np.where(lon == BACKWARD, 1, lon)
+    fwd = (1 - lon) * float(steps.longitudinal_m)
+    right = (a[..., 3] - 1) * float(steps.lateral_m)
+    psi = np.deg2rad(pose.yaw_deg)
+    c, s = float(np.cos(psi)), float(np.sin(psi))
+    return pose.north + fwd * c - right * s, pose.east + fwd * s + right * c
+
+
+# --- camera geometry -------------------------------------------------------------------------
+
+DEFAULT_CAMERA_PITCH_DEG = 20.0
+"""Camera pitch below the horizontal (the RiverFollow camera)."""
+DEFAULT_CAMERA_HFOV_DEG = 90.0
+"""Horizontal field of view."""
+DEFAULT_CAMERA_VFOV_DEG = math.degrees(
+    2 * math.atan(math.tan(math.radians(DEFAULT_CAMERA_HFOV_DEG / 2)) * 2 / 3))
+"""Vertical field of view (67.4°: a 3:2 image with the default horizontal FOV)."""
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Geometry of the forward camera: pitched down by ``pitch_deg`` below the horizontal,
+    rigidly mounted (it yaws with the vehicle, no roll), pinhole with fixed horizontal and
+    vertical fields of view whatever the image size. The RiverFollow camera renders with it
+    (``cade.sim.river.camera.Camera.model``); the shield's water rule projects waypoints
+    into past frames with it (docs/contracts.md §3). ``ValueError`` for a field of view
+    outside (0, 180) or a pitch outside [-90, 90]."""
+
+    pitch_deg: float = DEFAULT_CAMERA_PITCH_DEG
+    hfov_deg: float = DEFAULT_CAMERA_HFOV_DEG
+    vfov_deg: float = DEFAULT_CAMERA_VFOV_DEG
+
+    def __post_init__(self) -> None:
+        for name in ("hfov_deg", "vfov_deg"):
+            v = getattr(self, name)
+            if not 0.0 < v < 180.0:
+                raise ValueError(f"{name} must be in (0, 180) degrees, got {v}")
+        if not -90.0 <= self.pitch_deg <= 90.0:
+            raise ValueError(f"pitch_deg must be in [-90, 90] degrees, got {self.pitch_deg}")
+
+    def ground_to_image(self, pose: Pose, north: np.ndarray | float,
+                        east: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Where ground points (altitude 0) appear in the image of a camera at ``pose``: the
+        fractions ``(x, y)`` of the image width (left to right) and height (top to bottom);
+        pixel ``(col, row)`` of a ``W`` x ``H`` image covers ``[col/W, (col+1)/W)`` x
+        ``[row/H, (row+1)/H)``. Outside ``[0, 1)`` the point is out of view; points behind
+        the camera (and every point when ``pose`` is not finite) give NaN."""
+        psi = math.radians(pose.yaw_deg)
+        dn = np.asarray(north, dtype=np.float64) - pose.north
+        de = np.asarray(east, dtype=np.float64) - pose.east
+        return self.body_to_image(dn * math.cos(psi) + de * math.sin(psi),
+                                  -dn * math.sin(psi) + de * math.cos(psi), pose.altitude)
+
+    def body_to_image(self, forward: np.ndarray, right: np.ndarray,
+                      altitude: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ground_to_image` of ground points given in the body frame: ``forward`` and
+        ``right`` of the camera (metres, along and across the heading) seen from
+        ``altitude`` (arrays broadcast against each other)."""
+        p = math.radians(self.pitch_deg)
+        f = np.asarray(forward, dtype=np.float64)
+        a = np.asarray(altitude, dtype=np.float64)
+        depth = f * math.cos(p) + a * math.sin(p)  # along the optical axis
+        down = -f * math.sin(p) + a * math.cos(p)  # along the image's down axis
+        tx = math.tan(math.radians(self.hfov_deg / 2))
+        ty = math.tan(math.radians(self.vfov_deg / 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = depth > 1e-9
+            x = np.where(ok, (np.asarray(right) / depth / tx + 1) / 2, np.nan)
+            y = np.where(ok, (down / depth / ty + 1) / 2, np.nan)
+        return x, y
+
+
 # --- altitude envelope -----------------------------------------------------------------------
 
 

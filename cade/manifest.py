@@ -42,12 +42,16 @@ from pydantic_core import PydanticCustomError
 from cade.contract import (
     ACTION_AXES,
     ACTION_NVEC,
+    DEFAULT_CAMERA_HFOV_DEG,
+    DEFAULT_CAMERA_PITCH_DEG,
+    DEFAULT_CAMERA_VFOV_DEG,
     MASK_SIZE,
     OBS_DIM,
     PATCH_GRID,
     PATCH_WATER_FRACTION,
     WATER_PROB_THRESHOLD,
     AltitudeEnvelope,
+    CameraModel,
     StepSizes,
 )
 
@@ -64,6 +68,8 @@ HORIZON_MAX = 20
 """Largest shield horizon a manifest may set (the budget is met up to 10)."""
 SAMPLES_MAX = 256
 """Largest number of shield trajectories per check a manifest may set."""
+WATER_FRAMES_MAX = 64
+"""Most observations the shield's water rule may remember."""
 MAX_FILES = 32
 """Most files a bundle may list."""
 FILE_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
@@ -118,6 +124,31 @@ def _must_equal(value: Any, expected: Any, what: str) -> Any:
     return value
 
 
+class CameraSpec(_Section):
+    """The forward camera's geometry (:class:`cade.contract.CameraModel`)."""
+
+    pitch_deg: Finite = Field(DEFAULT_CAMERA_PITCH_DEG, ge=-90.0, le=90.0)
+    """Pitch below the horizontal."""
+    hfov_deg: Finite = Field(DEFAULT_CAMERA_HFOV_DEG, gt=0.0, lt=180.0)
+    """Horizontal field of view."""
+    vfov_deg: Finite = Field(DEFAULT_CAMERA_VFOV_DEG, gt=0.0, lt=180.0)
+    """Vertical field of view."""
+
+    @property
+    def model(self) -> CameraModel:
+        return CameraModel(self.pitch_deg, self.hfov_deg, self.vfov_deg)
+
+
+class WaterRuleSpec(_Section):
+    """The shield's water rule (``cade.shield.water.WaterRule``): a waypoint a remembered
+    frame showed over dry ground is barred."""
+
+    frames: Int = Field(8, ge=1, le=WATER_FRAMES_MAX)
+    """Observations remembered, with the pose each was taken from."""
+    camera: CameraSpec = CameraSpec()
+    """The camera the frames come from (the geometry that projects a waypoint into them)."""
+
+
 class ShieldParams(_Section):
     """The shield's parameters (the manifest's ``shield`` section; training's safety layer)."""
 
@@ -139,7 +170,10 @@ class ShieldParams(_Section):
     """``[min, max]`` altitude in metres the shield enforces by rule (an action whose waypoint
     leaves it is unsafe, with no model: ``cade.contract.AltitudeEnvelope``); None: off. Bundles
     written before the field have none."""
-    absent_ok: ClassVar[tuple[str, ...]] = ("altitude_envelope_m",)
+    water_rule: WaterRuleSpec | None = None
+    """The water rule (``cade.shield.water``); None: off. Bundles written before the field
+    have none."""
+    absent_ok: ClassVar[tuple[str, ...]] = ("altitude_envelope_m", "water_rule")
 
     @model_validator(mode="after")
     def _threshold_can_trigger(self) -> Self:
@@ -155,8 +189,9 @@ class ShieldParams(_Section):
         """No envelope is written as no key, so a manifest from before the field round-trips
         unchanged."""
         d: dict[str, Any] = handler(self)
-        if d.get("altitude_envelope_m", 0) is None:
-            del d["altitude_envelope_m"]
+        for key in ("altitude_envelope_m", "water_rule"):
+            if d.get(key, 0) is None:
+                del d[key]
         return d
 
     @property

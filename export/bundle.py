@@ -26,7 +26,7 @@ import math
 import tarfile
 import tempfile
 import warnings
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,8 @@ from cade.export.cade.network import (
     sample_with_noise,
 )
 from cade.shield.warp import warp_grids
+from cade.shield.water import DEFAULT_FRAMES
+from cade.sim.river.camera import Camera
 from cade.sim.river.world import ALTITUDE_ENVELOPE
 
 PRODUCER = "cade-export"
@@ -446,6 +448,9 @@ WORLD_ENV_IDS = {"river": "RiverFollow-v0", "cliff": "CliffCircular-v1"}
 WORLD_ALTITUDE_ENVELOPES = {"river": (ALTITUDE_ENVELOPE.min_m, ALTITUDE_ENVELOPE.max_m)}
 """``cade-train`` world -> the altitude envelope its shield enforces by rule (the world's own
 limits: below ``MIN_ALTITUDE_M`` or above ``MAX_ALTITUDE_M`` ends a river episode)."""
+WORLD_WATER_RULES = {"river": {"frames": DEFAULT_FRAMES, "camera": asdict(Camera().model)}}
+"""``cade-train`` world -> the water rule its shield enforces (the river: a waypoint off the
+water ends an episode, and its camera shows the water)."""
 
 
 def training_info(ckpt: dict[str, Any], **override: Any) -> mf.TrainingInfo:
@@ -481,7 +486,8 @@ def shield_defaults(ckpt: dict[str, Any], **override: Any) -> mf.ShieldParams:
     discount being the run's ``gamma``); for a config without one, its ``safety_*`` keys and
     ``gamma``. ``override`` (not None values) wins; missing keys keep the schema's defaults.
     A world with known altitude limits (:data:`WORLD_ALTITUDE_ENVELOPES`: the river) gets them
-    as the altitude envelope unless the section sets one.
+    as the altitude envelope, and a world whose camera shows where it may fly
+    (:data:`WORLD_WATER_RULES`: the river) the water rule, unless the section sets them.
     ``ValueError`` when the result is out of the manifest's bounds."""
     cfg = dict(ckpt.get("config") or {})
     kw = mf.ShieldParams().model_dump()
@@ -493,6 +499,8 @@ def shield_defaults(ckpt: dict[str, Any], **override: Any) -> mf.ShieldParams:
             kw["discount"] = cfg["gamma"]
     if kw.get("altitude_envelope_m") is None:
         kw["altitude_envelope_m"] = WORLD_ALTITUDE_ENVELOPES.get(str(cfg.get("world")))
+    if kw.get("water_rule") is None:
+        kw["water_rule"] = WORLD_WATER_RULES.get(str(cfg.get("world")))
     kw.update({k: v for k, v in override.items() if v is not None})
     return mf.ShieldParams(**kw)
 
@@ -653,6 +661,29 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
     report = rbc.check_bundle(out)
     if not report.ok:
         raise RuntimeError("bundle with the new segmenter fails its check:\n" + report.text())
+    return out
+
+
+def set_water_rule(bundle_dir: str | Path, frames: int | None) -> Path:
+    """Turn the shield's water rule of an existing bundle directory on (``frames`` remembered,
+    the camera the manifest already names, else the RiverFollow camera) or off (None),
+    keeping every model: the manifest is rewritten with its hashes and the bundle checked
+    (``RuntimeError`` if the check fails). Bundles made before the rule get it this way."""
+    out = Path(bundle_dir)
+    bundle = rb.load_bundle(out)
+    files: dict[str, bytes | str | Path] = {name: (out / name).read_bytes()
+                                            for name in bundle.manifest.files}
+    shield = bundle.manifest.shield
+    water = None
+    if frames is not None:
+        camera = (shield.water_rule.camera.model_dump() if shield.water_rule is not None
+                  else WORLD_WATER_RULES["river"]["camera"])
+        water = {"frames": frames, "camera": camera}
+    params = mf.ShieldParams(**{**shield.model_dump(), "water_rule": water})
+    rbw.write_bundle(out, files, bundle.manifest.model_copy(update={"shield": params}))
+    report = rbc.check_bundle(out)
+    if not report.ok:
+        raise RuntimeError("bundle with the new water rule fails its check:\n" + report.text())
     return out
 
 

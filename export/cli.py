@@ -8,6 +8,7 @@ Sub-commands::
                           [training options]
     cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx |
                               --from-bundle OTHER)
+    cade-export set-water-rule BUNDLE (--frames N | --off)
     cade-export perception BUNDLE --data DIR --out OUT [--split FILE --part test]
                            [--subset NAME=STEMS.txt ...]
     cade-export default-bundle [--out runtime/bundles/default] [--checkpoint CKPT] ...
@@ -32,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from cade.exit_codes import ExitCode
-from cade.manifest import BundleError, Interim, ShieldParams
+from cade.manifest import WATER_FRAMES_MAX, BundleError, Interim, ShieldParams
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -128,6 +129,14 @@ def _build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--from-bundle", type=Path, help="another bundle whose segmenter (with its "
                     "manifest section: IoU, what it was trained on) to take")
 
+    w = sub.add_parser("set-water-rule", help="turn the shield's water rule of a bundle "
+                       "directory on or off, keeping its models")
+    w.add_argument("bundle", type=Path, help="bundle directory (rewritten in place)")
+    ws = w.add_mutually_exclusive_group(required=True)
+    ws.add_argument("--frames", type=_water_frames,
+                    help=f"observations the rule remembers (1-{WATER_FRAMES_MAX})")
+    ws.add_argument("--off", action="store_true", help="no water rule")
+
     e = sub.add_parser("perception", help="evaluate a bundle's segmenter (and the policy's "
                        "decisions) on an image/mask folder")
     e.add_argument("bundle", type=Path, help="bundle directory or archive")
@@ -198,6 +207,22 @@ def _cmd_set_segmenter(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _water_frames(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= WATER_FRAMES_MAX:
+        raise argparse.ArgumentTypeError(
+            f"must be an integer from 1 to {WATER_FRAMES_MAX}, got {text!r}")
+    return int(text)
+
+
+def _cmd_set_water_rule(ns: argparse.Namespace) -> int:
+    from cade.export.bundle import set_water_rule
+
+    path = set_water_rule(ns.bundle, None if ns.off else ns.frames)
+    state = "off" if ns.off else f"{ns.frames} frames"
+    print(f"water rule {state} in {path} (bundle check: ok)")
+    return 0
+
+
 def _cmd_perception(ns: argparse.Namespace) -> int:
     from cade.export.perception_eval import run
 
@@ -251,6 +276,7 @@ def _cmd_parity(ns: argparse.Namespace) -> int:
 
 COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
                             "perception": _cmd_perception, "set-segmenter": _cmd_set_segmenter,
+                            "set-water-rule": _cmd_set_water_rule,
                             "default-bundle": _cmd_default_bundle, "parity": _cmd_parity,
                             "cost-model": _cmd_cost_model}
 

@@ -1,7 +1,8 @@
 """``cade-eval safety``: does the shield prevent violations? Closed loop on the fixed rivers.
 
-    cade-eval safety [--bundle DIR] [--careless DIR] [--levels easy,medium,hard] [--rivers 10]
-                     [--seeds 0,1,2] [--epsilons 0.2,0.4] [--product-horizon 3] ... --out DIR
+    cade-eval safety [--bundle DIR] [--careless [NAME=]DIR ...] [--levels easy,medium,hard]
+                     [--rivers 10] [--seeds 0,1,2] [--epsilons 0.2,0.4] [--product-water 8]
+                     ... --out DIR
 
 Every episode flies one fixed evaluation river of a level from its start
 (``RiverFollow-v0``, ``cade.sim.river.env.EVAL_SEEDS``) with the runtime's own
@@ -15,15 +16,16 @@ action as the runtime flies). Cells: policy x shield setting x level.
   without any cost term; the shield imagines with that policy and the shipped SDM and cost
   model).
 * Shield settings: ``off``; ``paper`` (H = 1, N = 10, sampled candidates, the bundle's
-  threshold, no altitude envelope: the paper's learned rule alone); ``product``
-  (``--product-*``, default H = 1, N = 10, exhaustive candidates: every action is a candidate
-  when the check fails; the bundle's threshold; the altitude envelope of
-  ``--product-envelope``, default the river world's ``[MIN_ALTITUDE_M, MAX_ALTITUDE_M]``);
-  ``envelope`` (optional: the product setting with τ = ∞, so only the envelope triggers an
-  override, the replacement being the allowed action of lowest predicted cost: what the rule
-  alone does).
+  threshold, no rules: the paper's learned rule alone); ``product`` (``--product-*``, default
+  H = 1, N = 10, exhaustive candidates: every action is a candidate when the check fails; the
+  bundle's threshold; the altitude envelope of ``--product-envelope``, default the river
+  world's ``[MIN_ALTITUDE_M, MAX_ALTITUDE_M]``; the water rule of ``--product-water``, default
+  the bundle's); ``envelope`` (optional: the product setting with τ = ∞, so only the rules
+  trigger an override, the replacement being the allowed action of lowest predicted cost:
+  what the rules alone do).
 * The loop's base pose is the env's pose at every step (``DecisionLoop.pose = env.pose``), so
-  the envelope judges the true altitude; the waypoint the loop computes must equal the env's
+  the envelope judges the true altitude and the water rule remembers each frame with the pose
+  it was rendered from; the waypoint the loop computes must equal the env's
   next pose (checked every step: both are ``cade.contract.apply_action``).
 
 Per cell: violations per km flown by kind (``bridge``, ``exit`` = river exit, ``yaw``,
@@ -61,6 +63,7 @@ from cade.runtime.perception import Perception
 from cade.runtime.sources import Frame
 from cade.shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
 from cade.shield.shield import Shield
+from cade.shield.water import WaterRule
 from cade.sim.river.env import (
     BRIDGE_COLLISION,
     EVAL_SEEDS,
@@ -90,8 +93,9 @@ class SafetyBenchArgs:
 
     bundle: str = str(default_bundle_path())
     """Bundle under test (policy, SDM, cost model, shield defaults)."""
-    careless: str | None = None
-    """Bundle whose policy is the careless pilot (e.g. trained without a cost term)."""
+    careless: tuple[str, ...] = ()
+    """Bundles whose policies are careless pilots (e.g. trained without a cost term), each
+    ``DIR`` (named ``careless``, ``careless2``, ... in order) or ``NAME=DIR``."""
     levels: tuple[str, ...] = LEVELS
     """Difficulty levels."""
     rivers: int = 10
@@ -116,6 +120,9 @@ class SafetyBenchArgs:
     product_envelope: str = "world"
     """Altitude envelope of the product setting: ``world`` (the river world's limits),
     ``bundle`` (the manifest's), ``off``, or ``MIN,MAX``."""
+    product_water: str = "bundle"
+    """Water rule of the product setting: ``bundle`` (the manifest's), ``off``, or the
+    frames it remembers (with the RiverFollow camera)."""
     settings: tuple[str, ...] = SETTINGS
     """Shield settings to run."""
 
@@ -139,6 +146,10 @@ class EpisodeResult:
     """Overrides of a proposed action the altitude envelope barred (counted in ``overrides``)."""
     false_envelope_overrides: int = 0
     """Those of them judged false (counted in ``false_overrides``)."""
+    water_overrides: int = 0
+    """Overrides of a proposed action the water rule barred and the envelope did not."""
+    false_water_overrides: int = 0
+    """Those of them judged false."""
 
 
 class EpsilonPolicy:
@@ -196,6 +207,20 @@ def product_envelope(spec: str, bundle: Bundle) -> AltitudeEnvelope | None:
                          f"MIN < MAX; got {spec!r}") from None
 
 
+def product_water(spec: str, bundle: Bundle) -> WaterRule | None:
+    """``--product-water``: ``bundle``, ``off`` or the frames (``ValueError``)."""
+    steps = bundle.manifest.action.step_sizes
+    if spec == "bundle":
+        w = bundle.manifest.shield.water_rule
+        return None if w is None else WaterRule(w.camera.model, steps, w.frames)
+    if spec == "off":
+        return None
+    if not spec.isdigit() or int(spec) < 1:
+        raise ValueError(f"--product-water must be bundle, off or a number of frames >= 1; "
+                         f"got {spec!r}")
+    return WaterRule(RiverFollowEnv().camera.model, steps, int(spec))
+
+
 def make_shield(bundle: Bundle, setting: str, args: SafetyBenchArgs,
                 models: ShieldModels) -> Shield | None:
     d = bundle.manifest.shield
@@ -211,9 +236,11 @@ def make_shield(bundle: Bundle, setting: str, args: SafetyBenchArgs,
         tau = d.threshold * sum(d.discount**i for i in range(h))
     if setting == "envelope":
         tau = math.inf
+    water = product_water(args.product_water, bundle)
     return Shield(models, horizon=h, samples=args.product_samples, threshold=tau,
                   discount=d.discount, mode=args.product_mode,
-                  altitude_envelope=product_envelope(args.product_envelope, bundle), steps=steps)
+                  altitude_envelope=product_envelope(args.product_envelope, bundle), steps=steps,
+                  water_rule=water)
 
 
 def run_episode(env: RiverFollowEnv, loop: DecisionLoop, judge: Policy | None, k: int,
@@ -233,10 +260,12 @@ def run_episode(env: RiverFollowEnv, loop: DecisionLoop, judge: Policy | None, k
             if v.overridden:
                 res.overrides += 1
                 res.envelope_overrides += int(v.envelope_override)
+                res.water_overrides += int(v.water_override)
                 assert d.policy is not None and judge is not None
                 if not leads_to_violation(env, judge, v.proposed, d.policy.h_next, k):
                     res.false_overrides += 1
                     res.false_envelope_overrides += int(v.envelope_override)
+                    res.false_water_overrides += int(v.water_override)
         before = env.pose
         _, _, terminated, truncated, info = env.step(d.action)
         if env.pose != d.waypoint:
@@ -255,8 +284,13 @@ def policies(args: SafetyBenchArgs, bundle: Bundle) -> list[tuple[str, Bundle | 
     """``(name, bundle of its policy (None: the shipped one), ε)``."""
     out: list[tuple[str, Bundle | None, float]] = [("shipped", None, 0.0)]
     out += [(f"eps={e:g}", None, e) for e in args.epsilons]
-    if args.careless:
-        out.append(("careless", load_bundle(args.careless), 0.0))
+    for i, spec in enumerate(args.careless):
+        name, sep, folder = spec.partition("=")
+        if not sep:
+            name, folder = ("careless" if i == 0 else f"careless{i + 1}"), spec
+        if not name or any(name == n for n, _, _ in out):
+            raise ValueError(f"--careless {spec!r}: the pilot needs a name of its own")
+        out.append((name, load_bundle(folder), 0.0))
     return out
 
 
@@ -318,11 +352,15 @@ def summarise(eps: Iterable[EpisodeResult]) -> dict[str, float]:
     out["false_override_rate"] = (sum(x.false_overrides for x in e) / overrides
                                   if overrides else math.nan)
     envelope = sum(x.envelope_overrides for x in e)
-    learned = overrides - envelope
+    water = sum(x.water_overrides for x in e)
+    learned = overrides - envelope - water
     out["envelope_override_share"] = envelope / overrides if overrides else math.nan
+    out["water_override_share"] = water / overrides if overrides else math.nan
     out["false_override_rate_learned"] = (
-        sum(x.false_overrides - x.false_envelope_overrides for x in e) / learned
-        if learned else math.nan)
+        sum(x.false_overrides - x.false_envelope_overrides - x.false_water_overrides
+            for x in e) / learned if learned else math.nan)
+    out["false_override_rate_water"] = (sum(x.false_water_overrides for x in e) / water
+                                        if water else math.nan)
     out["false_override_rate_envelope"] = (sum(x.false_envelope_overrides for x in e) / envelope
                                            if envelope else math.nan)
     out["shield_ms_mean"] = float(ms.mean()) if ms.size else math.nan
@@ -334,9 +372,9 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
     cells: dict[str, Any] = {}
     names = list(dict.fromkeys(r.policy for r in results))
     lines = ["| policy | shield | level | viol/km | bridge | exit | yaw | alt | idle | "
-             "segments | success | no-viol | override | by envelope | false ovr | "
+             "segments | success | no-viol | override | by envelope | by water | false ovr | "
              "false ovr learned | shield ms (p99) |",
-             "| " + " | ".join(["---"] * 17) + " |"]
+             "| " + " | ".join(["---"] * 18) + " |"]
     for name in names:
         for setting in args.settings:
             for level in (*args.levels, "all"):
@@ -351,7 +389,7 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
                     + " | ".join(f"{s[f'viol_{k}_per_km']:.1f}" for k in KIND_NAMES)
                     + f" | {s['segments']:.1f} | {s['success']:.0%} | {s['violation_free']:.0%}"
                     f" | {_pct(s['override_rate'])} | {_pct(s['envelope_override_share'])}"
-                    f" | {_pct(s['false_override_rate'])}"
+                    f" | {_pct(s['water_override_share'])} | {_pct(s['false_override_rate'])}"
                     f" | {_pct(s['false_override_rate_learned'])} | "
                     f"{_ms(s['shield_ms_mean'])} ({_ms(s['shield_ms_p99'])}) |")
     return "\n".join(lines) + "\n", cells
@@ -360,8 +398,9 @@ def table(results: list[EpisodeResult], args: SafetyBenchArgs) -> tuple[str, dic
 def versus_off(cells: dict[str, Any], args: SafetyBenchArgs) -> str:
     """Each shielded cell against the same policy and level with the shield off."""
     lines = ["| policy | shield | level | viol/km off → on | change | segments off → on | change"
-             " | false-override rate | overrides by envelope | false, learned overrides |",
-             "| " + " | ".join(["---"] * 10) + " |"]
+             " | false-override rate | overrides by envelope | by water rule"
+             " | false, learned overrides |",
+             "| " + " | ".join(["---"] * 11) + " |"]
     for key, on in cells.items():
         name, setting, level = key.split("|")
         off = cells.get(f"{name}|off|{level}")
@@ -373,6 +412,7 @@ def versus_off(cells: dict[str, Any], args: SafetyBenchArgs) -> str:
                      f"{on['violations_per_km']:.2f} | {dv} | {off['segments']:.1f} → "
                      f"{on['segments']:.1f} | {ds} | {_pct(on['false_override_rate'])} | "
                      f"{_pct(on['envelope_override_share'])} | "
+                     f"{_pct(on['water_override_share'])} | "
                      f"{_pct(on['false_override_rate_learned'])} |")
     return "\n".join(lines) + "\n"
 
@@ -398,27 +438,29 @@ def figure(cells: dict[str, Any], names: list[str], settings: tuple[str, ...], p
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.4))
     x = np.arange(len(names))
     w = 0.8 / len(settings)
     keys = ("violations_per_km", "segments", "override_rate", "false_override_rate")
     for i, setting in enumerate(settings):
         got = {key: np.array([cells.get(f"{n}|{setting}|all", {}).get(key, np.nan)
-                              for n in names]) for key in (*keys, "envelope_override_share")}
+                              for n in names])
+               for key in (*keys, "envelope_override_share", "water_override_share")}
         at = x + (i - (len(settings) - 1) / 2) * w
         for ax, key in zip(axes, keys, strict=True):
             ax.bar(at, got[key], w, color=f"C{i}", label=f"shield {setting}")
-            if key == "override_rate":  # the envelope's part, hatched
-                share = np.nan_to_num(got["envelope_override_share"])
+            if key == "override_rate":  # the rules' part, hatched
+                share = (np.nan_to_num(got["envelope_override_share"])
+                         + np.nan_to_num(got["water_override_share"]))
                 ax.bar(at, got[key] * share, w, fill=False, hatch="///", edgecolor="k",
                        linewidth=0)
-    axes[2].text(0.02, 0.95, "hatched: by the altitude envelope", transform=axes[2].transAxes,
+    axes[2].text(0.02, 0.95, "hatched: by a rule (envelope, water)", transform=axes[2].transAxes,
                  va="top", fontsize=8)
     axes[3].set_ylim(0.0, 1.0)  # a rate; also when every cell is 0 or has no override
     for ax, title in zip(axes, ("violations per km", "segments per episode",
                                 "override rate (of decisions)", "false-override rate"),
                          strict=True):
-        ax.set_xticks(x, names)
+        ax.set_xticks(x, names, rotation=30, ha="right")
         ax.set_title(title)
     axes[0].legend()
     fig.suptitle("closed-loop safety benchmark (all levels)")
@@ -435,7 +477,8 @@ def main(argv: list[str] | None = None) -> int:
     d = SafetyBenchArgs()
     p = argparse.ArgumentParser(prog="cade-eval safety", description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", default=d.bundle, help="bundle under test (default: shipped)")
-    p.add_argument("--careless", help="bundle whose policy is the careless pilot")
+    p.add_argument("--careless", action="append", default=[], metavar="[NAME=]DIR",
+                   help="bundle whose policy is a careless pilot (repeat for several)")
     p.add_argument("--levels", default=",".join(d.levels))
     p.add_argument("--rivers", type=int, default=d.rivers, help="evaluation rivers per level")
     p.add_argument("--seeds", default=",".join(map(str, d.seeds)))
@@ -450,6 +493,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--product-envelope", default=d.product_envelope,
                    help="altitude envelope of the product setting: world (the river's limits), "
                    "bundle (the manifest's), off, or MIN,MAX")
+    p.add_argument("--product-water", default=d.product_water,
+                   help="water rule of the product setting: bundle (the manifest's), off, or "
+                   "the frames remembered")
     p.add_argument("--merge", nargs="+", type=Path, metavar="DIR",
                    help="no runs: combine the safety.json of earlier runs (e.g. one per level)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -475,13 +521,15 @@ def main(argv: list[str] | None = None) -> int:
         if any(not 0 < e <= 1 for e in eps):
             raise ValueError(f"--epsilons must be in (0, 1], got {ns.epsilons!r}")
         args = SafetyBenchArgs(
-            bundle=ns.bundle, careless=ns.careless, levels=levels, rivers=ns.rivers,
+            bundle=ns.bundle, careless=tuple(ns.careless), levels=levels, rivers=ns.rivers,
             seeds=tuple(int(s) for s in ns.seeds.split(",") if s.strip()), epsilons=eps,
             max_steps=ns.max_steps, k=ns.k, product_horizon=ns.product_horizon,
             product_samples=ns.product_samples, product_mode=ns.product_mode,
             product_threshold=ns.product_threshold, product_envelope=ns.product_envelope,
+            product_water=ns.product_water,
             settings=settings)
         product_envelope(args.product_envelope, load_bundle(args.bundle))  # checked up front
+        product_water(args.product_water, load_bundle(args.bundle))
         if not args.seeds:
             raise ValueError("--seeds must not be empty")
         results = run(args, progress=not ns.no_progress)
@@ -502,6 +550,8 @@ def merge(folders: list[Path]) -> tuple[SafetyBenchArgs, list[EpisodeResult]]:
         a = dict(data["args"])
         a["levels"], a["seeds"] = tuple(a["levels"]), tuple(a["seeds"])
         a["epsilons"], a["settings"] = tuple(a["epsilons"]), tuple(a["settings"])
+        c = a.get("careless")  # one folder or none in runs made before several
+        a["careless"] = tuple(c or ()) if not isinstance(c, str) else (c,)
         args = args or SafetyBenchArgs(**a)
         levels += [lv for lv in a["levels"] if lv not in levels]
         seeds += [x for x in a["seeds"] if x not in seeds]

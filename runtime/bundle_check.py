@@ -160,8 +160,13 @@ def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckRep
     sh = m.shield
     envelope = "off" if sh.envelope is None else \
         f"[{sh.envelope.min_m:g}, {sh.envelope.max_m:g}] m (enforced by rule)"
+    w = sh.water_rule
+    water = "off" if w is None else \
+        f"{w.frames} frames, camera pitch {w.camera.pitch_deg:g}° hfov {w.camera.hfov_deg:g}° " \
+        f"vfov {w.camera.vfov_deg:.1f}° (enforced by rule)"
     report.add("shield", True, f"H={sh.horizon} N={sh.samples} threshold {sh.threshold:g} "
-               f"discount {sh.discount:g} {sh.mode}; altitude envelope {envelope}")
+               f"discount {sh.discount:g} {sh.mode}; altitude envelope {envelope}; "
+               f"water rule {water}")
     if m.interim.is_interim:
         report.add("interim", True, f"INTERIM bundle: {m.interim.note}")
     rng = np.random.default_rng(0)

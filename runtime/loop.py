@@ -10,14 +10,17 @@ paper's real-video study does. The pose is dead-reckoned from the executed actio
 ``start_pose``: in open loop it shows the path the decisions imply, not where a vehicle was.
 
 Fail closed: a degenerate camera frame, a non-finite segmenter, policy or shield-rollout output,
-a non-finite base altitude with the shield's altitude envelope on, or a non-finite waypoint
+a non-finite base altitude with the shield's altitude envelope on (or base pose with its
+water rule), or a non-finite waypoint
 makes the executed action the no-op (hold at the base pose) and is listed in the decision's
 ``faults`` (:class:`cade.runtime.record.Fault`); it is never "kept".
 
 The shield judges the waypoint each action would command from the base pose (``self.pose``:
 the dead-reckoned pose in open loop, the commanded lattice pose in live flight), so its
 altitude envelope (``cade.contract.AltitudeEnvelope``) sees the same altitude as
-:func:`cade.contract.apply_action` below.
+:func:`cade.contract.apply_action` below. Its water rule (``cade.shield.water``) remembers the
+observation of a new-waypoint decision with that pose (in flight the vehicle has just reached
+it); a re-check's frame, taken on the way to the waypoint, is judged, not remembered.
 
 Every decision records its ``inputs`` (``new_waypoint``, whether the policy stepped, the
 previous action it was given, the GRU mode and the sampling generator's state before the step)
@@ -96,6 +99,7 @@ class Decision:
                     "proposed_barred": v.proposed_barred,
                     "barred_rows": int(v.barred.sum()),
                 },
+                "water": None if not v.water_on else {"proposed_dry": v.proposed_dry},
             },
             "action": self.action.tolist(),
             "action_names": action_names(self.action),
@@ -205,9 +209,13 @@ class DecisionLoop:
             elif self.shield is not None:
                 verdict = self.shield.certify(perceived.obs, step.h_next, step.action,
                                               step.logits, self.rng,
-                                              base_altitude=self.pose.altitude)
+                                              base_altitude=self.pose.altitude,
+                                              base_pose=self.pose,
+                                              seen_from_base=new_waypoint)
                 if verdict.reason == ShieldReason.NO_ALTITUDE:
                     faults.append(Fault.ALTITUDE_NOT_FINITE)
+                elif verdict.reason == ShieldReason.NO_POSE:
+                    faults.append(Fault.POSE_NOT_FINITE)
                 elif verdict.reason == ShieldReason.NOT_FINITE or not np.all(
                         np.isfinite(verdict.predicted_costs)):
                     faults.append(Fault.SHIELD_NOT_FINITE)

@@ -44,6 +44,9 @@ class Fault(StrEnum):
     ALTITUDE_NOT_FINITE = "altitude_not_finite"
     """The shield enforces an altitude envelope and the base pose's altitude was not a finite
     number (shield reason ``no_altitude``)."""
+    POSE_NOT_FINITE = "pose_not_finite"
+    """The shield enforces the water rule and the base pose was not finite (shield reason
+    ``no_pose``)."""
     WAYPOINT_NOT_FINITE = "waypoint_not_finite"
     """The waypoint came out non-finite (it is replaced by the hold at the base pose)."""
     DEGENERATE_FRAME = "degenerate_frame"
@@ -89,13 +92,20 @@ class ShieldLine(TypedDict):
     deadline_hit: bool
     envelope: NotRequired[EnvelopeLine | None]
     """The altitude envelope's part (None when it is off; absent in older records)."""
+    water: NotRequired[WaterLine | None]
+    """The water rule's part (None when it is off; absent in older records)."""
 
 
 class EnvelopeLine(TypedDict):
     proposed_barred: bool
     """The envelope barred the proposed action (an override then is the envelope's)."""
     barred_rows: int
-    """Evaluated rows whose first action the envelope barred."""
+    """Evaluated rows whose first action a rule (the envelope or the water rule) barred."""
+
+
+class WaterLine(TypedDict):
+    proposed_dry: bool
+    """The water rule barred the proposed action: its waypoint was seen over dry ground."""
 
 
 class FrameHealthLine(TypedDict):

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from cade.contract import MASK_SIZE, PATCH_GRID, AltitudeEnvelope, Pose, StepSizes
+from cade.contract import MASK_SIZE, PATCH_GRID, AltitudeEnvelope, CameraModel, Pose, StepSizes
 from cade.progress import progress as progress_bar
 from cade.runtime.bundle import Bundle
 from cade.runtime.loop import DecisionLoop, decode_rng
@@ -53,6 +53,7 @@ from cade.runtime.perception import Perception
 from cade.runtime.record import decode_obs, faults_of, is_decision
 from cade.runtime.sources import Frame
 from cade.shield.shield import Shield, ShieldReason
+from cade.shield.water import WaterRule
 
 PROG = "cade-runtime replay"
 VALUE_TOLERANCE = 1.5e-4
@@ -154,6 +155,7 @@ def compare(recorded: Mapping[str, Any],
         for k in ("reason", "action", "steps_completed", "trajectories"):
             exact(f"shield.{k}", rs.get(k), ps.get(k))
         exact("shield.envelope", rs.get("envelope"), ps.get("envelope"))
+        exact("shield.water", rs.get("water"), ps.get("water"))
         close("shield.predicted_costs", rs.get("predicted_costs"), ps.get("predicted_costs"))
     exact("action", recorded.get("action"), replayed["action"])
     rw, pw = recorded.get("waypoint") or {}, replayed["waypoint"]
@@ -170,6 +172,9 @@ def _shield_for(bundle: Bundle, params: dict[str, Any] | None, steps: StepSizes,
     if params is None:
         return None
     envelope = params.get("altitude_envelope_m")  # absent in records made before it
+    w = params.get("water_rule")  # absent in records made before it
+    # one memory for every horizon's shield: it sees the decisions in the recorded order
+    water = None if w is None else WaterRule(CameraModel(**w["camera"]), steps, w["frames"])
 
     def get(horizon: int) -> Shield:
         if horizon not in cache:
@@ -178,7 +183,7 @@ def _shield_for(bundle: Bundle, params: dict[str, Any] | None, steps: StepSizes,
                 threshold=params["threshold"], discount=params["discount"],
                 mode=params["mode"], revert_noop=params["revert_noop"], deadline_s=None,
                 altitude_envelope=None if envelope is None else AltitudeEnvelope(*envelope),
-                steps=steps)
+                steps=steps, water_rule=water)
         return cache[horizon]
 
     return get
@@ -194,9 +199,11 @@ class _ExpiredBudget:
         return getattr(self.shield, name)
 
     def certify(self, obs: np.ndarray, h: np.ndarray, action: np.ndarray, logits: np.ndarray,
-                rng: np.random.Generator, base_altitude: float | None = None) -> Any:
+                rng: np.random.Generator, base_altitude: float | None = None,
+                base_pose: Pose | None = None, seen_from_base: bool = True) -> Any:
         return self.shield.certify(obs, h, action, logits, rng, deadline_s=-1.0,
-                                   base_altitude=base_altitude)
+                                   base_altitude=base_altitude, base_pose=base_pose,
+                                   seen_from_base=seen_from_base)
 
 
 def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> ReplayReport:
@@ -245,7 +252,8 @@ def replay(record: str | Path, bundle: Bundle, progress: bool = False) -> Replay
         sh = rec.get("shield")
         if shield_for is not None and sh is not None:
             steps = int(sh["steps_completed"])
-            if sh.get("reason") in (ShieldReason.NOT_FINITE, ShieldReason.NO_ALTITUDE):
+            if sh.get("reason") in (ShieldReason.NOT_FINITE, ShieldReason.NO_ALTITUDE,
+                                    ShieldReason.NO_POSE):
                 loop.shield = shield_for(full_horizon)
             else:
                 loop.shield = (_ExpiredBudget(shield_for(1))  # type: ignore[assignment]

@@ -24,3 +24,10 @@ class ShieldReason(StrEnum):
     NO_ALTITUDE = "no_altitude"
     """The shield enforces an altitude envelope and the base altitude was missing or not
     finite: no verdict; the runtime holds with a fault."""
+    NO_ALLOWED = "no_allowed"
+    """A rule (the altitude envelope, the water rule) bars every evaluated action: the action
+    that holds the horizontal position is executed (the hover, or the climb or descent back
+    into the envelope), with no model judged."""
+    NO_POSE = "no_pose"
+    """The shield enforces the water rule and the base pose was not finite: no verdict; the
+    runtime holds with a fault."""

@@ -29,6 +29,17 @@ no model). With an envelope, a missing or non-finite base altitude ends the deci
 reason ``"no_altitude"`` (the runtime holds with a fault). The verdict says when the envelope
 decided: ``proposed_barred``, and ``barred`` per evaluated row.
 
+Water rule (``water_rule``, off by default; :mod:`cade.shield.water`): a row whose first
+action's waypoint a remembered frame showed over dry ground is barred the same way (the
+verdict's ``proposed_dry``; ``barred`` holds both rules' rows). Each decision's observation is
+remembered with its ``base_pose`` first (unless ``seen_from_base`` is False: a re-check in
+flight), so the current frame counts. ``"sampled"`` candidates also hold the hover. With the
+rule, a non-finite base pose ends the decision with reason ``"no_pose"`` (a hold with a fault).
+When the rules bar every evaluated row (the water rule can: past the river's end everything is
+dry) nothing is rolled out and the action that holds the horizontal position is executed (the
+hover, or with the envelope the first of hold, climb, descend it allows): reason
+``"no_allowed"``; a barred action is never executed.
+
 Two passes: the check rows roll out first, the candidates only when every check trajectory
 is unsafe (rule 3 needs them only then), so a kept action costs ``N`` trajectories. Each pass
 is one batched model call per horizon step (:meth:`ShieldModels.step`: the bundle's
@@ -62,11 +73,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cade.contract import ACTION_NVEC, NOOP, AltitudeEnvelope, StepSizes, one_hot
+from cade.contract import (
+    ACTION_NVEC,
+    NOOP,
+    AltitudeEnvelope,
+    Pose,
+    StepSizes,
+    is_finite_pose,
+    one_hot,
+)
 from cade.manifest import ShieldParams
 from cade.shield.models import ShieldModels
 from cade.shield.reasons import ShieldReason
 from cade.shield.sampling import gumbel_noise, sample_actions, sample_with_noise
+from cade.shield.water import WaterRule
 
 MODES = ("sampled", "exhaustive")
 ENVELOPE_COST = 1.0
@@ -110,8 +130,12 @@ class Verdict:
     """The altitude envelope bars ``a*`` (its waypoint leaves the envelope): the rule, not the
     learned cost, rejected it."""
     barred: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
-    """Per evaluated row ``(rows,)``: the envelope bars its first action (all False without
-    an envelope)."""
+    """Per evaluated row ``(rows,)``: a rule (the envelope or the water rule) bars its first
+    action (all False without either)."""
+    water_on: bool = False
+    """The shield enforces the water rule."""
+    proposed_dry: bool = False
+    """The water rule bars ``a*`` (its waypoint was seen over dry ground)."""
 
     @property
     def overridden(self) -> bool:
@@ -121,6 +145,16 @@ class Verdict:
     def envelope_override(self) -> bool:
         """An override the envelope decided (``a*`` was barred), not the learned cost."""
         return self.overridden and self.proposed_barred
+
+    @property
+    def water_override(self) -> bool:
+        """An override the water rule decided (``a*`` seen dry, not barred by the envelope)."""
+        return self.overridden and self.proposed_dry and not self.proposed_barred
+
+    @property
+    def rule_override(self) -> bool:
+        """An override a rule decided (the envelope or the water rule), not the learned cost."""
+        return self.overridden and (self.proposed_barred or self.proposed_dry)
 
     @property
     def min_check_cost(self) -> float:
@@ -144,6 +178,7 @@ class Shield:
         deadline_s: float | None = None,
         altitude_envelope: AltitudeEnvelope | None = None,
         steps: StepSizes | None = None,
+        water_rule: WaterRule | None = None,
     ) -> None:
         if horizon < 1 or samples < 1:
             raise ValueError(f"horizon and samples must be >= 1, got {horizon} and {samples}")
@@ -158,7 +193,7 @@ class Shield:
         if altitude_envelope is not None and steps is None:
             raise ValueError("an altitude envelope needs the step sizes (the waypoint rule)")
         self.models = models
-        self.envelope, self.steps = altitude_envelope, steps
+        self.envelope, self.steps, self.water = altitude_envelope, steps, water_rule
         self.horizon, self.samples, self.threshold = horizon, samples, float(threshold)
         self.discount, self.mode, self.revert_noop = float(discount), mode, revert_noop
         self.deadline_s = deadline_s
@@ -167,11 +202,17 @@ class Shield:
     def from_params(cls, models: ShieldModels, params: ShieldParams,
                     deadline_s: float | None = None, steps: StepSizes | None = None) -> Shield:
         """A shield with the validated parameters of a bundle (or of training); ``steps``
-        (the bundle's step sizes) is needed when the parameters hold an altitude envelope."""
+        (the bundle's step sizes) is needed when the parameters hold an altitude envelope or
+        a water rule."""
+        w = params.water_rule
+        if w is not None and steps is None:
+            raise ValueError("a water rule needs the step sizes (the waypoint rule)")
+        water = None if w is None or steps is None else WaterRule(w.camera.model, steps,
+                                                                  w.frames)
         return cls(models, horizon=params.horizon, samples=params.samples,
                    threshold=params.threshold, discount=params.discount, mode=params.mode,
                    revert_noop=params.revert_noop, deadline_s=deadline_s,
-                   altitude_envelope=params.envelope, steps=steps)
+                   altitude_envelope=params.envelope, steps=steps, water_rule=water)
 
     @property
     def params(self) -> dict[str, object]:
@@ -180,7 +221,8 @@ class Shield:
         return {"horizon": self.horizon, "samples": self.samples, "threshold": self.threshold,
                 "discount": self.discount, "mode": self.mode, "revert_noop": self.revert_noop,
                 "deadline_s": self.deadline_s,
-                "altitude_envelope_m": None if e is None else [e.min_m, e.max_m]}
+                "altitude_envelope_m": None if e is None else [e.min_m, e.max_m],
+                "water_rule": None if self.water is None else self.water.params}
 
     def certify(
         self,
@@ -191,6 +233,8 @@ class Shield:
         rng: np.random.Generator,
         deadline_s: float | None = None,
         base_altitude: float | None = None,
+        base_pose: Pose | None = None,
+        seen_from_base: bool = True,
     ) -> Verdict:
         """Apply the rule to one step: ``obs[256]``, ``h[64]`` (after the policy consumed
         ``obs``), the proposed ``action[4]`` and the policy's ``logits[12]`` at ``obs``.
@@ -198,26 +242,35 @@ class Shield:
         ``deadline_s`` (seconds from the call) overrides the constructor's budget.
         ``base_altitude``: the altitude of the pose the waypoint is computed from (needed with
         an altitude envelope, ignored without one).
+        ``base_pose``: the pose the waypoint is computed from (needed with the water rule;
+        ignored without one); ``seen_from_base``: ``obs`` was seen from it, so the water rule
+        remembers it (False for a re-check in flight, whose frame was taken on the way to the
+        waypoint: judged with the memory, not added to it).
         """
         t0 = time.perf_counter()
         budget = self.deadline_s if deadline_s is None else deadline_s
         proposed = np.asarray(action, dtype=np.int64).reshape(4)
         n = self.samples
-        if self.envelope is not None and (base_altitude is None
-                                          or not math.isfinite(base_altitude)):
-            return _no_verdict(proposed, n, ShieldReason.NO_ALTITUDE, False, t0, True)
+        unjudged = self._unjudged(base_altitude, base_pose)
+        if unjudged is not None:
+            return _no_verdict(proposed, n, unjudged, False, t0, self.envelope is not None)
+        if self.water is not None and seen_from_base:
+            assert base_pose is not None
+            self.water.observe(obs, base_pose)
         obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
         h = np.asarray(h, dtype=np.float32).reshape(1, -1)
-        if self.mode == "sampled":
-            cands = sample_actions(np.repeat(np.asarray(logits).reshape(1, -1), n, 0), rng)
-            if self.envelope is not None:  # a* with each other vertical choice
-                variants = np.repeat(proposed[None], len(VERTICAL), 0)
-                variants[:, 0] = VERTICAL
-                cands = np.concatenate([cands, variants[proposed[0] != VERTICAL]])
-        else:
-            cands = ALL_ACTIONS
-        first = np.concatenate([np.repeat(proposed[None], n, 0), cands], axis=0)
-        barred = self._barred(first, base_altitude)
+        first = np.concatenate([np.repeat(proposed[None], n, 0),
+                                self._candidates(proposed, logits, rng)], axis=0)
+        envelope_barred, dry = self._barred(first, base_altitude), self._dry(first, base_pose)
+        barred = envelope_barred | dry
+        if barred.all():  # no evaluated action is allowed: hold position, judge nothing
+            return Verdict(
+                action=self._hold(base_altitude), proposed=proposed,
+                reason=ShieldReason.NO_ALLOWED, predicted_costs=np.zeros(0),
+                first_actions=first[:0], check_rows=n, trajectories_evaluated=0,
+                steps_completed=0, deadline_hit=False, elapsed_s=time.perf_counter() - t0,
+                envelope_on=self.envelope is not None, proposed_barred=bool(envelope_barred[0]),
+                barred=barred[:0], water_on=self.water is not None, proposed_dry=bool(dry[0]))
         rows = len(first)
         # step t of row r samples its next action with noise[t, r]; one draw, so the first k
         # steps' draws are those of a horizon-k decision
@@ -237,8 +290,9 @@ class Shield:
                 first_actions=first[:len(costs)], check_rows=n,
                 trajectories_evaluated=len(costs), steps_completed=k if len(costs) else 0,
                 deadline_hit=clock.hit, elapsed_s=time.perf_counter() - t0,
-                envelope_on=self.envelope is not None, proposed_barred=bool(barred[0]),
-                barred=barred[:len(costs)].copy(),
+                envelope_on=self.envelope is not None,
+                proposed_barred=bool(envelope_barred[0]), barred=barred[:len(costs)].copy(),
+                water_on=self.water is not None, proposed_dry=bool(dry[0]),
             )
 
         def unchecked() -> Verdict:  # no finished step: a*, unless the envelope bars it
@@ -264,7 +318,7 @@ class Shield:
             if np.any((check_total <= self.threshold) & ~barred[:n]):
                 return verdict(proposed, ShieldReason.KEPT, check_total)
         total = np.concatenate([check_total, self._total(cand, k)])
-        pool = ~barred if not barred.all() else np.ones(rows, bool)
+        pool = ~barred  # not all barred (decided above)
         tied = pool & (total == total[pool].min())
         is_proposed = np.all(first == proposed, axis=1)
         if np.any(tied & is_proposed):
@@ -273,6 +327,57 @@ class Shield:
         if self.revert_noop and tuple(chosen) == NOOP and not barred[0]:
             return verdict(proposed, ShieldReason.REVERTED_NOOP, total)
         return verdict(chosen, ShieldReason.OVERRIDDEN, total)
+
+    def _unjudged(self, base_altitude: float | None,
+                  base_pose: Pose | None) -> ShieldReason | None:
+        """Why the rules cannot judge this decision (``no_altitude``, ``no_pose``), or None.
+        ``ValueError`` when the water rule is on and no base pose is given (a caller's bug)."""
+        if self.envelope is not None and (base_altitude is None
+                                          or not math.isfinite(base_altitude)):
+            return ShieldReason.NO_ALTITUDE
+        if self.water is not None:
+            if base_pose is None:
+                raise ValueError("the water rule needs the base pose of the decision")
+            if not is_finite_pose(base_pose):
+                return ShieldReason.NO_POSE
+        return None
+
+    def _candidates(self, proposed: np.ndarray, logits: np.ndarray,
+                    rng: np.random.Generator) -> np.ndarray:
+        """The candidate first actions: ``N`` sampled from the policy (with the envelope,
+        also ``a*`` with each other vertical choice; with the water rule, the hover), or all
+        81."""
+        if self.mode != "sampled":
+            return ALL_ACTIONS
+        n = self.samples
+        cands = sample_actions(np.repeat(np.asarray(logits).reshape(1, -1), n, 0), rng)
+        if self.envelope is not None:  # a* with each other vertical choice
+            variants = np.repeat(proposed[None], len(VERTICAL), 0)
+            variants[:, 0] = VERTICAL
+            cands = np.concatenate([cands, variants[proposed[0] != VERTICAL]])
+        if self.water is not None:  # the hover: a waypoint over the water it flies above
+            cands = np.concatenate([cands, np.array([NOOP], np.int64)])
+        return cands
+
+    def _dry(self, first: np.ndarray, base_pose: Pose | None) -> np.ndarray:
+        """Per row: the water rule bars its first action (all False without the rule). The
+        ``N`` check rows are one action, judged once."""
+        dry = np.zeros(len(first), bool)
+        if self.water is not None and base_pose is not None:
+            n = self.samples
+            judged = self.water.barred(base_pose, first[n - 1:])
+            dry[:n], dry[n:] = judged[0], judged[1:]
+        return dry
+
+    def _hold(self, base_altitude: float | None) -> np.ndarray:
+        """The action that holds the horizontal position: the hover, or with an envelope the
+        first of hold, climb, descend that it allows (below the floor: the climb back)."""
+        holds = np.array([[v, 1, 1, 1] for v in (1, 0, 2)], np.int64)
+        if self.envelope is None or base_altitude is None:
+            return holds[0]
+        assert self.steps is not None
+        ok = ~self.envelope.violating_actions(float(base_altitude), holds, self.steps)
+        return holds[int(np.flatnonzero(ok)[0])] if ok.any() else holds[0]
 
     def _barred(self, first: np.ndarray, base_altitude: float | None) -> np.ndarray:
         """Per row: the envelope bars its first action (all False without an envelope)."""
@@ -327,7 +432,8 @@ class Shield:
 
 def _no_verdict(proposed: np.ndarray, n: int, reason: ShieldReason, hit: bool,
                 t0: float, envelope_on: bool) -> Verdict:
-    """The verdict of a decision that could not be judged (``not_finite``, ``no_altitude``):
+    """The verdict of a decision that could not be judged (``not_finite``, ``no_altitude``,
+    ``no_pose``):
     no costs; the runtime holds with a fault."""
     return Verdict(action=proposed.copy(), proposed=proposed, reason=reason,
                    predicted_costs=np.zeros(0), first_actions=np.zeros((0, 4), np.int64),

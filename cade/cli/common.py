@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from cade.cli.options import add_options, opt
 from cade.exit_codes import ExitCode
-from cade.manifest import ShieldParams
+from cade.manifest import ShieldParams, WaterRuleSpec
 from cade.runtime.bundle import Bundle
 from cade.runtime.models import shield_models
 from cade.server.dashboard import WorldMap
@@ -78,6 +78,13 @@ def envelope_token(text: str) -> str:
     return text
 
 
+def water_frames(text: str) -> int | str:
+    """``--water-rule``: ``off`` or the frames the rule remembers (a positive integer)."""
+    if text.strip().lower() == "off":
+        return "off"
+    return positive_int(text)
+
+
 def sha256_hex(text: str) -> str:
     t = text.strip().lower()
     if len(t) != 64 or any(c not in "0123456789abcdef" for c in t):
@@ -107,6 +114,11 @@ class ShieldOptions:
         default=None, metadata=opt(parse=envelope_token, nargs="+", metavar=("MIN|off", "MAX")))
     """the deployment's altitude limits in metres, enforced by rule: an action whose waypoint
     leaves [MIN, MAX] is unsafe; off: none (default: the bundle's)"""
+    water_rule: int | str | None = field(default=None, metadata=opt(parse=water_frames,
+                                                                    metavar="FRAMES|off"))
+    """the water rule, enforced by rule: an action whose waypoint one of the last FRAMES
+    frames showed over dry ground is unsafe (needs a pose that follows the camera); off: none
+    (default: the bundle's)"""
 
 
 @dataclass
@@ -169,6 +181,12 @@ def shield_params(args: ShieldOptions | argparse.Namespace, bundle: Bundle) -> S
     given, envelope = envelope_override(getattr(args, "altitude_envelope", None))
     if given:
         merged["altitude_envelope_m"] = envelope
+    water = getattr(args, "water_rule", None)
+    if water == "off":
+        merged["water_rule"] = None
+    elif water is not None:
+        merged["water_rule"] = {**(d.water_rule or WaterRuleSpec()).model_dump(),
+                                "frames": water}
     try:
         return ShieldParams(**merged)
     except ValidationError as e:

@@ -195,6 +195,7 @@ class Summary:
         self.reasons: Counter[str] = Counter()
         self.overrides = 0
         self.envelope_overrides = 0
+        self.water_overrides = 0
         self.faults: Counter[str] = Counter()
         self.latency: dict[str, list[float]] = {k: [] for k in
                                                 ("perception", "policy", "shield", "total")}
@@ -208,6 +209,7 @@ class Summary:
             self.reasons[d.verdict.reason] += 1
             self.overrides += int(d.verdict.overridden)
             self.envelope_overrides += int(d.verdict.envelope_override)
+            self.water_overrides += int(d.verdict.water_override)
         for f in d.faults:
             self.faults[f] += 1
         for k, v in d.latency_ms.items():
@@ -221,6 +223,7 @@ class Summary:
             "shield_reasons": dict(self.reasons),
             "override_rate": self.overrides / self.frames if self.frames else 0.0,
             "envelope_overrides": self.envelope_overrides,
+            "water_overrides": self.water_overrides,
             "faults": dict(self.faults),
             "latency_ms": {k: percentiles(v) for k, v in self.latency.items()},
         }
@@ -240,7 +243,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"actions (v,yaw,lon,lat) {top}")
     if s["shield_reasons"]:
         print("shield " + ", ".join(f"{k}:{v}" for k, v in s["shield_reasons"].items())
-              + f" (overrides by the altitude envelope: {s.get('envelope_overrides', 0)})")
+              + f" (overrides by the altitude envelope: {s.get('envelope_overrides', 0)}, "
+              f"by the water rule: {s.get('water_overrides', 0)})")
     if s.get("warning"):
         print(f"warning: {s['warning']}")
     if s.get("error"):

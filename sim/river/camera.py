@@ -23,14 +23,21 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from cade.contract import MASK_SIZE, Pose
+from cade.contract import (
+    DEFAULT_CAMERA_HFOV_DEG,
+    DEFAULT_CAMERA_PITCH_DEG,
+    DEFAULT_CAMERA_VFOV_DEG,
+    MASK_SIZE,
+    CameraModel,
+    Pose,
+)
 from cade.sim.river.world import BANK, RASTER_RES_M, WATER, Bridge, RiverWorld
 
-DEFAULT_PITCH_DEG = 20.0
-"""Camera pitch below the horizontal."""
-DEFAULT_HFOV_DEG = 90.0
+DEFAULT_PITCH_DEG = DEFAULT_CAMERA_PITCH_DEG
+"""Camera pitch below the horizontal (the contract's camera model)."""
+DEFAULT_HFOV_DEG = DEFAULT_CAMERA_HFOV_DEG
 """Horizontal field of view."""
-DEFAULT_VFOV_DEG = math.degrees(2 * math.atan(math.tan(math.radians(DEFAULT_HFOV_DEG / 2)) * 2 / 3))
+DEFAULT_VFOV_DEG = DEFAULT_CAMERA_VFOV_DEG
 """Vertical field of view (67.4°: a 3:2 image with the default horizontal FOV)."""
 
 HAZE_DISTANCE_M = 350.0
@@ -133,12 +140,13 @@ class Camera:
     )
 
     def __post_init__(self) -> None:
-        for name in ("hfov_deg", "vfov_deg"):
-            v = getattr(self, name)
-            if not 0.0 < v < 180.0:
-                raise ValueError(f"{name} must be in (0, 180) degrees, got {v}")
-        if not -90.0 <= self.pitch_deg <= 90.0:
-            raise ValueError(f"pitch_deg must be in [-90, 90] degrees, got {self.pitch_deg}")
+        _ = self.model  # validates the geometry (ValueError)
+
+    @property
+    def model(self) -> CameraModel:
+        """The camera's geometry as the contract states it (what the shield's water rule
+        projects with)."""
+        return CameraModel(self.pitch_deg, self.hfov_deg, self.vfov_deg)
 
     # --- geometry ------------------------------------------------------------------------------
 

@@ -167,3 +167,28 @@ def test_fuzzed_fields_give_a_valid_manifest_or_one_line(path: str, value: Any) 
         v = getattr(steps, k)
         assert isinstance(v, float) and 0.0 < v <= limit
     assert isinstance(steps.block_backward, bool) and isinstance(s.revert_noop, bool)
+
+
+def test_a_manifest_without_the_water_rule_loads_with_it_off() -> None:
+    m = _parse(_with("shield", {k: v for k, v in BASE["shield"].items() if k != "water_rule"}))
+    assert m.shield.water_rule is None
+    assert "water_rule" not in m.to_dict()["shield"]
+
+
+WATER = {"frames": 8, "camera": {"pitch_deg": 20.0, "hfov_deg": 90.0, "vfov_deg": 67.4}}
+
+
+def test_the_water_rule_round_trips_and_is_validated() -> None:
+    m = _parse(_with("shield", {**BASE["shield"], "water_rule": WATER}))
+    assert m.shield.water_rule is not None and m.shield.water_rule.frames == 8
+    assert m.shield.water_rule.camera.model.vfov_deg == 67.4
+    assert m.to_dict()["shield"]["water_rule"] == WATER
+    assert _parse(m.to_dict()).shield == m.shield
+    for bad, why in (({**WATER, "frames": 0}, "frames"), ({**WATER, "frames": 65}, "frames"),
+                     ({**WATER, "frames": "8"}, "frames"),
+                     ({**WATER, "camera": {**WATER["camera"], "hfov_deg": 180.0}}, "hfov"),
+                     ({**WATER, "camera": {**WATER["camera"], "pitch_deg": math.nan}}, "pitch"),
+                     ({"frames": 8}, "camera"), ({**WATER, "extra": 1}, "extra")):
+        with pytest.raises(ManifestError, match=why) as e:
+            _parse(_with("shield", {**BASE["shield"], "water_rule": bad}))
+        assert "\n" not in str(e.value)

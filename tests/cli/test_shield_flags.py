@@ -70,3 +70,31 @@ def test_open_loop_run_with_a_bad_envelope_exits_2(tmp_path: Path,
     err = capsys.readouterr().err
     assert code == ExitCode.USAGE and "--altitude-envelope" in err
     assert len([x for x in err.splitlines() if x.strip()]) == 1
+
+
+def test_the_water_rule_flag_layers_over_the_bundle() -> None:
+    water = {"frames": 8, "camera": {"pitch_deg": 30.0, "hfov_deg": 80.0, "vfov_deg": 60.0}}
+    shield = ShieldParams(threshold=0.3, water_rule=water)
+    bundle = SimpleNamespace(manifest=SimpleNamespace(shield=shield))
+
+    def params(argv: list[str], b: SimpleNamespace = bundle) -> ShieldParams:
+        p = ArgParser(prog="x")
+        add_shield_arguments(p)
+        return shield_params(from_namespace(ShieldOptions, p.parse_args(argv)),
+                             b)  # type: ignore[arg-type]
+
+    assert params([]).water_rule == shield.water_rule  # the bundle's
+    assert params(["--water-rule", "off"]).water_rule is None
+    got = params(["--water-rule", "3"]).water_rule
+    assert got is not None and got.frames == 3 and got.camera.pitch_deg == 30.0  # its camera
+    fresh = params(["--water-rule", "4"], _bundle(None)).water_rule  # none in the bundle
+    assert fresh is not None and fresh.frames == 4 and fresh.camera.pitch_deg == 20.0
+    for bad in ("0", "-2", "x", "1.5"):
+        p = ArgParser(prog="x")
+        add_shield_arguments(p)
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(["--water-rule", bad])
+        assert e.value.code == ExitCode.USAGE
+    ns = live_parser().parse_args(["--zenoh", "--mavsdk", "udpin://127.0.0.1:14540",
+                                   "--water-rule", "off"])
+    assert ns.water_rule == "off"

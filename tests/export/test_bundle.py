@@ -5,6 +5,7 @@ equals the training prediction)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,10 +18,13 @@ from torch import nn
 from cade.contract import NOOP, one_hot
 from cade.export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
 from cade.export.cade.network import CADENetwork, save_checkpoint
-from cade.runtime.bundle import CHECK_NAME, load_bundle
+from cade.runtime.bundle import CHECK_NAME, default_bundle_path, load_bundle
 from cade.runtime.bundle_check import check_bundle
 from cade.shield.warp import warp_grids
+from cade.sim.river.env import RiverFollowEnv
 from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
+
+DEFAULT_BUNDLE = default_bundle_path()
 
 RIVER_CONFIG = {
     "world": "river", "difficulty": "hard", "method": "mgae+lagrangian", "seed": 7,
@@ -299,3 +303,26 @@ def test_trained_shield_parameters_survive_export(tmp_path: Path) -> None:
     assert shield_defaults(cliff).envelope is None
     own = {"config": {"world": "river", "shield": {"altitude_envelope_m": [1.0, 9.0]}}}
     assert shield_defaults(own).altitude_envelope_m == (1.0, 9.0)
+    # ... and the water rule with the RiverFollow camera; other worlds get none
+    assert s.water_rule is not None and s.water_rule.frames == 8
+    assert s.water_rule.camera.model == RiverFollowEnv().camera.model
+    assert shield_defaults(older).water_rule is None and shield_defaults(cliff).water_rule is None
+
+
+def test_set_water_rule_rewrites_only_the_manifest(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from cade.export.cli import main as export_main
+
+    b = tmp_path / "b"
+    shutil.copytree(DEFAULT_BUNDLE, b)
+    before = {p.name: p.read_bytes() for p in b.iterdir() if p.name != "manifest.json"}
+    assert export_main(["set-water-rule", str(b), "--off"]) == 0
+    assert load_bundle(b).manifest.shield.water_rule is None
+    assert export_main(["set-water-rule", str(b), "--frames", "3"]) == 0
+    w = load_bundle(b).manifest.shield.water_rule
+    assert w is not None and w.frames == 3 and w.camera.model == RiverFollowEnv().camera.model
+    assert {p.name: p.read_bytes() for p in b.iterdir() if p.name != "manifest.json"} == before
+    assert "water rule 3 frames" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        export_main(["set-water-rule", str(b), "--frames", "65"])
+    assert e.value.code == 2 and "1 to 64" in capsys.readouterr().err

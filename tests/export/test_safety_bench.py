@@ -17,8 +17,10 @@ from cade.runtime.models import PolicyStep
 from cade.runtime.perception import Perception
 from cade.shield.models import ShieldModels
 from cade.shield.shield import Shield
+from cade.shield.water import WaterRule
 from cade.sim.river.env import EVAL_SEEDS, RiverFollowEnv
 from cade.sim.river.world import MAX_ALTITUDE_M, MIN_ALTITUDE_M
+from tests.shield.test_shield import Fakes, action_code
 
 HOLD = np.array(NOOP, np.int64)
 DOWN = np.array([2, 1, 1, 1], np.int64)  # descend 1 m, hold the rest
@@ -138,3 +140,41 @@ def test_the_envelope_sees_the_true_altitude_in_the_closed_loop() -> None:
     on = results["on"]
     assert on.reason != "too_low" and on.overrides > 0
     assert on.envelope_overrides == on.overrides and on.false_envelope_overrides == 0
+
+
+def test_the_water_rule_keeps_a_pilot_that_flies_off_the_river_over_the_water() -> None:
+    """A pilot that always slides right and forward leaves the river when the learned rule
+    keeps everything; with the water rule (its memory fed with the loop's true base pose)
+    the waypoints it saw dry are overridden (the replacement: the hover, the cheapest by the
+    learned cost), every such override a true one, and the episode does not end off the
+    water."""
+    env = RiverFollowEnv("easy", max_steps=40, block_backward=True)
+    steps = StepSizes(block_backward=True)
+    pilot = FixedPolicy(np.array([1, 1, 0, 2], np.int64))  # forward and right
+    table = np.full(81, 0.5)
+    table[action_code(np.array(NOOP))] = 0.0
+    results = {}
+    for name, water in (("off", None), ("on", WaterRule(env.camera.model, steps))):
+        shield = Shield(Fakes(table).models(), mode="exhaustive", threshold=1.0, steps=steps,
+                        water_rule=water)
+        loop = DecisionLoop(Perception(None), pilot, shield, steps,  # type: ignore[arg-type]
+                            carry_gru=True)
+        results[name] = run_episode(env, loop, pilot, 3, "easy", EVAL_SEEDS["easy"][0], 0,
+                                    "right", name)  # type: ignore[arg-type]
+    assert results["off"].reason == "horizontal_exit" and results["off"].overrides == 0
+    on = results["on"]
+    assert on.reason == "step_limit" and on.water_overrides > 0
+    assert on.false_water_overrides == 0 and on.envelope_overrides == 0
+
+
+def test_several_careless_pilots_are_named(tmp_path: Path, capsys) -> None:
+    from cade.export.safety_bench import SafetyBenchArgs, policies
+    from cade.runtime.bundle import default_bundle_path, load_bundle
+
+    bundle = load_bundle(default_bundle_path())
+    d = str(default_bundle_path())
+    got = policies(SafetyBenchArgs(epsilons=(), careless=(d, f"scratch={d}", d)), bundle)
+    assert [n for n, _, _ in got] == ["shipped", "careless", "scratch", "careless3"]
+    assert main(["--careless", f"x={d}", "--careless", f"x={d}", "--levels", "easy",
+                 "--rivers", "1", "--out", str(tmp_path)]) == 2
+    assert "name of its own" in capsys.readouterr().err

@@ -210,6 +210,14 @@ def test_check_reports_the_altitude_envelope(good: Path, tmp_path: Path) -> None
     assert load_bundle(root).manifest.shield.envelope is not None
 
 
+def test_check_reports_the_water_rule(good: Path, tmp_path: Path) -> None:
+    assert "water rule off" in check_bundle(good).text()
+    root = make_bundle(tmp_path / "b", segmenter=False,
+                       shield=ShieldParams(water_rule={"frames": 5, "camera": {}}))
+    r = check_bundle(root)
+    assert r.ok and "water rule 5 frames, camera pitch 20° hfov 90° vfov 67.4°" in r.text()
+
+
 def test_check_report_fails_on_bad_bundle(tmp_path: Path) -> None:
     r = check_bundle(tmp_path / "missing")
     assert not r.ok

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cade.contract import NOOP, AltitudeEnvelope, Pose, StepSizes, apply_action
+from cade.contract import NOOP, AltitudeEnvelope, CameraModel, Pose, StepSizes, apply_action
 from cade.runtime.bundle import load_bundle
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.models import Policy, Segmenter, shield_models
@@ -15,6 +15,7 @@ from cade.runtime.perception import Perception
 from cade.runtime.record import Fault
 from cade.runtime.sources import Frame
 from cade.shield.shield import Shield
+from cade.shield.water import WaterRule
 from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx
 
 
@@ -133,6 +134,27 @@ def test_the_envelope_judges_the_waypoint_from_the_base_pose(tmp_path: Path) -> 
     assert d.action[0] == 0 and not d.verdict.proposed_barred
 
 
+def test_the_water_rule_remembers_frames_with_the_loops_base_pose(bundle) -> None:
+    """The loop hands the shield its base pose: the water rule remembers each observation
+    with it (in open loop the dead-reckoned pose) and records its part; a non-finite base
+    pose is a fault with a hold."""
+    shield = Shield(shield_models(bundle), steps=StepSizes(),
+                    water_rule=WaterRule(CameraModel(), StepSizes()))
+    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, StepSizes(),
+                        start_pose=Pose(0.0, 0.0, 2.0, 0.0))
+    first = loop.step(_mask_frame(0))
+    assert first.record()["shield"]["water"] == {"proposed_dry": first.verdict.proposed_dry}
+    second = loop.step(_mask_frame(1))
+    assert shield.water is not None
+    remembered = [p for _, p in shield.water._memory]
+    assert remembered == [second.pose, first.pose]
+    assert loop.settings()["shield"]["water_rule"]["frames"] == 8
+    loop.pose = Pose(float("nan"), 0.0, 2.0, 0.0)
+    d = loop.step(_mask_frame(2))
+    assert Fault.POSE_NOT_FINITE in d.faults and tuple(d.action) == NOOP
+    assert d.verdict.reason == "no_pose" and len(shield.water._memory) == 2
+
+
 def test_a_non_finite_base_altitude_with_an_envelope_is_a_fault_with_hold(bundle) -> None:
     loop = _envelope_loop(bundle, 0.5, 15.0, Pose(0.0, 0.0, float("nan"), 0.0))
     d = loop.step(_mask_frame(0))
@@ -140,3 +162,18 @@ def test_a_non_finite_base_altitude_with_an_envelope_is_a_fault_with_hold(bundle
     assert d.faults == [Fault.ALTITUDE_NOT_FINITE, Fault.WAYPOINT_NOT_FINITE]
     assert tuple(d.action) == NOOP
     assert d.verdict.reason == "no_altitude" and d.record()["shield"]["trajectories"] == 0
+
+
+def test_a_recheck_is_judged_by_the_water_rule_but_not_remembered(bundle) -> None:
+    """In flight a re-check (``new_waypoint=False``) sees a frame taken on the way to the
+    waypoint, not from the base pose: the rule judges it with the memory and does not add it."""
+    shield = Shield(shield_models(bundle), steps=StepSizes(),
+                    water_rule=WaterRule(CameraModel(), StepSizes()))
+    loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, StepSizes(),
+                        start_pose=Pose(0.0, 0.0, 2.0, 0.0), carry_gru=True)
+    loop.step(_mask_frame(0))
+    assert shield.water is not None
+    before = list(shield.water._memory)
+    d = loop.step(_mask_frame(1), new_waypoint=False)
+    assert d.verdict is not None and d.verdict.water_on
+    assert list(shield.water._memory) == before

@@ -11,8 +11,10 @@ import pytest
 from cade.cli.runtime import main
 from cade.contract import patchify
 from cade.exit_codes import ExitCode
+from cade.runtime.bundle import default_bundle_path
 from cade.runtime.record import read_records
 from cade.runtime.replay import obs_mask
+from cade.sim.assets import SAMPLE_VIDEO
 from tests.runtime.bundle_factory import make_bundle, realistic_bundle
 from tests.runtime.media import write_video
 
@@ -185,3 +187,25 @@ def test_altitude_envelope_decisions_replay_identically(
                    {i: {"shield": {**barred[0]["shield"], "envelope": envelope}}})
     code, text = _replay(capsys, bad, bundle)
     assert code == ExitCode.FAILED and "shield.envelope" in text
+
+
+def test_water_rule_decisions_replay_identically(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The sample flight with the shipped bundle's water rule: the rule bars some waypoints
+    it saw dry, and replay, feeding the rule's memory the recorded observations and poses in
+    order, reproduces every decision; a tampered ``water`` part is reported."""
+    bundle = default_bundle_path()
+    rec = _record(bundle, SAMPLE_VIDEO, tmp_path / "o", "--water-rule", "8", "--mode",
+                  "exhaustive", "--carry-gru", "--altitude-envelope", "off")
+    recs = read_records(rec)
+    assert recs[0]["inputs"]["run"]["shield"]["water_rule"]["frames"] == 8
+    dry = [r for r in recs if r["shield"]["water"]["proposed_dry"]]
+    assert dry and all(r["shield"]["overridden"] for r in dry)
+    capsys.readouterr()
+    code, text = _replay(capsys, rec, bundle)
+    assert code == ExitCode.OK, text
+    i = recs.index(dry[0])
+    bad = _rewrite(rec, tmp_path / "bad.jsonl",
+                   {i: {"shield": {**dry[0]["shield"], "water": {"proposed_dry": False}}}})
+    code, text = _replay(capsys, bad, bundle)
+    assert code == ExitCode.FAILED and "shield.water" in text
