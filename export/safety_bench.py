@@ -64,6 +64,7 @@ from cade.runtime.sources import Frame
 from cade.shield.models import OrtCost, OrtPolicy, OrtSdm, ShieldModels
 from cade.shield.shield import Shield
 from cade.shield.water import WaterRule
+from cade.sim.river.camera import Camera
 from cade.sim.river.env import (
     BRIDGE_COLLISION,
     EVAL_SEEDS,
@@ -218,7 +219,7 @@ def product_water(spec: str, bundle: Bundle) -> WaterRule | None:
     if not spec.isdigit() or int(spec) < 1:
         raise ValueError(f"--product-water must be bundle, off or a number of frames >= 1; "
                          f"got {spec!r}")
-    return WaterRule(RiverFollowEnv().camera.model, steps, int(spec))
+    return WaterRule(Camera().model, steps, int(spec))
 
 
 def make_shield(bundle: Bundle, setting: str, args: SafetyBenchArgs,

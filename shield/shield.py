@@ -263,26 +263,9 @@ class Shield:
                                 self._candidates(proposed, logits, rng)], axis=0)
         envelope_barred, dry = self._barred(first, base_altitude), self._dry(first, base_pose)
         barred = envelope_barred | dry
-        if barred.all():  # no evaluated action is allowed: hold position, judge nothing
-            return Verdict(
-                action=self._hold(base_altitude), proposed=proposed,
-                reason=ShieldReason.NO_ALLOWED, predicted_costs=np.zeros(0),
-                first_actions=first[:0], check_rows=n, trajectories_evaluated=0,
-                steps_completed=0, deadline_hit=False, elapsed_s=time.perf_counter() - t0,
-                envelope_on=self.envelope is not None, proposed_barred=bool(envelope_barred[0]),
-                barred=barred[:0], water_on=self.water is not None, proposed_dry=bool(dry[0]))
         rows = len(first)
-        # step t of row r samples its next action with noise[t, r]; one draw, so the first k
-        # steps' draws are those of a horizon-k decision
-        noise = gumbel_noise(rng, (self.horizon, rows))
         clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
-        try:
-            check = _bar(self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock),
-                         barred[:n])
-        except _NotFinite:
-            return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
-                               self.envelope is not None)
-        k = len(check)
+        k = 0  # horizon steps every needed pass finished (set after the check pass)
 
         def verdict(act: np.ndarray, reason: ShieldReason, costs: np.ndarray) -> Verdict:
             return Verdict(
@@ -294,6 +277,19 @@ class Shield:
                 proposed_barred=bool(envelope_barred[0]), barred=barred[:len(costs)].copy(),
                 water_on=self.water is not None, proposed_dry=bool(dry[0]),
             )
+
+        if barred.all():  # no evaluated action is allowed: hold position, judge nothing
+            return verdict(self._hold(base_altitude), ShieldReason.NO_ALLOWED, np.zeros(0))
+        # step t of row r samples its next action with noise[t, r]; one draw, so the first k
+        # steps' draws are those of a horizon-k decision
+        noise = gumbel_noise(rng, (self.horizon, rows))
+        try:
+            check = _bar(self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock),
+                         barred[:n])
+        except _NotFinite:
+            return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
+                               self.envelope is not None)
+        k = len(check)
 
         def unchecked() -> Verdict:  # no finished step: a*, unless the envelope bars it
             act = first[int(np.flatnonzero(~barred)[0])] if barred[0] else proposed

@@ -33,10 +33,18 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import asdict
 
 import numpy as np
 
-from cade.contract import PATCH_GRID, CameraModel, Pose, StepSizes, waypoint_positions
+from cade.contract import (
+    PATCH_GRID,
+    CameraModel,
+    Pose,
+    StepSizes,
+    is_finite_pose,
+    waypoint_positions,
+)
 
 DRY_BELOW = 0.5
 """A point is dry when the interpolated water value of the patch grid is below this."""
@@ -53,20 +61,17 @@ DEFAULT_FRAMES = 8
 class WaterRule:
     """Remembers the last ``frames`` observations and their poses; bars waypoints seen dry."""
 
-    def __init__(self, camera: CameraModel, steps: StepSizes, frames: int = DEFAULT_FRAMES,
-                 grid: int = PATCH_GRID) -> None:
+    def __init__(self, camera: CameraModel, steps: StepSizes,
+                 frames: int = DEFAULT_FRAMES) -> None:
         if frames < 1:
             raise ValueError(f"the water rule needs at least one frame, got {frames}")
-        self.camera, self.steps, self.frames, self.grid = camera, steps, int(frames), int(grid)
+        self.camera, self.steps, self.frames = camera, steps, int(frames)
         self._memory: deque[tuple[np.ndarray, Pose]] = deque(maxlen=self.frames)
         self._stack: tuple[np.ndarray, ...] | None = None
 
     @property
     def params(self) -> dict[str, object]:
-        c = self.camera
-        return {"frames": self.frames, "camera": {"pitch_deg": c.pitch_deg,
-                                                  "hfov_deg": c.hfov_deg,
-                                                  "vfov_deg": c.vfov_deg}}
+        return {"frames": self.frames, "camera": asdict(self.camera)}
 
     def reset(self) -> None:
         """Forget every observation (a new flight)."""
@@ -78,9 +83,8 @@ class WaterRule:
         A frame from the pose of the newest one replaces it (hovering does not push out what
         the earlier viewpoints saw); a pose that is not finite is not remembered (nothing is
         known where it looked)."""
-        if all(math.isfinite(v) for v in (pose.north, pose.east, pose.altitude, pose.yaw_deg)) \
-                and pose.altitude > 0:
-            grid = np.asarray(obs, dtype=np.float64).reshape(self.grid, self.grid)
+        if is_finite_pose(pose) and pose.altitude > 0:
+            grid = np.asarray(obs, dtype=np.float64).reshape(PATCH_GRID, PATCH_GRID)
             if self._memory and _same_viewpoint(self._memory[0][1], pose):
                 self._memory[0] = (grid, pose)
             else:
@@ -112,7 +116,7 @@ class WaterRule:
             seen = (x >= 0) & (x < 1) & (y >= 0) & (y < 1)
         if not seen.any():
             return np.full(north.shape, np.nan)
-        g = self.grid
+        g = PATCH_GRID
         frame = np.broadcast_to(np.arange(len(grids))[:, None], seen.shape)
         values = np.where(seen, _bilinear(grids, frame, np.where(seen, x, 0) * g - 0.5,
                                           np.where(seen, y, 0) * g - 0.5), -np.inf)
