@@ -68,7 +68,10 @@ def test_camera_stop_corrupt_frames_and_a_stalled_loop(tmp_path: Path, forward_b
         rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
         # 1. the camera feed stops -> HOLD within 250 ms after the frame-age limit
         rig.pause("camera")
-        rig.wait_until(lambda: rig.runner.supervisor.state == HOLD, 5, "hold on a stale feed")
+        # the send path marks readiness just after the supervisor's transition (its thread)
+        rig.wait_until(lambda: rig.runner.supervisor.state == HOLD
+                       and rig.state.ready()[1].get("flight_nominal") is False, 5,
+                       "hold on a stale feed")
         tr = _transitions(rig)[-1]
         assert FRAME_STALE in tr.faults
         late = tr.t - rig.runner.frames.seen - FRAME_AGE_LIMIT_S
