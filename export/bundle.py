@@ -89,10 +89,10 @@ def export_policy_step(net: CADENetwork, obs: torch.Tensor, prev_action: torch.T
     b_in + r (W_hn h + b_hn))``, ``h' = n + z (h − n)``) on the module's own weights, so the
     graph is two matrix products and the gates (the ONNX ``GRU`` op brings layout transposes
     and squeezes: ~5 % of an imagined step). The parity check holds it to ``policy_step``."""
-    gru = net.gru
+    w = net.gru.get_parameter
     x = torch.cat([obs, prev_action], dim=-1)
-    i_r, i_z, i_n = torch.split(x @ gru.weight_ih_l0.T + gru.bias_ih_l0, net.hidden, dim=1)
-    h_r, h_z, h_n = torch.split(h @ gru.weight_hh_l0.T + gru.bias_hh_l0, net.hidden, dim=1)
+    i_r, i_z, i_n = torch.split(x @ w("weight_ih_l0").T + w("bias_ih_l0"), net.hidden, dim=1)
+    h_r, h_z, h_n = torch.split(h @ w("weight_hh_l0").T + w("bias_hh_l0"), net.hidden, dim=1)
     r = torch.sigmoid(i_r + h_r)
     z = torch.sigmoid(i_z + h_z)
     n = torch.tanh(i_n + r * h_n)
@@ -329,7 +329,8 @@ def export_onnx(module: nn.Module, model: str, example: dict[str, torch.Tensor],
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
             module.eval(), tuple(example[n] for n in inputs),
-            path if isinstance(path, io.BytesIO) else str(path),
+            # torch's stub omits the file-like objects it accepts
+            path if isinstance(path, io.BytesIO) else str(path),  # type: ignore[arg-type]
             input_names=inputs, output_names=outputs,
             dynamic_axes={n: {0: sig.B} for n in inputs + outputs}, opset_version=OPSET,
             dynamo=False,
@@ -583,7 +584,8 @@ def export_bundle(
         files["segmenter.onnx"] = out / "segmenter.onnx"
         recorded.update(seg_recorded)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **recorded, **expected)
+    # numpy's stub types **kwds against its keyword options (allow_pickle)
+    np.savez_compressed(buf, **recorded, **expected)  # type: ignore[arg-type]
     files[rb.CHECK_NAME] = buf.getvalue()
     manifest = mf.build_manifest(
         producer=mf.Producer(name=PRODUCER, version=_version()),
@@ -619,6 +621,7 @@ def _add_segmenter(src: SegmenterSource, out: Path
             recorded = {"segmenter/rgb": rgb,
                         "segmenter/water_prob": model(torch.from_numpy(rgb)).numpy()}
     else:
+        assert src.onnx is not None  # exactly one of the two (checked above)
         path = Path(src.onnx)
         if not path.is_file():
             raise ValueError(f"segmenter ONNX {path} does not exist")
@@ -687,7 +690,7 @@ def set_water_rule(bundle_dir: str | Path, frames: int | None) -> Path:
     return out
 
 
-def _bundle_segmenter(path: Path) -> tuple[rb.SegmenterSpec, dict[str, np.ndarray], bytes]:
+def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarray], bytes]:
     """Another bundle's segmenter: its manifest section, recorded check entries and ONNX."""
     src = rb.load_bundle(path)
     if not src.has_segmenter or src.manifest.segmenter is None:

@@ -78,7 +78,7 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
             parser.add_argument(flag, type=_comma_list(typing.get_args(typ)[0]),
                                 default=default, metavar=f.name.upper(),
                                 help=docs.get(f.name, "") + " (comma list; default: "
-                                + ",".join(f"{x:g}" for x in default) + ")")
+                                + ",".join(f"{x:g}" for x in default or ()) + ")")
         else:
             parser.add_argument(flag, type=typ, default=default, metavar=f.name.upper(),
                                 help=docs.get(f.name, "") + " (default: %(default)s)")

@@ -46,7 +46,6 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -200,6 +199,14 @@ def redraw(action: np.ndarray, altitude: float, envelope: AltitudeEnvelope, step
     return allowed[int(rng.integers(len(allowed)))].copy(), True
 
 
+@dataclass(frozen=True)
+class GreedyStep:
+    """One step of :class:`GreedyTorchPolicy`."""
+
+    action: np.ndarray
+    h_next: torch.Tensor
+
+
 class GreedyTorchPolicy:
     """The network's greedy policy with the runtime policy's ``step`` signature (``action``,
     ``h_next``), for :func:`cade.export.safety_bench.leads_to_violation`."""
@@ -209,12 +216,11 @@ class GreedyTorchPolicy:
 
     @torch.no_grad()
     def step(self, obs: np.ndarray, prev_action: np.ndarray, h: torch.Tensor,
-             rng: np.random.Generator | None = None) -> SimpleNamespace:
+             rng: np.random.Generator | None = None) -> GreedyStep:
         o = torch.from_numpy(np.asarray(obs, np.float32)).view(1, -1)
         prev = torch.from_numpy(self.spec.encode(np.asarray(prev_action)[None])).float()
         logits, h_next = self.net.policy_step(o, prev, h)
-        return SimpleNamespace(action=greedy_actions(logits, self.spec.nvec)[0].numpy(),
-                               h_next=h_next)
+        return GreedyStep(greedy_actions(logits, self.spec.nvec)[0].numpy(), h_next)
 
 
 class _Explorer:

@@ -151,9 +151,11 @@ def collect(args: DefaultBundleArgs) -> Demos:
     returns, costs = [], []
     for _ in progress(range(args.episodes), desc="demonstrations", unit="episode"):
         obs, _ = env.reset()
+        assert env.world is not None
         follower = RiverFollower(env.world, env.step_sizes, args.cruise_altitude_m)
         prev, ret, first = np.array(NOOP), 0.0, True
         while True:
+            assert env.pose is not None
             expert = follower.act(env.pose)
             executed = expert
             if rng.random() < args.explore:
@@ -190,9 +192,10 @@ def clone(d: Demos, args: DefaultBundleArgs) -> tuple[CADENetwork, dict[str, flo
     g = torch.Generator().manual_seed(args.seed)
     net = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC)
     policy_params = [*net.gru.parameters(), *net.actor.parameters()]
-    opt = torch.optim.Adam([
+    groups: list[dict[str, Any]] = [
         {"params": policy_params}, {"params": net.sdm.parameters()},
-        {"params": net.cost_estimator.parameters()}], lr=args.lr)
+        {"params": net.cost_estimator.parameters()}]
+    opt = torch.optim.Adam(groups, lr=args.lr)
     obs, nxt = torch.from_numpy(d.obs), torch.from_numpy(d.next_obs)
     prev_oh = torch.from_numpy(one_hot(d.prev))
     exe_oh = torch.from_numpy(one_hot(d.executed))

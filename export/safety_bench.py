@@ -51,7 +51,7 @@ import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -174,8 +174,26 @@ class EpsilonPolicy:
         return s
 
 
-def leads_to_violation(env: RiverFollowEnv, policy: Policy, action: np.ndarray,
-                       h: np.ndarray, k: int) -> bool:
+class JudgeStep(Protocol):
+    """What a judge's step gives: its action and GRU state."""
+
+    @property
+    def action(self) -> np.ndarray: ...
+
+    @property
+    def h_next(self) -> Any: ...
+
+
+class Judge(Protocol):
+    """A greedy pilot :func:`leads_to_violation` re-simulates with: the runtime's
+    :class:`cade.runtime.models.Policy`, or training's network
+    (:class:`cade.export.cost_model.GreedyTorchPolicy`); ``h`` is its own GRU state type."""
+
+    def step(self, obs: np.ndarray, prev_action: np.ndarray, h: Any) -> JudgeStep: ...
+
+
+def leads_to_violation(env: RiverFollowEnv, policy: Judge, action: np.ndarray,
+                       h: Any, k: int) -> bool:
     """Would ``action`` and then ``k - 1`` greedy steps of ``policy`` (GRU state ``h`` after
     the current observation) end in a violation? Re-simulated on a deep copy of ``env`` (its
     river cache shared, the rivers do not change); ``env`` itself is untouched."""

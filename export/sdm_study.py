@@ -195,16 +195,15 @@ def load_or_collect(args: Args) -> tuple[RiverDataset, RiverDataset]:
         print(f"reusing the dataset under {out}")
         return RiverDataset.load(paths["train"]), RiverDataset.load(paths["test"])
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(
-        difficulty=args.difficulty,
-        max_episode_steps=args.max_episode_steps,
-        random_action_prob=args.random_action_prob,
-        min_episode_transitions=args.horizon,
-    )
-    train = collect_dataset(args.train_transitions, seed=args.seed, desc="train data", **common)
-    test = collect_dataset(
-        args.test_transitions, seed=args.seed + 1_000_000, desc="test data", **common
-    )
+
+    def collect(n_transitions: int, seed: int, desc: str) -> RiverDataset:
+        return collect_dataset(
+            n_transitions, seed=seed, desc=desc, difficulty=args.difficulty,
+            max_episode_steps=args.max_episode_steps, random_action_prob=args.random_action_prob,
+            min_episode_transitions=args.horizon)
+
+    train = collect(args.train_transitions, args.seed, "train data")
+    test = collect(args.test_transitions, args.seed + 1_000_000, "test data")
     train.save(paths["train"])
     test.save(paths["test"])
     spec_path.write_text(json.dumps(spec, indent=2))

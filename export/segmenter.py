@@ -112,6 +112,9 @@ class TinyUNet(nn.Module):
     """Encoder 128 -> 64 -> 32 -> 16 -> 8 pixels (``w, 2w, 3w, 4w`` channels) with global
     context at 8x8, decoder back to 32 with skips, a 64x64 skip logit, bilinear upsampling."""
 
+    rows: torch.Tensor
+    """Buffer: the row coordinate channel ``[1,1,128,128]`` in [-1, 1]."""
+
     def __init__(self, width: int = 16) -> None:
         super().__init__()
         if width < 1:

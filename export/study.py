@@ -128,7 +128,7 @@ def random_baseline(world_name: str, levels: list[str], episodes: int) -> dict[s
             while True:
                 a = np.array([rng.integers(n) for n in spec.nvec])
                 _, r, term, trunc, info = env.step(spec.env_action(a))
-                ret += r
+                ret += float(r)
                 cost += info.get("cost", 0.0)
                 if term or trunc:
                     break

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The README's test command: bootstrap .venv with every extra, lint (ruff, with the complexity
-# limit C901 15), type-check (mypy over cade/, runtime/, shield/, server/, sim/: scripts/typecheck.py),
+# limit C901 15), type-check (mypy over cade/, runtime/, shield/, server/, sim/, export/:
+# scripts/typecheck.py),
 # then run the default test set.
 # Extra arguments go to pytest (e.g. scripts/test.sh -m slow).
 #

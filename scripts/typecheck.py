@@ -1,5 +1,6 @@
-"""mypy over the torch-free product: ``cade/`` (contract, entry points), ``runtime/``,
-``shield/``, ``server/`` and ``sim/`` (settings: pyproject's ``[tool.mypy]``).
+"""mypy over every package: the torch-free product, ``cade/`` (contract, entry points),
+``runtime/``, ``shield/``, ``server/`` and ``sim/``, and the training code, ``export/``
+(settings: pyproject's ``[tool.mypy]``).
 
 The folders are mapped into the ``cade`` package by pyproject's ``package-dir``, which mypy
 cannot follow through an editable install; so this script lays a tree of symbolic links
@@ -19,9 +20,8 @@ from pathlib import Path
 from mypy import api
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECKED = ("cade", "cade.runtime", "cade.shield", "cade.server", "cade.sim")
-"""Packages checked (``cade`` includes ``cade.cli``); ``cade.export`` (the torch training
-code) is imported, not checked."""
+CHECKED = ("cade", "cade.runtime", "cade.shield", "cade.server", "cade.sim", "cade.export")
+"""Packages checked (``cade`` includes ``cade.cli``)."""
 
 
 def link_tree(tree: Path) -> dict[str, Path]:

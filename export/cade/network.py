@@ -33,6 +33,9 @@ Checkpoints (``cade-checkpoint/1``): :func:`save_checkpoint` / :func:`load_check
 
 from __future__ import annotations
 
+import functools
+import operator
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +78,7 @@ def split_log_softmax(logits: torch.Tensor, nvec: tuple[int, ...]) -> list[torch
 def log_prob(logits: torch.Tensor, actions: torch.Tensor, nvec: tuple[int, ...]) -> torch.Tensor:
     """Log-probability of multi-discrete ``actions (..., n_axes)``: sum over axes."""
     logps = split_log_softmax(logits, nvec)
-    return sum(
+    return _sum(
         lp.gather(-1, actions[..., i : i + 1].long()).squeeze(-1) for i, lp in enumerate(logps)
     )
 
@@ -85,7 +88,12 @@ def kl_divergence(
 ) -> torch.Tensor:
     """``KL(p || q)`` of two factorised categorical policies, summed over axes."""
     lps, lqs = split_log_softmax(logits_p, nvec), split_log_softmax(logits_q, nvec)
-    return sum((lp.exp() * (lp - lq)).sum(-1) for lp, lq in zip(lps, lqs, strict=True))
+    return _sum((lp.exp() * (lp - lq)).sum(-1) for lp, lq in zip(lps, lqs, strict=True))
+
+
+def _sum(terms: Iterable[torch.Tensor]) -> torch.Tensor:
+    """The sum of the per-axis terms, left to right (what ``sum()`` gives, typed)."""
+    return functools.reduce(operator.add, terms)
 
 
 def sample_actions(
@@ -120,6 +128,11 @@ def jaccard_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 class CADENetwork(nn.Module):
     """GRU actor + reward head + cost estimator + SDM (docs/training.md "The paper's methods")."""
 
+    corners: torch.Tensor
+    """Buffer: the grid's corner cells ``[4, 2]`` (x, y), the SDM's unit quad."""
+    fill_value: torch.Tensor
+    """Buffer: ``[SDM_FILL_VALUE]``, the warp's fill."""
+
     def __init__(
         self,
         obs_shape: tuple[int, int],
@@ -149,8 +162,10 @@ class CADENetwork(nn.Module):
         self.reward_head = _mlp(self.hidden + self.act_dim, 1, self.hidden, nn.ReLU)
         self.cost_estimator = _mlp(self.obs_dim, 1, self.hidden, nn.ReLU)
         self.sdm = _mlp(self.obs_dim + self.act_dim, 8, self.hidden, nn.Tanh)
-        nn.init.zeros_(self.sdm[-1].weight)
-        nn.init.zeros_(self.sdm[-1].bias)
+        last = self.sdm[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
         rows, cols = self.obs_shape
         corners = [[0.0, 0.0], [cols - 1.0, 0.0], [cols - 1.0, rows - 1.0], [0.0, rows - 1.0]]
         self.register_buffer("corners", torch.tensor(corners), persistent=False)

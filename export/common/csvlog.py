@@ -19,10 +19,9 @@ class CSVLogger:
 
     def log(self, row: dict[str, Any]) -> None:
         new = self.fields is None
-        if new:
-            self.fields = list(row)
+        fields = self.fields = list(row) if self.fields is None else self.fields
         with self.path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(row)

@@ -157,10 +157,13 @@ def collect_dataset(
     with progress(total=n_transitions, desc=desc, leave=False) as bar:
         while stored < n_transitions:
             o, info = env.reset()
+            assert env.world is not None
             follower = RiverFollower(env.world, env.step_sizes)
-            ep_frames, ep_obs, ep_actions = [_frame(env)], [o], []
+            ep_frames, ep_obs = [_frame(env)], [o]
+            ep_actions: list[np.ndarray] = []
             done = False
             while not done and len(ep_actions) < n_transitions - stored:
+                assert env.pose is not None
                 a = behaviour_action(follower.act(env.pose), random_action_prob, rng)
                 o, _, terminated, truncated, info = env.step(a)
                 ep_actions.append(a)
@@ -188,5 +191,6 @@ def collect_dataset(
 
 def _frame(env: RiverFollowEnv) -> np.ndarray:
     """The env's current 128x128 RGB render and water mask as a ``[4,128,128]`` uint8."""
+    assert env.world is not None and env.pose is not None and env.mask is not None  # reset
     rgb = env.camera.render_rgb(env.world, env.pose, env.mask.shape[1], env.mask.shape[0])
     return np.concatenate([rgb.transpose(2, 0, 1), env.mask[None].astype(np.uint8) * 255])
