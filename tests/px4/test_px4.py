@@ -51,10 +51,24 @@ def modes(px4: Px4) -> Iterator[ModeWatcher]:
         w.close()
 
 
+_FLIGHTS: list[Flight] = []
+"""The flights the running test started (:func:`_stop_flights` stops what is left of them)."""
+
+
+@pytest.fixture(autouse=True)
+def _stop_flights() -> Iterator[None]:
+    """A test that fails before :meth:`Flight.finish` would leave its camera and runtime
+    running, loading the machine for the tests after it: stop them at teardown."""
+    yield
+    while _FLIGHTS:
+        _FLIGHTS.pop().stop()
+
+
 class Flight:
     """``cade-sim camera`` on PX4's GCS link and ``cade-runtime`` on its offboard link."""
 
     def __init__(self, tmp: Path, px4: Px4, *runtime_args: str) -> None:
+        _FLIGHTS.append(self)
         self.out = tmp / "live"
         self.px4 = px4
         zport = free_tcp_port()
@@ -103,6 +117,13 @@ class Flight:
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())
+
+    def stop(self) -> None:
+        """Kill whichever of the runtime and the camera still runs."""
+        for proc in (self.runtime, self.camera):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
 
 
 def _wait(pred: Any, timeout: float, what: str) -> None:
