@@ -204,11 +204,11 @@ class Shield:
         """A shield with the validated parameters of a bundle (or of training); ``steps``
         (the bundle's step sizes) is needed when the parameters hold an altitude envelope or
         a water rule."""
-        w = params.water_rule
-        if w is not None and steps is None:
-            raise ValueError("a water rule needs the step sizes (the waypoint rule)")
-        water = None if w is None or steps is None else WaterRule(w.camera.model, steps,
-                                                                  w.frames)
+        w, water = params.water_rule, None
+        if w is not None:
+            if steps is None:
+                raise ValueError("a water rule needs the step sizes (the waypoint rule)")
+            water = WaterRule(w.camera.model, steps, w.frames)
         return cls(models, horizon=params.horizon, samples=params.samples,
                    threshold=params.threshold, discount=params.discount, mode=params.mode,
                    revert_noop=params.revert_noop, deadline_s=deadline_s,

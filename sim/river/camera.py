@@ -33,13 +33,6 @@ from cade.contract import (
 )
 from cade.sim.river.world import BANK, RASTER_RES_M, WATER, Bridge, RiverWorld
 
-DEFAULT_PITCH_DEG = DEFAULT_CAMERA_PITCH_DEG
-"""Camera pitch below the horizontal (the contract's camera model)."""
-DEFAULT_HFOV_DEG = DEFAULT_CAMERA_HFOV_DEG
-"""Horizontal field of view."""
-DEFAULT_VFOV_DEG = DEFAULT_CAMERA_VFOV_DEG
-"""Vertical field of view (67.4°: a 3:2 image with the default horizontal FOV)."""
-
 HAZE_DISTANCE_M = 350.0
 """Distance at which the RGB render is blended 63 % of the way to the haze colour."""
 SKY_HORIZON_RGB = (205, 218, 230)
@@ -126,11 +119,11 @@ class Camera:
     Frozen: the per-size ray and shading tables it caches stay valid.
     """
 
-    pitch_deg: float = DEFAULT_PITCH_DEG
+    pitch_deg: float = DEFAULT_CAMERA_PITCH_DEG
     """Pitch below the horizontal (degrees)."""
-    hfov_deg: float = DEFAULT_HFOV_DEG
+    hfov_deg: float = DEFAULT_CAMERA_HFOV_DEG
     """Horizontal field of view (degrees)."""
-    vfov_deg: float = DEFAULT_VFOV_DEG
+    vfov_deg: float = DEFAULT_CAMERA_VFOV_DEG
     """Vertical field of view (degrees)."""
     _cache: dict[tuple[int, int], _Rays] = field(
         default_factory=dict, init=False, repr=False, compare=False
