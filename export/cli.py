@@ -4,8 +4,8 @@ Sub-commands::
 
     cade-export bundle CHECKPOINT --out DIR [--segmenter SEG.onnx | --segmenter-checkpoint
                        SEG.pt] [--archive] [--interim-note TEXT] [shield options]
-    cade-export segmenter [--out runs/segmenter] [--data DIR --split FILE] [--init SEG.pt]
-                          [training options]
+    cade-export segmenter [--out runs/segmenter] [--data DIR --split FILE]
+                          [--init SEG.pt | SEG.onnx | BUNDLE] [training options]
     cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx |
                               --from-bundle OTHER)
     cade-export set-water-rule BUNDLE (--frames N | --off)

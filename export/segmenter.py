@@ -74,7 +74,11 @@ class SegmenterArgs:
     real_fraction: float = 0.5
     """Fraction of each batch drawn from ``data`` (the rest from the renders)."""
     init: str | None = None
-    """Checkpoint (``segmenter.pt``) to start from: fine-tuning a render-trained segmenter."""
+    """Segmenter to start from: a checkpoint (``segmenter.pt``), an exported
+    ``segmenter.onnx`` (its ``metrics.json`` sibling, if any, says what it was trained on) or a
+    bundle directory (its segmenter and the manifest's ``segmenter.trained_on``): fine-tuning
+    a render-trained segmenter, or the shipped one on your own flights. An ONNX start trains
+    with its BatchNorm frozen (:func:`load_onnx`)."""
     steps: int = 3000
     """Optimiser steps."""
     batch_size: int = 24
@@ -115,11 +119,13 @@ class TinyUNet(nn.Module):
     rows: torch.Tensor
     """Buffer: the row coordinate channel ``[1,1,128,128]`` in [-1, 1]."""
 
-    def __init__(self, width: int = 16) -> None:
+    def __init__(self, width: int = 16, frozen_bn: bool = False) -> None:
         super().__init__()
         if width < 1:
             raise ValueError(f"width must be >= 1, got {width}")
         self.width = width
+        self.frozen_bn = frozen_bn
+        """BatchNorm stays in eval mode in training (see :meth:`train`)."""
         w = width
         self.register_buffer(
             "rows", torch.linspace(-1.0, 1.0, MASK_SIZE).view(1, 1, MASK_SIZE, 1)
@@ -154,6 +160,19 @@ class TinyUNet(nn.Module):
         """``rgb[B,3,128,128]`` in [0, 1] -> water probability ``[B,1,128,128]``."""
         return torch.sigmoid(self.logits(rgb))
 
+    def train(self, mode: bool = True) -> TinyUNet:
+        """Training mode; with ``frozen_bn`` the BatchNorm layers stay in eval mode (they
+        normalise with their stored statistics and only their scale and shift train). A
+        segmenter recovered from its ONNX export (:func:`load_onnx`) needs it: the export
+        folded BatchNorm into the convolutions, so its statistics are the identity and batch
+        statistics would change what the network computes."""
+        super().train(mode)
+        if self.frozen_bn:
+            for m in self.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
+        return self
+
 
 WIDEN_SEGMENTS = {"dec3.0.weight": (4, 3), "dec2.0.weight": (2, 2)}
 """Input channels of the decoder convolutions as concatenated blocks (in multiples of the
@@ -182,7 +201,7 @@ def widen(model: TinyUNet, width: int, seed: int = 0) -> TinyUNet:
     if width < model.width:
         raise ValueError(f"cannot narrow a width-{model.width} segmenter to {width}")
     torch.manual_seed(seed)
-    wide = TinyUNet(width)
+    wide = TinyUNet(width, model.frozen_bn)
     old_state, new_state = model.state_dict(), wide.state_dict()
     for name, old in old_state.items():
         new = new_state[name]
@@ -386,7 +405,7 @@ class _Data:
     trained_on: dict[str, Any]
 
 
-def _load_data(args: SegmenterArgs, out: Path) -> _Data:
+def _load_data(args: SegmenterArgs, out: Path, init: Init | None) -> _Data:
     renders = heldout = real = real_test = None
     trained_on: dict[str, Any] = {}
     if args.renders > 0:
@@ -419,10 +438,11 @@ def _load_data(args: SegmenterArgs, out: Path) -> _Data:
                               "terms": args.data_terms or "not stated"}
     if renders is None and real is None:
         raise ValueError("nothing to train on: give --renders > 0 or --data DIR")
-    if args.init:
-        _, init_metrics = load_checkpoint(args.init)
-        before = init_metrics.get("trained_on") or {}
-        trained_on = {**before, **trained_on, "init": Path(args.init).name}
+    if init is not None:
+        before = init.trained_on
+        trained_on = {**before, **trained_on, "init": init.name}
+        if init.model.frozen_bn:
+            trained_on["batchnorm"] = "frozen"
         for key in ("renders", "real"):  # what the init saw, when this run trains on other
             if key in before and key in trained_on and before[key] != trained_on[key]:
                 trained_on[f"{key}_before"] = before[key]
@@ -452,10 +472,11 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    d = _load_data(args, out)
+    init = load_init(args.init) if args.init else None
+    d = _load_data(args, out, init)
     t_data = time.perf_counter() - t0
-    if args.init:
-        model, _ = load_checkpoint(args.init)
+    if init is not None:
+        model = init.model
         if args.width is not None and args.width != model.width:
             d.trained_on["widened_from_width"] = model.width
             model = widen(model, args.width, args.seed)
@@ -517,8 +538,8 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
 
 def save_checkpoint(model: TinyUNet, metrics: dict, path: str | Path) -> None:
     tmp = Path(path).with_suffix(".tmp")
-    torch.save({"arch": ARCH, "width": model.width, "state_dict": model.state_dict(),
-                "metrics": metrics}, tmp)
+    torch.save({"arch": ARCH, "width": model.width, "frozen_bn": model.frozen_bn,
+                "state_dict": model.state_dict(), "metrics": metrics}, tmp)
     tmp.replace(path)
 
 
@@ -533,9 +554,123 @@ def load_checkpoint(path: str | Path) -> tuple[TinyUNet, dict]:
     if ck.get("arch") != ARCH:
         raise ValueError(f"{path}: segmenter checkpoint of architecture {ck.get('arch')!r}, "
                          f"this version reads {ARCH!r} (retrain with cade-export segmenter)")
-    model = TinyUNet(int(ck["width"]))
+    model = TinyUNet(int(ck["width"]), bool(ck.get("frozen_bn", False)))
     model.load_state_dict(ck["state_dict"])
     return model.eval(), dict(ck.get("metrics", {}))
+
+
+ONNX_PARITY = 1e-4
+"""Largest difference of water probability between a recovered segmenter and its ONNX file."""
+
+
+def load_onnx(path: str | Path) -> TinyUNet:
+    """A ``segmenter.onnx`` written by :func:`export_onnx` back as a ``TinyUNet`` (eval mode,
+    ``frozen_bn``), so that a bundle's segmenter can be fine-tuned without its checkpoint.
+
+    The export folded every BatchNorm into the convolution before it: each convolution (found
+    by the module path in its node name) gets the folded weight and bias, its BatchNorm the
+    identity. ``ValueError`` when the file is not such an export: checked by running the
+    recovered network and the file (onnxruntime) on one test batch."""
+    import onnx
+    from onnx import numpy_helper
+
+    from cade.runtime.bundle import make_session
+
+    path = Path(path)
+    try:
+        graph = onnx.load(str(path)).graph
+    except Exception as e:  # noqa: BLE001 - any parse failure is "not a segmenter"
+        raise ValueError(f"{path}: cannot read as ONNX: {e}") from None
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for node in graph.node:  # repeated tensors are written once, the others as aliases
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+            weights[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+        elif node.op_type == "Identity" and node.input[0] in weights:
+            weights[node.output[0]] = weights[node.input[0]]
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    first = weights.get(convs[0].input[1]) if convs else None
+    if first is None or first.ndim != 4:
+        raise ValueError(f"{path}: not a TinyUNet segmenter export (no convolution weights)")
+    model = TinyUNet(int(first.shape[0]), frozen_bn=True)
+    modules = dict(model.named_modules())
+    done: set[str] = set()
+    with torch.no_grad():
+        for node in convs:
+            name = node.name.strip("/").split("/")[-2] if node.name.count("/") >= 2 else ""
+            conv = modules.get(name)
+            w = weights.get(node.input[1])
+            b = weights.get(node.input[2]) if len(node.input) > 2 else None
+            if not isinstance(conv, nn.Conv2d) or w is None or b is None \
+                    or tuple(w.shape) != tuple(conv.weight.shape):
+                raise ValueError(f"{path}: not a width-{model.width} TinyUNet segmenter export "
+                                 f"(convolution {node.name!r})")
+            conv.weight.copy_(torch.from_numpy(w.copy()))
+            parent, _, index = name.rpartition(".")
+            bn = modules.get(f"{parent}.{int(index) + 1}") if index.isdigit() else None
+            if isinstance(bn, nn.BatchNorm2d):  # conv-BN-ReLU: BN becomes the identity
+                bn.weight.fill_(1.0)
+                bn.bias.copy_(torch.from_numpy(b.copy()))
+                assert bn.running_mean is not None and bn.running_var is not None
+                bn.running_mean.zero_()
+                bn.running_var.fill_(1.0 - bn.eps)  # (x - 0) / sqrt(var + eps) = x
+            else:
+                assert conv.bias is not None  # the convolutions without BatchNorm have bias
+                conv.bias.copy_(torch.from_numpy(b.copy()))
+            done.add(name)
+    expected = {n for n, m in modules.items() if isinstance(m, nn.Conv2d)}
+    if done != expected:
+        raise ValueError(f"{path}: not a TinyUNet segmenter export (convolutions "
+                         f"{sorted(expected - done)} missing)")
+    model.eval()
+    x = torch.rand(2, 3, MASK_SIZE, MASK_SIZE, generator=torch.Generator().manual_seed(0))
+    try:
+        got = make_session(path).run(None, {"rgb": x.numpy()})[0]
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
+        raise ValueError(f"{path}: cannot run it as a segmenter: {e}") from None
+    with torch.no_grad():
+        diff = float(np.max(np.abs(got - model(x).numpy())))
+    if not diff <= ONNX_PARITY:
+        raise ValueError(f"{path}: the recovered TinyUNet differs from the file by {diff:.2g} "
+                         f"(> {ONNX_PARITY}): not a TinyUNet segmenter export")
+    return model
+
+
+@dataclass
+class Init:
+    """The segmenter a run starts from (``--init``)."""
+
+    model: TinyUNet
+    trained_on: dict[str, Any]
+    """What it was trained on (recorded before this run's data in ``trained_on``)."""
+    name: str
+    """Recorded as ``trained_on.init``."""
+
+
+def load_init(path: str | Path) -> Init:
+    """``--init``: a ``segmenter.pt`` checkpoint, a ``segmenter.onnx`` (its ``metrics.json``
+    sibling, if any, says what it was trained on) or a bundle directory (checked like the
+    runtime loads it; its segmenter and the manifest's ``segmenter.trained_on``)."""
+    p = Path(path)
+    if p.is_dir():
+        from cade.runtime.bundle import BundleError, load_bundle
+
+        try:
+            bundle = load_bundle(p)
+        except BundleError as e:
+            raise ValueError(f"--init {p}: {e}") from None
+        if not bundle.has_segmenter or bundle.manifest.segmenter is None:
+            raise ValueError(f"--init {p}: the bundle has no segmenter")
+        return Init(load_onnx(p / "segmenter.onnx"),
+                    dict(bundle.manifest.segmenter.trained_on or {}),
+                    f"{p.name}/segmenter.onnx")
+    if not p.is_file():
+        raise ValueError(f"--init {p}: no such file or bundle directory")
+    if p.suffix == ".onnx":
+        mpath = p.with_name("metrics.json")
+        metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
+        return Init(load_onnx(p), dict(metrics.get("trained_on") or {}), p.name)
+    model, metrics = load_checkpoint(p)
+    return Init(model, dict(metrics.get("trained_on") or {}), p.name)
 
 
 def export_onnx(model: TinyUNet, path: str | Path) -> None:

@@ -49,6 +49,53 @@ def test_onnx_export_matches_torch_with_dynamic_batch(tmp_path: Path) -> None:
             assert np.max(np.abs(got - net(x).numpy())) < 1e-4
 
 
+def test_an_onnx_export_recovers_as_a_tinyunet_that_fine_tunes_with_frozen_batchnorm(
+        tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = seg.TinyUNet(6)
+    net.train()
+    net(torch.rand(4, 3, 128, 128))  # non-trivial BatchNorm statistics, folded by the export
+    net.eval()
+    seg.export_onnx(net, tmp_path / "segmenter.onnx")
+    back = seg.load_onnx(tmp_path / "segmenter.onnx")
+    assert back.width == 6 and back.frozen_bn and not back.training
+    x = torch.rand(3, 3, 128, 128)
+    with torch.no_grad():
+        ref = net(x)
+        assert float((back(x) - ref).abs().max()) < 1e-4
+        back.train()  # BatchNorm stays in eval mode: training mode computes the same
+        assert all(not m.training for m in back.modules() if isinstance(m, torch.nn.BatchNorm2d))
+        assert float((back(x) - ref).abs().max()) < 1e-4
+    opt = torch.optim.Adam(back.parameters(), lr=1e-2)
+    loss = seg.segmentation_loss(back.logits(x), (x[:, :1] > 0.5).float(), "bce-dice")
+    loss.backward()
+    opt.step()
+    with torch.no_grad():
+        assert float((back.eval()(x) - ref).abs().max()) > 1e-3  # it trains
+    # the flag survives a checkpoint and widening
+    seg.save_checkpoint(back, {}, tmp_path / "ft.pt")
+    again, _ = seg.load_checkpoint(tmp_path / "ft.pt")
+    assert again.frozen_bn and seg.widen(again, 8).frozen_bn
+    # a checkpoint of an ordinary run trains its BatchNorm as before
+    seg.save_checkpoint(net, {}, tmp_path / "plain.pt")
+    plain, _ = seg.load_checkpoint(tmp_path / "plain.pt")
+    assert not plain.frozen_bn and plain.train().enc1[0][1].training
+
+
+def test_load_onnx_refuses_what_is_not_a_segmenter_export(tmp_path: Path) -> None:
+    bundle = make_bundle(tmp_path / "b")
+    for name in ("policy.onnx", "segmenter.onnx"):  # a GRU; a 1x1-convolution stand-in
+        with pytest.raises(ValueError, match=name):
+            seg.load_onnx(bundle / name)
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="junk.onnx"):
+        seg.load_onnx(tmp_path / "junk.onnx")
+    with pytest.raises(ValueError, match="no segmenter"):
+        seg.load_init(make_bundle(tmp_path / "none", segmenter=False))
+    with pytest.raises(ValueError, match="no such file"):
+        seg.load_init(tmp_path / "missing.pt")
+
+
 def test_widen_keeps_the_function_and_trains_the_new_channels() -> None:
     torch.manual_seed(0)
     net = seg.TinyUNet(4)
@@ -291,3 +338,27 @@ def test_set_segmenter_records_provenance_and_moves_between_bundles(tmp_path: Pa
     loaded = load_bundle(b)
     assert loaded.has_segmenter and loaded.manifest.segmenter == spec
     assert (b / "segmenter.onnx").read_bytes() == (a / "segmenter.onnx").read_bytes()
+
+
+def test_cli_fine_tunes_a_bundles_segmenter_from_its_onnx_file(tmp_path: Path) -> None:
+    """A user with the shipped bundle and their own labelled flights: no checkpoint needed."""
+    from cade.export.bundle import SegmenterSource, replace_segmenter
+
+    seg.save_checkpoint(seg.TinyUNet(2).eval(), {"trained_on": {
+        "real": {"source": "the vendor's flights", "terms": "theirs"}}}, tmp_path / "seg.pt")
+    bundle = make_bundle(tmp_path / "bundle")
+    replace_segmenter(bundle, SegmenterSource(checkpoint=tmp_path / "seg.pt"))
+    _write_pairs(tmp_path / "data", 10, np.random.default_rng(2))
+    r = _cli("segmenter", "--out", str(tmp_path / "ft"), "--init", str(bundle), "--renders", "0",
+             "--steps", "2", "--batch-size", "4", "--data", str(tmp_path / "data"),
+             "--data-source", "my flights", "--data-terms", "mine")
+    assert r.returncode == 0, r.stderr[-2000:]
+    trained_on = json.loads((tmp_path / "ft" / "metrics.json").read_text())["trained_on"]
+    assert trained_on["init"] == "bundle/segmenter.onnx" and trained_on["batchnorm"] == "frozen"
+    assert trained_on["real"]["source"] == "my flights"
+    assert trained_on["real_before"]["source"] == "the vendor's flights"
+    model, _ = seg.load_checkpoint(tmp_path / "ft" / "segmenter.pt")
+    assert model.width == 2 and model.frozen_bn
+    r = _cli("segmenter", "--out", str(tmp_path / "x"), "--init", str(bundle / "policy.onnx"),
+             "--renders", "0", "--data", str(tmp_path / "data"))
+    assert r.returncode == 2 and "policy.onnx" in r.stderr and "Traceback" not in r.stderr
