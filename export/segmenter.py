@@ -483,6 +483,9 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
         model.train()
     else:
         model = TinyUNet(16 if args.width is None else args.width)
+    init_eval = _evaluate(model.eval(), d) if init is not None else {}
+    if init_eval:  # where fine-tuning starts, to compare the checkpoints with
+        log(f"step 0 eval {json.dumps(init_eval)}")
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, args.steps))
     g = torch.Generator().manual_seed(args.seed)
@@ -523,6 +526,7 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
     metrics = {
         "trained_on": d.trained_on,
         **metrics,
+        **({"init_eval": init_eval} if init_eval else {}),
         "final_loss": float(np.mean(losses[-args.log_every:])),
         "data_seconds": round(t_data, 1),
         "train_seconds": round(time.perf_counter() - t_train, 1),

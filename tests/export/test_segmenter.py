@@ -353,7 +353,10 @@ def test_cli_fine_tunes_a_bundles_segmenter_from_its_onnx_file(tmp_path: Path) -
              "--steps", "2", "--batch-size", "4", "--data", str(tmp_path / "data"),
              "--data-source", "my flights", "--data-terms", "mine")
     assert r.returncode == 0, r.stderr[-2000:]
-    trained_on = json.loads((tmp_path / "ft" / "metrics.json").read_text())["trained_on"]
+    metrics = json.loads((tmp_path / "ft" / "metrics.json").read_text())
+    trained_on = metrics["trained_on"]
+    assert metrics["init_eval"]["real_test"]["images"] == 2  # where it started, on the test stems
+    assert "step 0 eval" in (tmp_path / "ft" / "train.log").read_text()
     assert trained_on["init"] == "bundle/segmenter.onnx" and trained_on["batchnorm"] == "frozen"
     assert trained_on["real"]["source"] == "my flights"
     assert trained_on["real_before"]["source"] == "the vendor's flights"
