@@ -438,14 +438,12 @@ def _load_data(args: SegmenterArgs, out: Path, init: Init | None) -> _Data:
                               "terms": args.data_terms or "not stated"}
     if renders is None and real is None:
         raise ValueError("nothing to train on: give --renders > 0 or --data DIR")
-    if init is not None:
-        before = init.trained_on
-        trained_on = {**before, **trained_on, "init": init.name}
+    if init is not None:  # the whole history: what the init had been trained on, nested
+        trained_on["init"] = init.name
         if init.model.frozen_bn:
             trained_on["batchnorm"] = "frozen"
-        for key in ("renders", "real"):  # what the init saw, when this run trains on other
-            if key in before and key in trained_on and before[key] != trained_on[key]:
-                trained_on[f"{key}_before"] = before[key]
+        if init.trained_on:
+            trained_on["before"] = init.trained_on
     return _Data(renders, heldout, real, real_test, trained_on)
 
 

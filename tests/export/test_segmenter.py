@@ -295,6 +295,8 @@ def test_cli_trains_fine_tunes_and_the_bundle_records_the_real_data(tmp_path: Pa
     assert ft["trained_on"]["renders"]["frames"] == 6
     assert ft["trained_on"]["init"] == "segmenter.pt"
     assert ft["trained_on"]["real"]["split"] == "split.json"
+    assert ft["trained_on"]["before"]["real"]["source"] == "hand-made bands"
+    assert "renders" not in ft["trained_on"]["before"]  # the init saw real data only
     assert ft["heldout_renders"]["images"] == 4 and ft["real_test"]["images"] == 6
     model, saved = seg.load_checkpoint(tmp_path / "ft" / "segmenter.pt")
     assert model.width == 6 and ft["trained_on"]["widened_from_width"] == 4
@@ -359,9 +361,18 @@ def test_cli_fine_tunes_a_bundles_segmenter_from_its_onnx_file(tmp_path: Path) -
     assert "step 0 eval" in (tmp_path / "ft" / "train.log").read_text()
     assert trained_on["init"] == "bundle/segmenter.onnx" and trained_on["batchnorm"] == "frozen"
     assert trained_on["real"]["source"] == "my flights"
-    assert trained_on["real_before"]["source"] == "the vendor's flights"
+    assert trained_on["before"]["real"]["source"] == "the vendor's flights"
     model, _ = seg.load_checkpoint(tmp_path / "ft" / "segmenter.pt")
     assert model.width == 2 and model.frozen_bn
+    # fine-tuned again: the whole history stays, the vendor's data terms included
+    r = _cli("segmenter", "--out", str(tmp_path / "ft2"), "--init", str(tmp_path / "ft" /
+             "segmenter.pt"), "--renders", "0", "--steps", "1", "--batch-size", "4", "--data",
+             str(tmp_path / "data"), "--data-source", "more flights", "--data-terms", "mine")
+    assert r.returncode == 0, r.stderr[-2000:]
+    again = json.loads((tmp_path / "ft2" / "metrics.json").read_text())["trained_on"]
+    assert again["init"] == "segmenter.pt" and again["real"]["source"] == "more flights"
+    assert again["before"]["real"]["source"] == "my flights"
+    assert again["before"]["before"]["real"]["terms"] == "theirs"
     r = _cli("segmenter", "--out", str(tmp_path / "x"), "--init", str(bundle / "policy.onnx"),
              "--renders", "0", "--data", str(tmp_path / "data"))
     assert r.returncode == 2 and "policy.onnx" in r.stderr and "Traceback" not in r.stderr
