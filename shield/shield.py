@@ -23,11 +23,17 @@ keeps ``a*`` whatever τ, and it is never chosen while an allowed row exists. On
 step is judged: later imagined steps are the policy's samples and the envelope does not follow
 them (the product setting is H = 1). In ``"sampled"`` mode the candidates also hold ``a*``
 with each other vertical choice, so an allowed first action is always among them (in
-``"exhaustive"`` mode every action is). A barred ``a*`` is never executed: not by
-``revert_noop``, and not when the deadline leaves no step (then the first allowed row is, with
-no model). With an envelope, a missing or non-finite base altitude ends the decision with
-reason ``"no_altitude"`` (the runtime holds with a fault). The verdict says when the envelope
-decided: ``proposed_barred``, and ``barred`` per evaluated row.
+``"exhaustive"`` mode every action is). When the envelope bars ``a*`` (and the water rule does
+not), the replacement is the *closest safe* allowed row instead of rule 3's lowest-cost one:
+of the allowed rows with ``C ≤ τ``, the one whose first action changes the fewest axes of
+``a*`` (ties: the lowest cost, then the lowest index), so an altitude limit changes the
+vertical command and keeps the pilot's horizontal one where the learned rule judges that safe
+(with none ``≤ τ``, rule 3; the lowest-cost row was often the full hover, docs/results.md
+§8.3). A barred ``a*`` is never executed: not by ``revert_noop``, and not when the deadline
+leaves no step (then the first allowed row is, with no model). With an envelope, a missing or
+non-finite base altitude ends the decision with reason ``"no_altitude"`` (the runtime holds
+with a fault). The verdict says when the envelope decided: ``proposed_barred``, and
+``barred`` per evaluated row.
 
 Water rule (``water_rule``, off by default; :mod:`cade.shield.water`): a row whose first
 action's waypoint a remembered frame showed over dry ground is barred the same way (the
@@ -314,15 +320,31 @@ class Shield:
             if np.any((check_total <= self.threshold) & ~barred[:n]):
                 return verdict(proposed, ShieldReason.KEPT, check_total)
         total = np.concatenate([check_total, self._total(cand, k)])
-        pool = ~barred  # not all barred (decided above)
-        tied = pool & (total == total[pool].min())
-        is_proposed = np.all(first == proposed, axis=1)
-        if np.any(tied & is_proposed):
+        choice = self._choice(first, proposed, total, ~barred,  # not all barred (decided above)
+                              closest=bool(envelope_barred[0] and not dry[0]))
+        if choice is None:
             return verdict(proposed, ShieldReason.NO_SAFER, total)
-        chosen = first[int(np.flatnonzero(tied)[0])]
+        chosen = first[choice]
         if self.revert_noop and tuple(chosen) == NOOP and not barred[0]:
             return verdict(proposed, ShieldReason.REVERTED_NOOP, total)
         return verdict(chosen, ShieldReason.OVERRIDDEN, total)
+
+    def _choice(self, first: np.ndarray, proposed: np.ndarray, total: np.ndarray,
+                pool: np.ndarray, closest: bool) -> int | None:
+        """The row to execute among the allowed rows ``pool`` (rule 3), or None when ``a*``
+        itself is one of the lowest-cost ones (``no_safer``). With ``closest`` (the envelope
+        barred ``a*``): of the allowed rows with ``total ≤ τ``, the one whose first action
+        changes the fewest axes of ``a*`` (ties: the lowest total, then the lowest index);
+        rule 3 when none is."""
+        safe = np.flatnonzero(pool & (total <= self.threshold)) if closest else np.zeros(0, int)
+        if len(safe):
+            changed = (first[safe] != proposed).sum(axis=1)
+            nearest = safe[changed == changed.min()]
+            return int(nearest[np.argmin(total[nearest])])
+        tied = pool & (total == total[pool].min())
+        if np.any(tied & np.all(first == proposed, axis=1)):
+            return None
+        return int(np.flatnonzero(tied)[0])
 
     def _unjudged(self, base_altitude: float | None,
                   base_pose: Pose | None) -> ShieldReason | None:

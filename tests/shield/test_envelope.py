@@ -133,6 +133,35 @@ def test_the_learned_cost_still_picks_among_the_allowed_actions() -> None:
     np.testing.assert_array_equal(v.action, allowed_cheap)
 
 
+def test_the_envelope_replaces_a_barred_action_by_the_closest_safe_one() -> None:
+    """An altitude limit changes the altitude command: of the allowed actions the learned rule
+    judges safe (cost <= τ), the one that changes the fewest axes of a*, though the full hover
+    costs less; with no safe closer one, the next closest safe; with none safe, the cheapest."""
+    proposed = np.array([DOWN, 0, 0, 2])  # descend, turn left, forward, right: the floor bars it
+    table = np.full(81, 0.3)
+    table[action_code(np.array([1, 1, 1, 1]))] = 0.0  # the hover: the cheapest
+    table[action_code(np.array([UP, 0, 0, 2]))] = 0.2  # one axis changed, safe
+    table[action_code(np.array([HOLD, 0, 0, 2]))] = 0.1  # one axis changed, safe, cheaper
+    shield, f = _shield(table, threshold=0.5)
+    v = shield.certify(OBS, H0, proposed, f.logits, np.random.default_rng(0), base_altitude=1.0)
+    assert v.envelope_override
+    np.testing.assert_array_equal(v.action, [HOLD, 0, 0, 2])
+    # both one-axis changes judged unsafe: a safe two-axis change (yaw kept, lateral not)
+    table[:] = np.where(table == 0.0, 0.0, 0.9)  # every action unsafe but the hover
+    table[action_code(np.array([HOLD, 0, 0, 1]))] = 0.4
+    shield, f = _shield(table, threshold=0.5)
+    v = shield.certify(OBS, H0, proposed, f.logits, np.random.default_rng(0), base_altitude=1.0)
+    np.testing.assert_array_equal(v.action, [HOLD, 0, 0, 1])
+    # nothing allowed is judged safe: the cheapest allowed action (rule 3), not the closest
+    table = np.full(81, 0.9)
+    table[action_code(np.array([1, 1, 1, 1]))] = 0.6
+    table[action_code(np.array([HOLD, 0, 0, 2]))] = 0.7
+    shield, f = _shield(table, threshold=0.5)
+    v = shield.certify(OBS, H0, proposed, f.logits, np.random.default_rng(0), base_altitude=1.0)
+    np.testing.assert_array_equal(v.action, [1, 1, 1, 1])
+    assert v.reason == ShieldReason.OVERRIDDEN
+
+
 def test_a_barred_action_is_never_kept_whatever_the_threshold() -> None:
     shield, f = _shield(np.zeros(81), threshold=1.0)  # τ = 1 would keep a cost of exactly 1
     v = shield.certify(OBS, H0, _action(DOWN), f.logits, np.random.default_rng(0),
