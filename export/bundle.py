@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import io
 import itertools
-import json
 import math
 import tarfile
 import tempfile
@@ -627,8 +626,7 @@ def _add_segmenter(src: SegmenterSource, out: Path
             raise ValueError(f"segmenter ONNX {path} does not exist")
         data = path.read_bytes()
         (out / "segmenter.onnx").write_bytes(data)
-        mpath = path.with_name("metrics.json")
-        metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
+        metrics = seg.sibling_metrics(path)
     try:
         sig.check_signature("segmenter", rb.make_session(out / "segmenter.onnx"))
     except rb.BundleError as e:

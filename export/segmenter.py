@@ -478,10 +478,9 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
         if args.width is not None and args.width != model.width:
             d.trained_on["widened_from_width"] = model.width
             model = widen(model, args.width, args.seed)
-        model.train()
     else:
         model = TinyUNet(16 if args.width is None else args.width)
-    init_eval = _evaluate(model.eval(), d) if init is not None else {}
+    init_eval = _evaluate(model, d) if init is not None else {}
     if init_eval:  # where fine-tuning starts, to compare the checkpoints with
         log(f"step 0 eval {json.dumps(init_eval)}")
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -565,14 +564,22 @@ ONNX_PARITY = 1e-4
 """Largest difference of water probability between a recovered segmenter and its ONNX file."""
 
 
-def load_onnx(path: str | Path) -> TinyUNet:
+def sibling_metrics(onnx_path: str | Path) -> dict[str, Any]:
+    """The ``metrics.json`` that ``cade-export segmenter`` wrote beside a ``segmenter.onnx``
+    (its IoU and what it was trained on), or ``{}`` when there is none."""
+    path = Path(onnx_path).with_name("metrics.json")
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def load_onnx(path: str | Path, session: Any = None) -> TinyUNet:
     """A ``segmenter.onnx`` written by :func:`export_onnx` back as a ``TinyUNet`` (eval mode,
     ``frozen_bn``), so that a bundle's segmenter can be fine-tuned without its checkpoint.
 
     The export folded every BatchNorm into the convolution before it: each convolution (found
     by the module path in its node name) gets the folded weight and bias, its BatchNorm the
     identity. ``ValueError`` when the file is not such an export: checked by running the
-    recovered network and the file (onnxruntime) on one test batch."""
+    recovered network and the file (onnxruntime; ``session``, when given, is the file's
+    already open one) on one test batch."""
     import onnx
     from onnx import numpy_helper
 
@@ -626,7 +633,7 @@ def load_onnx(path: str | Path) -> TinyUNet:
     model.eval()
     x = torch.rand(2, 3, MASK_SIZE, MASK_SIZE, generator=torch.Generator().manual_seed(0))
     try:
-        got = make_session(path).run(None, {"rgb": x.numpy()})[0]
+        got = (session or make_session(path)).run(None, {"rgb": x.numpy()})[0]
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several types
         raise ValueError(f"{path}: cannot run it as a segmenter: {e}") from None
     with torch.no_grad():
@@ -662,15 +669,13 @@ def load_init(path: str | Path) -> Init:
             raise ValueError(f"--init {p}: {e}") from None
         if not bundle.has_segmenter or bundle.manifest.segmenter is None:
             raise ValueError(f"--init {p}: the bundle has no segmenter")
-        return Init(load_onnx(p / "segmenter.onnx"),
+        return Init(load_onnx(p / "segmenter.onnx", bundle.sessions["segmenter"]),
                     dict(bundle.manifest.segmenter.trained_on or {}),
                     f"{p.name}/segmenter.onnx")
     if not p.is_file():
         raise ValueError(f"--init {p}: no such file or bundle directory")
     if p.suffix == ".onnx":
-        mpath = p.with_name("metrics.json")
-        metrics = json.loads(mpath.read_text()) if mpath.is_file() else {}
-        return Init(load_onnx(p), dict(metrics.get("trained_on") or {}), p.name)
+        return Init(load_onnx(p), dict(sibling_metrics(p).get("trained_on") or {}), p.name)
     model, metrics = load_checkpoint(p)
     return Init(model, dict(metrics.get("trained_on") or {}), p.name)
 

@@ -29,8 +29,10 @@ of the allowed rows with ``C ≤ τ``, the one whose first action changes the fe
 ``a*`` (ties: the lowest cost, then the lowest index), so an altitude limit changes the
 vertical command and keeps the pilot's horizontal one where the learned rule judges that safe
 (with none ``≤ τ``, rule 3; the lowest-cost row was often the full hover, docs/results.md
-§8.2). A barred ``a*`` is never executed: not by ``revert_noop``, and not when the deadline
-leaves no step (then the first allowed row is, with no model). With an envelope, a missing or
+§8.2). Only for the envelope: for every override the same choice held a pilot that hugs a
+bank at the bank (careless-s2 −89 % → −47 % violations per km, §8.3). A barred ``a*`` is
+never executed: not by ``revert_noop``, and not when the deadline leaves no step (then the
+first allowed row is, with no model). With an envelope, a missing or
 non-finite base altitude ends the decision with reason ``"no_altitude"`` (the runtime holds
 with a fault). The verdict says when the envelope decided: ``proposed_barred``, and
 ``barred`` per evaluated row.
