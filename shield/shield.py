@@ -106,6 +106,8 @@ any τ."""
 REASONS = tuple(ShieldReason)
 VERTICAL = np.arange(ACTION_NVEC[0])
 """The vertical axis's choices (up, hold, down)."""
+VERTICAL_ROWS = np.array([[v, 1, 1, 1] for v in VERTICAL], np.int64)
+"""One action per vertical choice (row ``v`` climbs, holds or descends), the rest the hover."""
 ALL_ACTIONS = np.array(list(itertools.product(*[range(n) for n in ACTION_NVEC])), dtype=np.int64)
 """Every action, ``(81, 4)``, lexicographic (the training code's order)."""
 
@@ -205,6 +207,7 @@ class Shield:
         self.horizon, self.samples, self.threshold = horizon, samples, float(threshold)
         self.discount, self.mode, self.revert_noop = float(discount), mode, revert_noop
         self.deadline_s = deadline_s
+        self._weights = self.discount ** np.arange(horizon)  # γ^h of the horizon's steps
 
     @classmethod
     def from_params(cls, models: ShieldModels, params: ShieldParams,
@@ -400,16 +403,21 @@ class Shield:
         return holds[int(np.flatnonzero(ok)[0])] if ok.any() else holds[0]
 
     def _barred(self, first: np.ndarray, base_altitude: float | None) -> np.ndarray:
-        """Per row: the envelope bars its first action (all False without an envelope)."""
+        """Per row: the envelope bars its first action (all False without an envelope). The
+        envelope judges the waypoint's altitude, which only the vertical choice sets: it is
+        judged once per choice (:data:`VERTICAL_ROWS`) and looked up per row."""
         if self.envelope is None:
             return np.zeros(len(first), bool)
         assert self.steps is not None and base_altitude is not None
-        return self.envelope.violating_actions(float(base_altitude), first, self.steps)
+        by_choice = self.envelope.violating_actions(float(base_altitude), VERTICAL_ROWS,
+                                                    self.steps)
+        return by_choice[first[:, 0]]
 
     def _total(self, costs: list[np.ndarray], k: int) -> np.ndarray:
         """Discounted sum of the first ``k`` step costs; non-finite sums count as infinite (a
         NaN prediction is never the safest)."""
-        total = self.discount ** np.arange(k) @ np.stack(costs[:k]).astype(np.float64)
+        weights = self._weights[:k] if k <= len(self._weights) else self.discount ** np.arange(k)
+        total = weights @ np.array(costs[:k], dtype=np.float64)
         return np.where(np.isfinite(total), total, np.inf)
 
     def _rollout(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,

@@ -67,7 +67,11 @@ class WaterRule:
             raise ValueError(f"the water rule needs at least one frame, got {frames}")
         self.camera, self.steps, self.frames = camera, steps, int(frames)
         self._memory: deque[tuple[np.ndarray, Pose]] = deque(maxlen=self.frames)
-        self._stack: tuple[np.ndarray, ...] | None = None
+        # the memory as arrays, newest first (kept in step with _memory): the grids, flat, and
+        # each frame's projection of the ground (_projection)
+        self._grids = np.zeros((self.frames, PATCH_GRID * PATCH_GRID))
+        self._projections = np.zeros((self.frames, 4, 4))
+        self._frame_start = np.arange(self.frames)[:, None] * (PATCH_GRID * PATCH_GRID)
 
     @property
     def params(self) -> dict[str, object]:
@@ -76,7 +80,6 @@ class WaterRule:
     def reset(self) -> None:
         """Forget every observation (a new flight)."""
         self._memory.clear()
-        self._stack = None
 
     def observe(self, obs: np.ndarray, pose: Pose) -> None:
         """Remember observation ``obs`` (256 patch values, row-major) taken from ``pose``.
@@ -89,50 +92,66 @@ class WaterRule:
                 self._memory[0] = (grid, pose)
             else:
                 self._memory.appendleft((grid, pose))
-            self._stack = None
+                self._grids[1:] = self._grids[:-1]  # numpy copies overlapping views safely
+                self._projections[1:] = self._projections[:-1]
+            self._grids[0] = grid.ravel()
+            self._projections[0] = self._projection(pose)
 
-    def _frames(self) -> tuple[np.ndarray, ...]:
-        """The memory as arrays, newest first: grids ``(F, g, g)``, and per frame north,
-        east, altitude, cos and sin of the yaw ``(F, 1)``."""
-        if self._stack is None:
-            grids = np.stack([g for g, _ in self._memory])
-            poses = np.array([(p.north, p.east, p.altitude, p.yaw_deg) for _, p in self._memory])
-            psi = np.deg2rad(poses[:, 3:4])
-            self._stack = (grids, poses[:, 0:1], poses[:, 1:2], poses[:, 2:3], np.cos(psi),
-                           np.sin(psi))
-        return self._stack
+    def _projection(self, pose: Pose) -> np.ndarray:
+        """``(4, 4)``: a ground point as ``(north, east, 1, north² + east²)`` -> ``(X, Y, depth,
+        extent)`` seen from ``pose``: the image fractions of
+        :meth:`cade.contract.CameraModel.body_to_image` are ``x = X / depth`` and ``y = Y /
+        depth`` (``depth`` along the optical axis; in view when positive), ``extent`` the
+        ground depth one patch covers there (``distance² / altitude`` times a patch's vertical
+        angle). All four are linear in that vector: a query is one matrix product."""
+        cam = self.camera
+        psi, pitch = math.radians(pose.yaw_deg), math.radians(cam.pitch_deg)
+        c, s, cp, sp = math.cos(psi), math.sin(psi), math.cos(pitch), math.sin(pitch)
+        kx = 0.5 / math.tan(math.radians(cam.hfov_deg / 2))
+        ky = 0.5 / math.tan(math.radians(cam.vfov_deg / 2))
+        n0, e0, alt = pose.north, pose.east, pose.altitude
+        f0 = -(c * n0 + s * e0)  # forward = c north + s east + f0
+        r0 = s * n0 - c * e0  # right = -s north + c east + r0
+        d = (cp * c, cp * s, cp * f0 + sp * alt)  # depth
+        w = (-sp * c, -sp * s, -sp * f0 + cp * alt)  # down
+        patch = math.radians(cam.vfov_deg) / PATCH_GRID / alt
+        return np.array([
+            [-kx * s + d[0] / 2, kx * c + d[1] / 2, kx * r0 + d[2] / 2, 0.0],
+            [ky * w[0] + d[0] / 2, ky * w[1] + d[1] / 2, ky * w[2] + d[2] / 2, 0.0],
+            [d[0], d[1], d[2], 0.0],
+            [-2 * n0 * patch, -2 * e0 * patch, (n0 * n0 + e0 * e0 + alt * alt) * patch, patch],
+        ])
 
     def water(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
         """Water value (0 dry .. 1 water) of each ground point: the newest remembered view
         that shows it, or the wettest when one reads it clearly wet; NaN where none does."""
         north = np.atleast_1d(np.asarray(north, np.float64))
         east = np.atleast_1d(np.asarray(east, np.float64))
-        if not self._memory:
+        k, points = len(self._memory), north.shape[0]
+        if not k:
             return np.full(north.shape, np.nan)
-        grids, pn, pe, alt, c, s = self._frames()
-        dn, de = north[None, :] - pn, east[None, :] - pe  # (frames, points)
-        x, y = self.camera.body_to_image(dn * c + de * s, -dn * s + de * c, alt)
-        with np.errstate(invalid="ignore"):
-            seen = (x >= 0) & (x < 1) & (y >= 0) & (y < 1)
+        ground = np.empty((4, points))
+        ground[0], ground[1], ground[2], ground[3] = north, east, 1.0, north * north + east * east
+        proj = (self._projections[:k].reshape(4 * k, 4) @ ground).reshape(k, 4, points)
+        depth = proj[:, 2]
+        ahead = depth > 1e-9
+        xy = proj[:, :2] / np.where(ahead, depth, 1.0)[:, None]  # image fractions (x, y)
+        seen = ahead & ((xy >= 0) & (xy < 1)).all(axis=1)
         if not seen.any():
             return np.full(north.shape, np.nan)
-        g = PATCH_GRID
-        frame = np.broadcast_to(np.arange(len(grids))[:, None], seen.shape)
-        values = np.where(seen, _bilinear(grids, frame, np.where(seen, x, 0) * g - 0.5,
-                                          np.where(seen, y, 0) * g - 0.5), -np.inf)
-        # clear evidence needs a fine view: the patch's ground depth there, d(distance)/d(angle)
-        # times a patch's angle, at most CLEAR_EXTENT_M (a coarse far view blurs the bank)
-        extent = (dn**2 + de**2 + alt**2) / alt * math.radians(self.camera.vfov_deg) / g
-        wettest = np.where(extent <= CLEAR_EXTENT_M, values, -np.inf).max(axis=0)
-        newest = values[np.argmax(seen, axis=0), np.arange(values.shape[1])]
+        values = np.where(seen, _bilinear(self._grids[:k], self._frame_start[:k],
+                                             xy * PATCH_GRID - 0.5), -np.inf)
+        # clear evidence needs a fine view: the patch's ground depth there at most
+        # CLEAR_EXTENT_M (a coarse far view blurs the bank)
+        wettest = np.where(proj[:, 3] <= CLEAR_EXTENT_M, values, -np.inf).max(axis=0)
+        newest = values[seen.argmax(axis=0), np.arange(points)]
         out = np.where(wettest >= CLEAR_WATER, wettest, newest)
         return np.where(seen.any(axis=0), out, np.nan)
 
     def barred(self, pose: Pose, actions: np.ndarray) -> np.ndarray:
         """Per action row ``(rows, 4)``: its waypoint from ``pose`` was seen dry."""
         north, east = waypoint_positions(pose, actions, self.steps)
-        with np.errstate(invalid="ignore"):
-            return np.asarray(self.water(north, east) < DRY_BELOW)
+        return np.asarray(self.water(north, east) < DRY_BELOW)  # NaN (unknown) is not
 
 
 SAME_VIEWPOINT_M = 1e-3
@@ -145,16 +164,21 @@ def _same_viewpoint(a: Pose, b: Pose) -> bool:
             and abs(a.yaw_deg - b.yaw_deg) < SAME_VIEWPOINT_M)
 
 
-def _bilinear(grids: np.ndarray, frame: np.ndarray, gx: np.ndarray,
-              gy: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of ``grids[frame]`` (rows, cols) at fractional (col, row)
-    positions (arrays of one shape), clamped to the outer patch centres."""
-    rows, cols = grids.shape[1:]
-    gx = np.clip(gx, 0, cols - 1)
-    gy = np.clip(gy, 0, rows - 1)
-    x0 = np.minimum(gx.astype(np.int64), cols - 2)  # floor: gx >= 0 after the clip
-    y0 = np.minimum(gy.astype(np.int64), rows - 2)
-    fx, fy = gx - x0, gy - y0
-    top = grids[frame, y0, x0] * (1 - fx) + grids[frame, y0, x0 + 1] * fx
-    bottom = grids[frame, y0 + 1, x0] * (1 - fx) + grids[frame, y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+def _bilinear(grids: np.ndarray, start: np.ndarray, gxy: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of each frame's grid (``grids[f]``, flat row-major 16x16; its
+    first patch at ``start[f]`` of ``grids.ravel()``) at the fractional (col, row) positions
+    ``gxy[f, :, p]`` ``(frames, 2, points)``, clamped to the outer patch centres -> ``(frames,
+    points)``."""
+    g = PATCH_GRID
+    gxy = np.minimum(np.maximum(gxy, 0.0), g - 1.0)
+    cell = np.minimum(gxy.astype(np.int64), g - 2)  # floor: gxy >= 0 after the clamp
+    frac = gxy - cell
+    first = start + cell[:, 1] * g + cell[:, 0]
+    v = grids.ravel()[first + _NEIGHBOURS]  # (2, 2, frames, points): the cell's row, the next
+    left, right = v[:, 0], v[:, 1]
+    rows = left + frac[:, 0] * (right - left)  # along x, in both rows
+    return rows[0] + frac[:, 1] * (rows[1] - rows[0])
+
+
+_NEIGHBOURS = np.array([[0, 1], [PATCH_GRID, PATCH_GRID + 1]])[:, :, None, None]
+"""Flat offsets of a cell (0), its right, lower and lower-right neighbours, as (row, column)."""

@@ -72,6 +72,40 @@ def test_points_behind_the_camera_or_from_a_broken_pose_are_not_in_view() -> Non
         CameraModel(hfov_deg=180.0)
 
 
+@pytest.mark.parametrize("camera", [CAMERA, CameraModel(pitch_deg=35.0, hfov_deg=70.0,
+                                                         vfov_deg=50.0)])
+def test_a_remembered_frame_projects_ground_points_as_the_camera_model_does(
+        camera: CameraModel) -> None:
+    """The rule projects with one matrix per frame: the image fractions it gets equal the
+    camera model's (what the RiverFollow camera renders with), in view exactly where the model
+    says, from any pose and far from the origin too."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pose = Pose(*rng.uniform(-500, 500, 2), rng.uniform(0.5, 12.0), rng.uniform(-180, 180))
+        fwd = pose.altitude * rng.uniform(-1, 8, 200)  # most of them in view, some not
+        right = pose.altitude * rng.uniform(-6, 6, 200)
+        psi = np.deg2rad(pose.yaw_deg)
+        north = pose.north + fwd * np.cos(psi) - right * np.sin(psi)
+        east = pose.east + fwd * np.sin(psi) + right * np.cos(psi)
+        x, y = camera.ground_to_image(pose, north, east)
+        rule = WaterRule(camera, StepSizes(), frames=1)
+        big_x, big_y, depth, _ = rule._projection(pose) @ np.stack(
+            [north, east, np.ones_like(north), north**2 + east**2])
+        ahead = depth > 1e-9
+        assert ahead.tolist() == np.isfinite(x).tolist()
+        np.testing.assert_allclose(big_x[ahead] / depth[ahead], x[ahead], atol=1e-9)
+        np.testing.assert_allclose(big_y[ahead] / depth[ahead], y[ahead], atol=1e-9)
+        # patch (row, col) holds (16 row + col) / 255: linear, so its bilinear interpolation
+        # is the same linear function of the (clamped) position between patch centres
+        rule.observe(np.arange(256.0) / 255, pose)
+        seen = ahead & (x >= 0) & (x < 1) & (y >= 0) & (y < 1)
+        assert 20 < seen.sum() < 200
+        values = rule.water(north, east)
+        assert np.isfinite(values).tolist() == seen.tolist()
+        col, row = (np.clip(v[seen] * 16 - 0.5, 0, 15) for v in (x, y))
+        np.testing.assert_allclose(values[seen], (16 * row + col) / 255, atol=1e-9)
+
+
 def _grid(dry_right_of_col: int | None = None, dry_rows_above: int | None = None
           ) -> np.ndarray:
     g = np.ones((16, 16), np.float32)
