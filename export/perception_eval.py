@@ -12,7 +12,11 @@ truth is ``Perception.from_mask`` of the labelled mask (area resize, > 0.5). Rep
   the policy sees); an image with no water in either mask scores 1;
 * the same for two constant guesses: the lower half of the frame is water, all is water;
 * decision agreement: the policy's greedy action from a reset GRU state (zeros, previous
-  action no-op) on the predicted observation equals its action on the true one (all 4 axes).
+  action no-op) on the predicted observation equals its action on the true one (all 4 axes);
+* the policy's sensitivity: the same agreement for the true mask itself shifted by a few
+  pixels, eroded and dilated (:data:`PERTURBATIONS`), beside the IoU of each with the truth:
+  how much agreement a segmenter can hope for with errors of that size, a limit set by the
+  policy (how often a frame is near one of its decision boundaries), not by the segmenter.
 
 Writes ``OUT/per_image.csv``, ``OUT/summary.json``, ``OUT/summary.md`` (a table: means over
 all images and over each ``--subset``) and ``OUT/strips.png`` (RGB | truth | prediction per
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,8 +43,30 @@ from cade.runtime.bundle import Bundle, load_bundle
 from cade.runtime.models import Policy, Segmenter
 from cade.runtime.perception import Perception
 
+
+def _shift(mask: np.ndarray, down: int, right: int) -> np.ndarray:
+    """``mask`` moved ``down`` rows and ``right`` columns, the edge rows/columns repeated."""
+    rows = np.clip(np.arange(mask.shape[0]) - down, 0, mask.shape[0] - 1)
+    cols = np.clip(np.arange(mask.shape[1]) - right, 0, mask.shape[1] - 1)
+    return mask[rows][:, cols]
+
+
+def _morph(op: Any, mask: np.ndarray, px: int) -> np.ndarray:
+    """``cv2.erode`` or ``cv2.dilate`` of a bool mask by ``px`` pixels (3x3 steps)."""
+    return op(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=px).astype(bool)
+
+
+PERTURBATIONS: dict[str, tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
+    "shift_right_2": ("shifted 2 px right", lambda m: _shift(m, 0, 2)),
+    "shift_down_3": ("shifted 3 px down", lambda m: _shift(m, 3, 0)),
+    "erode_2": ("eroded 2 px", lambda m: _morph(cv2.erode, m, 2)),
+    "dilate_2": ("dilated 2 px", lambda m: _morph(cv2.dilate, m, 2)),
+}
+"""Perturbations of the true 128x128 mask for the policy-sensitivity figures: errors of the
+size a good segmenter makes at the river's edges (2 px is 1.6 % of the frame)."""
+SENSITIVITY = tuple(f"{k}_{m}" for k in PERTURBATIONS for m in ("pixel_iou", "agrees"))
 METRICS = ("pixel_iou", "patch_iou", "lower_half_pixel_iou", "lower_half_patch_iou",
-           "all_water_pixel_iou", "all_water_patch_iou", "action_agrees")
+           "all_water_pixel_iou", "all_water_patch_iou", "action_agrees", *SENSITIVITY)
 STRIP_COLUMNS = 4
 """RGB | truth | prediction triplets per row of ``strips.png``."""
 
@@ -85,8 +112,12 @@ def evaluate_image(stem: str, rgb: np.ndarray, water: np.ndarray, seg: Perceptio
         v[f"{name}_pixel_iou"] = iou(guess, true.mask)
         v[f"{name}_patch_iou"] = iou(patchify(guess) > 0.5, true.obs > 0.5)
     if policy is not None:
-        v["action_agrees"] = float(_greedy_action(policy, pred.obs)
-                                   == _greedy_action(policy, true.obs))
+        action = _greedy_action(policy, true.obs)
+        v["action_agrees"] = float(_greedy_action(policy, pred.obs) == action)
+        for key, (_, perturb) in PERTURBATIONS.items():
+            moved = perturb(true.mask)
+            v[f"{key}_pixel_iou"] = iou(moved, true.mask)
+            v[f"{key}_agrees"] = float(_greedy_action(policy, patchify(moved)) == action)
     small = cv2.resize(rgb, (MASK_SIZE, MASK_SIZE), interpolation=cv2.INTER_AREA)
     return ImageResult(stem, v, small, true.mask, pred.mask)
 
@@ -133,6 +164,22 @@ def table(rows: dict[str, dict[str, float]]) -> str:
             f"| {name} | {int(s['images'])} | {s['pixel_iou']:.3f} | {s['patch_iou']:.3f} | "
             f"{s['lower_half_pixel_iou']:.3f} / {s['lower_half_patch_iou']:.3f} | "
             f"{s['all_water_pixel_iou']:.3f} / {s['all_water_patch_iou']:.3f} | {agree} |")
+    return "\n".join(lines) + "\n" + sensitivity_table(rows)
+
+
+def sensitivity_table(rows: dict[str, dict[str, float]]) -> str:
+    """Markdown table of the policy's sensitivity (pixel IoU with the truth / action
+    agreement per perturbation of the true mask); empty without a policy."""
+    if not any(f"{k}_agrees" in s for s in rows.values() for k in PERTURBATIONS):
+        return ""
+    names = [name for name, _ in PERTURBATIONS.values()]
+    lines = ["", "Policy sensitivity: the true mask perturbed, pixel IoU with the truth / the "
+             "policy's action on it equal to its action on the truth:", "",
+             "| images | " + " | ".join(names) + " |",
+             "|---|" + "---:|" * len(names)]
+    for name, s in rows.items():
+        cells = [f"{s[f'{k}_pixel_iou']:.3f} / {s[f'{k}_agrees']:.0%}" for k in PERTURBATIONS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -68,6 +68,28 @@ def test_iou_baselines_and_agreement_on_hand_made_masks(tmp_path: Path) -> None:
     assert rows["test split"]["images"] == 1 and rows["test split"]["pixel_iou"] == 1.0
 
 
+def test_policy_sensitivity_perturbs_the_truth_by_a_few_pixels(tmp_path: Path) -> None:
+    """The truth's top half water: shifted right it is the same mask (the same action), 2 px
+    of dilation adds two rows, erosion removes two (the frame's edge is no boundary), 3 px
+    down adds three; the summary and the table carry the figures."""
+    bundle = realistic_bundle(tmp_path / "bundle")
+    top = np.zeros((128, 128), bool)
+    top[:64] = True
+    data = tmp_path / "data"
+    _pair(data, "a", True, top)
+    r = _cli(str(bundle), "--data", str(data), "--out", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())["rows"]["all"]
+    assert s["shift_right_2_pixel_iou"] == 1.0 and s["shift_right_2_agrees"] == 1.0
+    assert s["dilate_2_pixel_iou"] == pytest.approx(64 / 66)
+    assert s["erode_2_pixel_iou"] == pytest.approx(62 / 64)
+    assert s["shift_down_3_pixel_iou"] == pytest.approx(64 / 67)
+    assert all(s[f"{k}_agrees"] in (0.0, 1.0) for k in ("dilate_2", "erode_2", "shift_down_3"))
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "Policy sensitivity" in md and "| all | 1.000 / 100% |" in md
+    assert "Policy sensitivity" in r.stdout
+
+
 @pytest.mark.parametrize("problem", ["missing partner", "wrong size", "not binary"])
 def test_bad_folders_are_one_line_errors_naming_the_file(tmp_path: Path, problem: str) -> None:
     bundle = realistic_bundle(tmp_path / "bundle")
