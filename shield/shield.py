@@ -427,13 +427,16 @@ class Shield:
 
         The steps run as few :meth:`ShieldModels.rollout` calls as the deadline allows (one
         without a deadline; with one, :meth:`_Clock.fit` sizes each call from the slowest step
-        so far). When every row starts with the same action (the check pass) the first step is
-        one row: its prediction, cost and GRU state are shared, and the rows' second actions
-        are sampled from its logits in numpy (the rule of ``imagine.onnx``)."""
+        so far). Without the fused rollout (``imagine``), when every row starts with the same
+        action (the check pass) the first step is one row: its prediction, cost and GRU state
+        are shared, and the rows' second actions are sampled from its logits in numpy (the rule
+        of ``imagine.onnx``). With it the check pass is one call: a call's cost hardly depends
+        on its rows (fixed per-node costs), so the shared step would only add a call (0.1 ms of
+        a 2 ms H = 10 decision; the same costs to the bit, docs/performance.md)."""
         rows = len(first)
         models = self.models
         costs: list[np.ndarray] = []
-        if rows > 1 and (first == first[0]).all():
+        if rows > 1 and models.imagine is None and (first == first[0]).all():
             if not clock.fit(0, 1):
                 return costs
             t = time.perf_counter()
