@@ -89,6 +89,7 @@ from cade.contract import (
     StepSizes,
     is_finite_pose,
     one_hot,
+    validate_action,
 )
 from cade.manifest import ShieldParams
 from cade.shield.models import ShieldModels
@@ -260,7 +261,8 @@ class Shield:
         """
         t0 = time.perf_counter()
         budget = self.deadline_s if deadline_s is None else deadline_s
-        proposed = np.asarray(action, dtype=np.int64).reshape(4)
+        # a malformed proposal is the caller's bug: ValueError, never a row of another action
+        proposed = validate_action(np.asarray(action).reshape(-1))
         n = self.samples
         unjudged = self._unjudged(base_altitude, base_pose)
         if unjudged is not None:

@@ -8,7 +8,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from cade.contract import NOOP, one_hot
+from cade.contract import NOOP, AltitudeEnvelope, StepSizes, one_hot
 from cade.runtime.bundle import default_bundle_path, load_bundle, make_session
 from cade.runtime.bundle_check import CHECK_TOLERANCE
 from cade.runtime.models import shield_models
@@ -318,6 +318,19 @@ def test_bad_arguments() -> None:
         Shield(f.models(), mode="greedy")
     with pytest.raises(ValueError, match="horizon"):
         Shield(f.models(), horizon=0)
+
+
+@pytest.mark.parametrize("action", [[0, 1, 3, 1], [-1, 1, 1, 1], [0, 1, 1], [0.5, 1, 1, 1]])
+@pytest.mark.parametrize("envelope", [None, AltitudeEnvelope(0.5, 15.0)])
+def test_a_malformed_proposal_is_an_error_not_another_action(
+        action: list, envelope: AltitudeEnvelope | None) -> None:
+    """An entry out of {0, 1, 2} (-1 would index another choice's row), a short or a
+    fractional action raises instead of being judged as some other action."""
+    shield = Shield(Fakes(np.zeros(81)).models(), altitude_envelope=envelope,
+                    steps=StepSizes())
+    with pytest.raises(ValueError, match="action"):
+        shield.certify(OBS, H0, np.array(action), np.zeros(12), np.random.default_rng(0),
+                       base_altitude=2.0)
 
 
 def _session(tmp_path, name: str, data: bytes) -> ort.InferenceSession:
