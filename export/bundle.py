@@ -39,7 +39,7 @@ import cade.runtime.bundle as rb
 import cade.runtime.bundle_check as rbc
 import cade.runtime.bundle_write as rbw
 import cade.runtime.signatures as sig
-from cade.contract import NOOP, OBS_DIM, StepSizes, one_hot
+from cade.contract import ACTION_NVEC, NOOP, OBS_DIM, StepSizes, one_hot
 from cade.export.cade.network import (
     SDM_FILL_VALUE,
     CADENetwork,
@@ -721,6 +721,42 @@ def make_archive(directory: Path) -> Path:
 
 def _max_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+POLICY_PARAMETERS = ("gru.weight_ih_l0", "gru.weight_hh_l0", "gru.bias_ih_l0", "gru.bias_hh_l0",
+                     "actor.0.weight", "actor.0.bias", "actor.2.weight", "actor.2.bias",
+                     "actor.4.weight", "actor.4.bias")
+"""The policy's parameters (:class:`CADENetwork` names) that ``policy.onnx`` holds."""
+
+
+def policy_parameters(bundle_dir: str | Path) -> dict[str, np.ndarray]:
+    """The GRU and actor weights of a bundle's ``policy.onnx`` as :class:`CADENetwork`
+    parameters (:data:`POLICY_PARAMETERS`): the exporter keeps the module names of the biases
+    and the actor's weights; the GRU's two weight matrices go in transposed under generated
+    names, found by their shapes. ``ValueError`` when the graph does not hold them (not this
+    exporter's policy of the bundle contract's sizes)."""
+    import onnx
+    from onnx import numpy_helper
+
+    path = Path(bundle_dir) / "policy.onnx"
+    try:
+        graph = onnx.load(str(path)).graph
+    except Exception as exc:  # onnx raises several types for a corrupt file
+        raise ValueError(f"{path}: not an ONNX model ({exc})") from exc
+    arrays = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    out = {k[len("net."):]: v for k, v in arrays.items() if k[len("net."):] in POLICY_PARAMETERS}
+    gates = 3 * mf.GRU_HIDDEN
+    for name, rows in (("gru.weight_ih_l0", OBS_DIM + sum(ACTION_NVEC)),
+                       ("gru.weight_hh_l0", mf.GRU_HIDDEN)):
+        found = [v for k, v in arrays.items() if not k.startswith("net.")
+                 and v.shape == (rows, gates)]
+        if len(found) == 1:
+            out[name] = found[0].T
+    missing = [k for k in POLICY_PARAMETERS if k not in out]
+    if missing:
+        raise ValueError(f"{path}: no {', '.join(missing)} in the graph (not a policy of this "
+                         "exporter with the bundle contract's sizes)")
+    return out
 
 
 def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rbc.CheckReport:

@@ -16,7 +16,14 @@ import torch
 from torch import nn
 
 from cade.contract import NOOP, one_hot
-from cade.export.bundle import TOLERANCE, export_bundle, parity_report, record_inputs
+from cade.export.bundle import (
+    POLICY_PARAMETERS,
+    TOLERANCE,
+    export_bundle,
+    parity_report,
+    policy_parameters,
+    record_inputs,
+)
 from cade.export.cade.network import CADENetwork, save_checkpoint
 from cade.runtime.bundle import CHECK_NAME, default_bundle_path, load_bundle
 from cade.runtime.bundle_check import check_bundle
@@ -94,6 +101,30 @@ def test_parity_fails_against_another_checkpoint(bundle_dir: Path, tmp_path: Pat
     assert not report.ok
     failed = {i.name for i in report.items if not i.ok}
     assert {"policy onnx vs torch", "sdm onnx vs torch", "cost onnx vs torch"} <= failed
+
+
+def test_policy_parameters_read_back_the_exported_weights(bundle_dir: Path, ckpt: Path,
+                                                        tmp_path: Path) -> None:
+    """``policy_parameters`` gives the checkpoint's GRU and actor weights back from
+    ``policy.onnx`` (the GRU matrices transposed under generated names included), another
+    network's differ, and the script prints the differences; a graph without them is refused."""
+    read = policy_parameters(bundle_dir)
+    state = _random_net(0).state_dict()
+    assert sorted(read) == sorted(POLICY_PARAMETERS)
+    for k in POLICY_PARAMETERS:
+        np.testing.assert_array_equal(read[k], state[k].numpy())
+    other = _random_net(1).state_dict()
+    assert np.abs(read["gru.weight_ih_l0"] - other["gru.weight_ih_l0"].numpy()).max() > 0.01
+    r = subprocess.run([sys.executable, "scripts/policy_weights_diff.py", str(bundle_dir),
+                        str(ckpt)], capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().endswith("gru 0, actor 0")
+    broken = tmp_path / "b"
+    shutil.copytree(bundle_dir, broken)
+    shutil.copy(broken / "cost.onnx", broken / "policy.onnx")
+    with pytest.raises(ValueError, match="not a policy"):
+        policy_parameters(broken)
 
 
 def test_dynamic_batch_and_gru_state_carried_over_a_sequence(bundle_dir: Path,
