@@ -260,7 +260,8 @@ def save_checkpoint(
     metrics: dict[str, Any] | None = None,
     **extra: Any,
 ) -> None:
-    """Write a ``cade-checkpoint/1`` file atomically (``extra``: optimizer, epoch, rng, ...)."""
+    """Write a ``cade-checkpoint/1`` file atomically (``extra``: optimizer, epoch, rng, ...),
+    with the library versions it was made with (``software``, :func:`software_versions`)."""
     path = Path(path)
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -268,11 +269,31 @@ def save_checkpoint(
         "model": net.state_dict(),
         "config": config,
         "metrics": metrics or {},
+        "software": software_versions(),
         **extra,
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)
+
+
+SOFTWARE = ("torch", "numpy", "gymnasium", "cv2", "onnx", "onnxruntime")
+"""Libraries whose versions a checkpoint records (those whose numbers training depends on)."""
+
+
+def software_versions() -> dict[str, str]:
+    """Python's version and each of :data:`SOFTWARE`'s (``"absent"`` when not installed): a
+    training run that does not repeat can then be told apart from a change of library."""
+    import importlib
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            out[name] = str(getattr(importlib.import_module(name), "__version__", "unknown"))
+        except ImportError:
+            out[name] = "absent"
+    return out
 
 
 def load_checkpoint(path: str | Path) -> tuple[CADENetwork, dict[str, Any]]:

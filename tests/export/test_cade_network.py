@@ -94,6 +94,10 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     assert loaded.sdm_max_shift == 3.0 and loaded.action_nvec == (3, 3, 3, 3)
     obs, act = torch.rand(2, 256), torch.zeros(2, 12)
     torch.testing.assert_close(loaded.sdm_offsets(obs, act), net.sdm_offsets(obs, act))
+    # the library versions it was made with, for telling a run that does not repeat apart
+    # from a change of library
+    assert ckpt["software"]["torch"] == torch.__version__
+    assert ckpt["software"]["numpy"] == np.__version__ and "python" in ckpt["software"]
 
 
 def test_bad_inputs_raise(tmp_path: Path) -> None:
