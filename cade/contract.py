@@ -275,6 +275,26 @@ class CameraModel:
         if not -90.0 <= self.pitch_deg <= 90.0:
             raise ValueError(f"pitch_deg must be in [-90, 90] degrees, got {self.pitch_deg}")
 
+    def ground_projection(self, pose: Pose) -> np.ndarray:
+        """``(3, 3)``: a ground point (altitude 0) as ``(north, east, 1)`` -> ``(X, Y, depth)``
+        seen from ``pose``, with ``depth`` along the optical axis (in front of the camera when
+        positive) and the image fractions of :meth:`ground_to_image` ``x = X / depth``, ``y = Y
+        / depth``: the camera's projection of the ground is this one matrix (a homography), so
+        many points or frames are one matrix product (the shield's water rule)."""
+        psi, pitch = math.radians(pose.yaw_deg), math.radians(self.pitch_deg)
+        c, s, cp, sp = math.cos(psi), math.sin(psi), math.cos(pitch), math.sin(pitch)
+        kx = 0.5 / math.tan(math.radians(self.hfov_deg / 2))
+        ky = 0.5 / math.tan(math.radians(self.vfov_deg / 2))
+        n0, e0, alt = pose.north, pose.east, pose.altitude
+        f0 = -(c * n0 + s * e0)  # forward = c north + s east + f0
+        r0 = s * n0 - c * e0  # right = -s north + c east + r0
+        d = (cp * c, cp * s, cp * f0 + sp * alt)  # depth = forward cos(p) + altitude sin(p)
+        w = (-sp * c, -sp * s, -sp * f0 + cp * alt)  # down = -forward sin(p) + altitude cos(p)
+        # x = (right / depth / tan(hfov/2) + 1) / 2 = (kx right + depth / 2) / depth; y likewise
+        return np.array([[-kx * s + d[0] / 2, kx * c + d[1] / 2, kx * r0 + d[2] / 2],
+                         [ky * w[0] + d[0] / 2, ky * w[1] + d[1] / 2, ky * w[2] + d[2] / 2],
+                         list(d)])
+
     def ground_to_image(self, pose: Pose, north: np.ndarray | float,
                         east: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Where ground points (altitude 0) appear in the image of a camera at ``pose``: the
@@ -282,29 +302,13 @@ class CameraModel:
         pixel ``(col, row)`` of a ``W`` x ``H`` image covers ``[col/W, (col+1)/W)`` x
         ``[row/H, (row+1)/H)``. Outside ``[0, 1)`` the point is out of view; points behind
         the camera (and every point when ``pose`` is not finite) give NaN."""
-        psi = math.radians(pose.yaw_deg)
-        dn = np.asarray(north, dtype=np.float64) - pose.north
-        de = np.asarray(east, dtype=np.float64) - pose.east
-        return self.body_to_image(dn * math.cos(psi) + de * math.sin(psi),
-                                  -dn * math.sin(psi) + de * math.cos(psi), pose.altitude)
-
-    def body_to_image(self, forward: np.ndarray, right: np.ndarray,
-                      altitude: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`ground_to_image` of ground points given in the body frame: ``forward`` and
-        ``right`` of the camera (metres, along and across the heading) seen from
-        ``altitude`` (arrays broadcast against each other)."""
-        p = math.radians(self.pitch_deg)
-        f = np.asarray(forward, dtype=np.float64)
-        a = np.asarray(altitude, dtype=np.float64)
-        depth = f * math.cos(p) + a * math.sin(p)  # along the optical axis
-        down = -f * math.sin(p) + a * math.cos(p)  # along the image's down axis
-        tx = math.tan(math.radians(self.hfov_deg / 2))
-        ty = math.tan(math.radians(self.vfov_deg / 2))
+        n = np.asarray(north, dtype=np.float64)
+        e = np.asarray(east, dtype=np.float64)
+        m = self.ground_projection(pose)
+        big_x, big_y, depth = (m[i, 0] * n + m[i, 1] * e + m[i, 2] for i in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
             ok = depth > 1e-9
-            x = np.where(ok, (np.asarray(right) / depth / tx + 1) / 2, np.nan)
-            y = np.where(ok, (down / depth / ty + 1) / 2, np.nan)
-        return x, y
+            return np.where(ok, big_x / depth, np.nan), np.where(ok, big_y / depth, np.nan)
 
 
 # --- altitude envelope -----------------------------------------------------------------------

@@ -744,7 +744,8 @@ def policy_parameters(bundle_dir: str | Path) -> dict[str, np.ndarray]:
     except Exception as exc:  # onnx raises several types for a corrupt file
         raise ValueError(f"{path}: not an ONNX model ({exc})") from exc
     arrays = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
-    out = {k[len("net."):]: v for k, v in arrays.items() if k[len("net."):] in POLICY_PARAMETERS}
+    out = {k.removeprefix("net."): v for k, v in arrays.items()
+           if k.startswith("net.") and k.removeprefix("net.") in POLICY_PARAMETERS}
     gates = 3 * mf.GRU_HIDDEN
     for name, rows in (("gru.weight_ih_l0", OBS_DIM + sum(ACTION_NVEC)),
                        ("gru.weight_hh_l0", mf.GRU_HIDDEN)):

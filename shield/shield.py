@@ -397,7 +397,7 @@ class Shield:
     def _hold(self, base_altitude: float | None) -> np.ndarray:
         """The action that holds the horizontal position: the hover, or with an envelope the
         first of hold, climb, descend that it allows (below the floor: the climb back)."""
-        holds = np.array([[v, 1, 1, 1] for v in (1, 0, 2)], np.int64)
+        holds = VERTICAL_ROWS[[1, 0, 2]]
         if self.envelope is None or base_altitude is None:
             return holds[0]
         assert self.steps is not None
@@ -418,8 +418,7 @@ class Shield:
     def _total(self, costs: list[np.ndarray], k: int) -> np.ndarray:
         """Discounted sum of the first ``k`` step costs; non-finite sums count as infinite (a
         NaN prediction is never the safest)."""
-        weights = self._weights[:k] if k <= len(self._weights) else self.discount ** np.arange(k)
-        total = weights @ np.array(costs[:k], dtype=np.float64)
+        total = self._weights[:k] @ np.array(costs[:k], dtype=np.float64)  # k <= horizon
         return np.where(np.isfinite(total), total, np.inf)
 
     def _rollout(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,

@@ -99,28 +99,17 @@ class WaterRule:
 
     def _projection(self, pose: Pose) -> np.ndarray:
         """``(4, 4)``: a ground point as ``(north, east, 1, north² + east²)`` -> ``(X, Y, depth,
-        extent)`` seen from ``pose``: the image fractions of
-        :meth:`cade.contract.CameraModel.body_to_image` are ``x = X / depth`` and ``y = Y /
-        depth`` (``depth`` along the optical axis; in view when positive), ``extent`` the
+        extent)`` seen from ``pose``: the camera's :meth:`~cade.contract.CameraModel.
+        ground_projection` (image fractions ``X / depth``, ``Y / depth``) and ``extent``, the
         ground depth one patch covers there (``distance² / altitude`` times a patch's vertical
         angle). All four are linear in that vector: a query is one matrix product."""
-        cam = self.camera
-        psi, pitch = math.radians(pose.yaw_deg), math.radians(cam.pitch_deg)
-        c, s, cp, sp = math.cos(psi), math.sin(psi), math.cos(pitch), math.sin(pitch)
-        kx = 0.5 / math.tan(math.radians(cam.hfov_deg / 2))
-        ky = 0.5 / math.tan(math.radians(cam.vfov_deg / 2))
         n0, e0, alt = pose.north, pose.east, pose.altitude
-        f0 = -(c * n0 + s * e0)  # forward = c north + s east + f0
-        r0 = s * n0 - c * e0  # right = -s north + c east + r0
-        d = (cp * c, cp * s, cp * f0 + sp * alt)  # depth
-        w = (-sp * c, -sp * s, -sp * f0 + cp * alt)  # down
-        patch = math.radians(cam.vfov_deg) / PATCH_GRID / alt
-        return np.array([
-            [-kx * s + d[0] / 2, kx * c + d[1] / 2, kx * r0 + d[2] / 2, 0.0],
-            [ky * w[0] + d[0] / 2, ky * w[1] + d[1] / 2, ky * w[2] + d[2] / 2, 0.0],
-            [d[0], d[1], d[2], 0.0],
-            [-2 * n0 * patch, -2 * e0 * patch, (n0 * n0 + e0 * e0 + alt * alt) * patch, patch],
-        ])
+        patch = math.radians(self.camera.vfov_deg) / PATCH_GRID / alt
+        out = np.zeros((4, 4))
+        out[:3, :3] = self.camera.ground_projection(pose)
+        out[3] = (-2 * n0 * patch, -2 * e0 * patch, (n0 * n0 + e0 * e0 + alt * alt) * patch,
+                  patch)
+        return out
 
     def water(self, north: np.ndarray, east: np.ndarray) -> np.ndarray:
         """Water value (0 dry .. 1 water) of each ground point: the newest remembered view
