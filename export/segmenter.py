@@ -101,6 +101,11 @@ class SegmenterArgs:
     """Steps between log lines."""
     checkpoint_every: int = 500
     """Steps between checkpoints (and held-out evaluations)."""
+    randconv: float = 0.0
+    """Probability per image of a random convolution (:func:`random_convolution`, after the
+    photometric augmentation): local texture and colour scrambled, shapes kept. 0.5 for
+    render-only training (real test-split IoU +0.05 over 3 seeds, docs/perception.md); off
+    by default because fine-tuning on real frames gained nothing from it."""
 
 
 # --- network ---------------------------------------------------------------------------------
@@ -318,6 +323,31 @@ def augment(rgb: torch.Tensor, mask: torch.Tensor, g: torch.Generator
     return x.clamp(0.0, 1.0), mask
 
 
+RANDCONV_KERNELS = (1, 3, 5)
+"""Kernel sizes of :func:`random_convolution` (one drawn per image)."""
+
+
+def random_convolution(rgb: torch.Tensor, g: torch.Generator, p: float) -> torch.Tensor:
+    """RandConv (Xu et al., ICLR 2021) with probability ``p`` per image: the image through a
+    freshly drawn 3->3 convolution (kernel size from :data:`RANDCONV_KERNELS`, weights
+    N(0, 1/(3 k^2))), standardised per channel to the image's channel means and overall
+    spread, and blended with the image by a uniform weight. Scrambles texture and colour,
+    keeps edges and layout, so the network cannot lean on the renders' textures."""
+    b = rgb.shape[0]
+    out = rgb.clone()
+    pick = torch.nonzero(torch.rand(b, generator=g) < p).flatten().tolist()
+    for i in pick:
+        k = RANDCONV_KERNELS[int(torch.randint(len(RANDCONV_KERNELS), (1,), generator=g))]
+        w = torch.randn(3, 3, k, k, generator=g) / math.sqrt(3 * k * k)
+        x = rgb[i:i + 1]
+        y = F.conv2d(F.pad(x - 0.5, (k // 2,) * 4, mode="reflect"), w)
+        y = (y - y.mean(dim=(2, 3), keepdim=True)) / (y.std(dim=(2, 3), keepdim=True) + 1e-6)
+        y = y * x.std(dim=(1, 2, 3), keepdim=True) + x.mean(dim=(2, 3), keepdim=True)
+        a = float(torch.rand(1, generator=g))
+        out[i] = (a * x + (1 - a) * y).clamp(0.0, 1.0)[0]
+    return out
+
+
 # --- training ----------------------------------------------------------------------------------
 
 
@@ -405,6 +435,11 @@ class _Data:
     trained_on: dict[str, Any]
 
 
+def real_per_batch(args: SegmenterArgs, renders: bool) -> int:
+    """Real images in each batch: all of it without renders, else ``real_fraction`` of it."""
+    return args.batch_size if not renders else round(args.batch_size * args.real_fraction)
+
+
 def _load_data(args: SegmenterArgs, out: Path, init: Init | None) -> _Data:
     renders = heldout = real = real_test = None
     trained_on: dict[str, Any] = {}
@@ -432,10 +467,14 @@ def _load_data(args: SegmenterArgs, out: Path, init: Init | None) -> _Data:
         if test_stems:
             _, rgb, mask = data.load_folder(args.data, test_stems, desc="load test")
             real_test = (rgb, mask)
-        trained_on["real"] = {"folder": Path(args.data).resolve().name, "split": split_name,
-                              "train_images": len(train_stems),
-                              "source": args.data_source or "not stated",
-                              "terms": args.data_terms or "not stated"}
+        folder = {"folder": Path(args.data).resolve().name, "split": split_name,
+                  "source": args.data_source or "not stated",
+                  "terms": args.data_terms or "not stated"}
+        if real_per_batch(args, renders is not None) == 0:
+            # --real-fraction 0: the folder's test stems only measure a render-only run
+            trained_on["evaluated_on"] = folder
+        else:
+            trained_on["real"] = {**folder, "train_images": len(train_stems)}
     if renders is None and real is None:
         raise ValueError("nothing to train on: give --renders > 0 or --data DIR")
     if init is not None:  # the whole history: what the init had been trained on, nested
@@ -486,10 +525,7 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: lr_factor(k, args.steps))
     g = torch.Generator().manual_seed(args.seed)
-    n_real = 0
-    if d.real is not None:
-        n_real = args.batch_size if d.renders is None else round(args.batch_size *
-                                                                  args.real_fraction)
+    n_real = real_per_batch(args, d.renders is not None) if d.real is not None else 0
     n_render = args.batch_size - n_real
     losses: list[float] = []
     t_train = time.perf_counter()
@@ -505,6 +541,8 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[TinyUNet, dict[str, An
         y = torch.cat([p[1] for p in parts])
         x, y = random_crop(x, y, g)
         x, y = augment(x, y, g)
+        if args.randconv > 0:
+            x = random_convolution(x, g, args.randconv)
         logits = model.logits(x)
         loss = segmentation_loss(logits, y, args.loss)
         opt.zero_grad(set_to_none=True)

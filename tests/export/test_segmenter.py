@@ -234,6 +234,21 @@ def test_augment_keeps_mask_aligned_and_changes_appearance() -> None:
     assert float((x - rgb).abs().mean()) > 0.02
 
 
+def test_random_convolution_scrambles_colour_keeps_layout_and_is_seeded() -> None:
+    rgb = torch.zeros(12, 3, 128, 128)
+    rgb[:, 0, :, 64:] = 0.8  # a red right half ...
+    rgb[:, 2, :, :64] = 0.6  # ... beside a blue left half: one edge at column 64
+    rgb += torch.rand(12, 3, 128, 128, generator=torch.Generator().manual_seed(9)) * 0.05
+    x = seg.random_convolution(rgb, torch.Generator().manual_seed(3), p=1.0)
+    again = seg.random_convolution(rgb, torch.Generator().manual_seed(3), p=1.0)
+    assert torch.equal(x, again)  # seeded
+    assert x.shape == rgb.shape and float(x.min()) >= 0.0 and float(x.max()) <= 1.0
+    assert all(float((x[i] - rgb[i]).abs().mean()) > 1e-3 for i in range(12))
+    edge = (x[..., 1:] - x[..., :-1]).abs().sum(dim=(1, 2)).argmax(dim=1)  # per image
+    assert torch.all((edge - 63).abs() <= 3)  # the edge stays where it was
+    assert torch.equal(seg.random_convolution(rgb, torch.Generator().manual_seed(3), p=0.0), rgb)
+
+
 def test_random_crop_warps_image_and_mask_alike() -> None:
     g = torch.Generator().manual_seed(1)
     rgb = torch.zeros(32, 3, 128, 128)
@@ -313,6 +328,23 @@ def test_cli_trains_fine_tunes_and_the_bundle_records_the_real_data(tmp_path: Pa
     assert spec.heldout_iou == pytest.approx(ft["real_test"]["pixel_iou"])
     r = _cli("bundle", "--help")
     assert "--segmenter-checkpoint" in r.stdout
+
+
+def test_a_render_only_run_measured_on_a_folder_does_not_claim_its_images(
+        tmp_path: Path) -> None:
+    _write_pairs(tmp_path / "data", 10, np.random.default_rng(2))
+    args = seg.SegmenterArgs(out=str(tmp_path / "zero"), renders=4, heldout_renders=0,
+                             render_cache=str(tmp_path / "cache"), data=str(tmp_path / "data"),
+                             real_fraction=0.0, data_source="hand-made bands", steps=2,
+                             batch_size=4, width=2, log_every=1, checkpoint_every=2)
+    _, metrics, _ = seg.train(args, log=lambda line: None)
+    trained_on = metrics["trained_on"]
+    assert "real" not in trained_on and trained_on["evaluated_on"]["source"] == "hand-made bands"
+    assert metrics["real_test"]["images"] == 2  # still measured on the folder's test stems
+    args.real_fraction, args.out = 0.5, str(tmp_path / "mixed")
+    _, metrics, _ = seg.train(args, log=lambda line: None)
+    assert metrics["trained_on"]["real"]["train_images"] == 8
+    assert "evaluated_on" not in metrics["trained_on"]
 
 
 def test_cli_bad_folder_is_one_line_error(tmp_path: Path) -> None:
