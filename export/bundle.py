@@ -39,7 +39,7 @@ import cade.runtime.bundle as rb
 import cade.runtime.bundle_check as rbc
 import cade.runtime.bundle_write as rbw
 import cade.runtime.signatures as sig
-from cade.contract import ACTION_NVEC, NOOP, OBS_DIM, StepSizes, one_hot
+from cade.contract import ACTION_NVEC, NOOP, OBS_DIM, PATCH_GRID, StepSizes, one_hot
 from cade.export.cade.network import (
     SDM_FILL_VALUE,
     CADENetwork,
@@ -723,9 +723,14 @@ def _max_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
 
-POLICY_PARAMETERS = ("gru.weight_ih_l0", "gru.weight_hh_l0", "gru.bias_ih_l0", "gru.bias_hh_l0",
-                     "actor.0.weight", "actor.0.bias", "actor.2.weight", "actor.2.bias",
-                     "actor.4.weight", "actor.4.bias")
+def _policy_reference() -> dict[str, torch.Tensor]:
+    """The GRU and actor parameters of a network of the bundle contract's sizes: the names
+    and shapes ``policy.onnx`` holds."""
+    net = CADENetwork((PATCH_GRID, PATCH_GRID), ACTION_NVEC, mf.GRU_HIDDEN)
+    return {k: v for k, v in net.state_dict().items() if k.startswith(("gru.", "actor."))}
+
+
+POLICY_PARAMETERS = tuple(_policy_reference())
 """The policy's parameters (:class:`CADENetwork` names) that ``policy.onnx`` holds."""
 
 
@@ -744,16 +749,17 @@ def policy_parameters(bundle_dir: str | Path) -> dict[str, np.ndarray]:
     except Exception as exc:  # onnx raises several types for a corrupt file
         raise ValueError(f"{path}: not an ONNX model ({exc})") from exc
     arrays = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    reference = _policy_reference()
     out = {k.removeprefix("net."): v for k, v in arrays.items()
-           if k.startswith("net.") and k.removeprefix("net.") in POLICY_PARAMETERS}
-    gates = 3 * mf.GRU_HIDDEN
-    for name, rows in (("gru.weight_ih_l0", OBS_DIM + sum(ACTION_NVEC)),
-                       ("gru.weight_hh_l0", mf.GRU_HIDDEN)):
+           if k.startswith("net.") and k.removeprefix("net.") in reference}
+    for name in ("gru.weight_ih_l0", "gru.weight_hh_l0"):
+        transposed = tuple(reference[name].shape[::-1])
         found = [v for k, v in arrays.items() if not k.startswith("net.")
-                 and v.shape == (rows, gates)]
+                 and v.shape == transposed]
         if len(found) == 1:
             out[name] = found[0].T
-    missing = [k for k in POLICY_PARAMETERS if k not in out]
+    missing = [k for k, v in reference.items()
+               if k not in out or out[k].shape != tuple(v.shape)]
     if missing:
         raise ValueError(f"{path}: no {', '.join(missing)} in the graph (not a policy of this "
                          "exporter with the bundle contract's sizes)")

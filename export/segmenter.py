@@ -460,21 +460,21 @@ def _load_data(args: SegmenterArgs, out: Path, init: Init | None) -> _Data:
             split = data.make_split([s for s, _, _ in data.folder_pairs(args.data)])
             (out / "split.json").write_text(json.dumps(split, indent=1) + "\n")
             train_stems, test_stems, split_name = split["train"], split["test"], "split.json"
-        if not train_stems:
-            raise ValueError(f"{args.split or args.data}: the split has no train stems")
-        _, rgb, mask = data.load_folder(args.data, train_stems, desc="load train")
-        real = (rgb, mask)
-        if test_stems:
-            _, rgb, mask = data.load_folder(args.data, test_stems, desc="load test")
-            real_test = (rgb, mask)
         folder = {"folder": Path(args.data).resolve().name, "split": split_name,
                   "source": args.data_source or "not stated",
                   "terms": args.data_terms or "not stated"}
         if real_per_batch(args, renders is not None) == 0:
             # --real-fraction 0: the folder's test stems only measure a render-only run
             trained_on["evaluated_on"] = folder
+        elif not train_stems:
+            raise ValueError(f"{args.split or args.data}: the split has no train stems")
         else:
+            _, rgb, mask = data.load_folder(args.data, train_stems, desc="load train")
+            real = (rgb, mask)
             trained_on["real"] = {**folder, "train_images": len(train_stems)}
+        if test_stems:
+            _, rgb, mask = data.load_folder(args.data, test_stems, desc="load test")
+            real_test = (rgb, mask)
     if renders is None and real is None:
         raise ValueError("nothing to train on: give --renders > 0 or --data DIR")
     if init is not None:  # the whole history: what the init had been trained on, nested

@@ -34,7 +34,9 @@ Checkpoints (``cade-checkpoint/1``): :func:`save_checkpoint` / :func:`load_check
 from __future__ import annotations
 
 import functools
+import importlib
 import operator
+import platform
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -269,7 +271,7 @@ def save_checkpoint(
         "model": net.state_dict(),
         "config": config,
         "metrics": metrics or {},
-        "software": software_versions(),
+        "software": dict(software_versions()),
         **extra,
     }
     tmp = path.with_name(path.name + ".tmp")
@@ -281,12 +283,11 @@ SOFTWARE = ("torch", "numpy", "gymnasium", "cv2", "onnx", "onnxruntime")
 """Libraries whose versions a checkpoint records (those whose numbers training depends on)."""
 
 
+@functools.cache
 def software_versions() -> dict[str, str]:
     """Python's version and each of :data:`SOFTWARE`'s (``"absent"`` when not installed): a
-    training run that does not repeat can then be told apart from a change of library."""
-    import importlib
-    import platform
-
+    training run that does not repeat can then be told apart from a change of library.
+    Looked up once per process (every checkpoint of a run records the same)."""
     out = {"python": platform.python_version()}
     for name in SOFTWARE:
         try:
