@@ -3,7 +3,9 @@
     python benchmarks/bench_runtime.py [--bundle DIR] [--offsets-only] [--frames 600]
 
 Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (decode
-excluded), per frame; the segmenter alone (onnxruntime on a 128x128 frame) is timed too.
+excluded), per frame; the segmenter alone (onnxruntime on a 128x128 frame) is timed too, for
+the bundle's 8-bit twin (``segmenter_int8.onnx``, what the runtime runs when present) and for the
+float ``segmenter.onnx``, with their ratio.
 Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
 Budgets (docs/contracts.md §7): p99 <= 10 ms with the segmenter, the segmenter itself <= 5 ms;
@@ -97,15 +99,19 @@ def main() -> None:
     print(f"frames: {len(frames)} of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}")
     steps = bundle.manifest.action.step_sizes
     shield = Shield.from_params(shield_models(bundle), bundle.manifest.shield, steps=steps)
-    if bundle.has_segmenter:
-        loop = DecisionLoop(Perception(Segmenter(bundle)), Policy(bundle), shield, steps)
+    precisions = (["int8"] if "segmenter_int8" in bundle.sessions else []) + ["fp32"]
+    alone: dict[str, float] = {}
+    for precision in precisions if bundle.has_segmenter else []:
+        seg = Segmenter(bundle, precision)
+        loop = DecisionLoop(Perception(seg), Policy(bundle), shield, steps)
         lat, cpu = timed(loop, frames)
-        print(f"with segmenter    total {pct([x['total'] for x in lat], budget=True)}")
+        name = "segmenter_int8.onnx" if precision == "int8" else "segmenter.onnx"
+        print(f"with segmenter {precision} ({name})\n"
+              f"  total      {pct([x['total'] for x in lat], budget=True)}")
         print(f"  cpu time   {pct(cpu, budget=True)}")
         print(f"  perception {pct([x['perception'] for x in lat])}")
         print(f"  policy     {pct([x['policy'] for x in lat])}")
         print(f"  shield     {pct([x['shield'] for x in lat])}")
-        seg = Segmenter(bundle)
         seg_ms, seg_cpu = [], []
         for f in frames:
             small = cv2.resize(f.rgb, (MASK_SIZE, MASK_SIZE), interpolation=cv2.INTER_AREA)
@@ -113,10 +119,14 @@ def main() -> None:
             seg(small)
             seg_cpu.append((time.thread_time() - c0) * 1e3)
             seg_ms.append((time.perf_counter() - t0) * 1e3)
-        for name, ms in (("segmenter alone", seg_ms), ("  cpu time", seg_cpu)):
+        alone[precision] = float(np.percentile(seg_cpu[len(seg_cpu) // 20:], 50))
+        for label, ms in (("  segmenter alone", seg_ms), ("    cpu time", seg_cpu)):
             p99 = np.percentile(ms[len(ms) // 20:], 99)
-            print(f"{name:<17} {pct(ms)}  ({p99 / SEGMENTER_BUDGET_MS:.2f}x the "
+            print(f"{label:<17} {pct(ms)}  ({p99 / SEGMENTER_BUDGET_MS:.2f}x the "
                   f"{SEGMENTER_BUDGET_MS:g} ms budget)")
+    if len(alone) == 2:
+        print(f"segmenter alone, cpu p50: int8 / fp32 = {alone['int8'] / alone['fp32']:.2f}x "
+              "(the runtime runs int8: --segmenter-precision auto)")
     masks = [Frame(f.id, f.t_capture, None, mask=(f.rgb[..., 2] > 150)) for f in frames]
     loop = DecisionLoop(Perception(None), Policy(bundle), shield, steps)
     lat, cpu = timed(loop, masks)

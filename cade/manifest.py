@@ -278,6 +278,28 @@ class SdmSpec(_Section):
 
 RGB = tuple[Finite, Finite, Finite]
 Positive = Annotated[float, Strict(), Field(gt=1e-6, allow_inf_nan=False)]
+FileName = Annotated[str, Strict(), Field(pattern=FILE_NAME_PATTERN)]
+Sha256 = Annotated[str, Strict(), Field(pattern=SHA256_PATTERN)]
+Fraction = Annotated[float, Strict(), Field(ge=0.0, le=1.0)]
+
+
+class Int8Spec(_Section):
+    """The 8-bit twin of the segmenter, ``segmenter_int8.onnx`` (``cade-export
+    quantize-segmenter``): what it was made from and how closely it follows it."""
+
+    source_sha256: Sha256
+    """SHA-256 of the ``segmenter.onnx`` it was quantized from: a bundle whose segmenter is
+    another one is refused (a stale twin never runs)."""
+    mask_agreement: Fraction
+    """Mean share of pixels whose water mask (probability > 0.5) equals ``segmenter.onnx``'s,
+    on the held-out frames of ``measured_on``."""
+    min_mask_agreement: Fraction
+    """The lowest per-frame agreement on those frames."""
+    measured_on: Annotated[dict[str, Any], Field(max_length=16)]
+    """The held-out frames of the agreement (renders; a labelled folder's test images)."""
+    calibration: Annotated[dict[str, Any], Field(max_length=16)]
+    """The frames the activation ranges were calibrated on (renders; a folder's train
+    images), and the quantization scheme."""
 
 
 class SegmenterSpec(_Section):
@@ -294,7 +316,10 @@ class SegmenterSpec(_Section):
     trained_on: Annotated[dict[str, Any], Field(max_length=32)] | None = None
     """What the segmenter was trained on (renders; real data with its source and terms) and
     where ``heldout_iou`` was measured (``cade-export segmenter``); None when not recorded."""
-    absent_ok: ClassVar[tuple[str, ...]] = ("trained_on",)
+    int8: Int8Spec | None = None
+    """Present when the bundle ships ``segmenter_int8.onnx``, which the runtime then runs
+    instead of ``segmenter.onnx`` (``--segmenter-precision``)."""
+    absent_ok: ClassVar[tuple[str, ...]] = ("trained_on", "int8")
 
     @field_validator("input_size")
     @classmethod
@@ -329,10 +354,6 @@ class Interim(_Section):
     """True for a bundle that does not come from the full training budget."""
     note: Text = ""
     """Why, and what it was trained with."""
-
-
-FileName = Annotated[str, Strict(), Field(pattern=FILE_NAME_PATTERN)]
-Sha256 = Annotated[str, Strict(), Field(pattern=SHA256_PATTERN)]
 
 
 class Manifest(_Section):

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import itertools
+import logging
 import math
 import tarfile
 import tempfile
@@ -51,6 +52,8 @@ from cade.shield.warp import warp_grids
 from cade.shield.water import DEFAULT_FRAMES
 from cade.sim.river.camera import Camera
 from cade.sim.river.world import ALTITUDE_ENVELOPE
+
+log = logging.getLogger(__name__)
 
 PRODUCER = "cade-export"
 OPSET = 17
@@ -576,7 +579,8 @@ def export_bundle(
     files["imagine.onnx"] = out / "imagine.onnx"
     seg_spec = None
     if segmenter is not None and segmenter.bundle is not None:  # another bundle's segmenter
-        seg_spec, seg_recorded, files["segmenter.onnx"] = _bundle_segmenter(segmenter.bundle)
+        seg_spec, seg_recorded, seg_files = _bundle_segmenter(segmenter.bundle)
+        files.update(seg_files)
         recorded.update(seg_recorded)
     elif segmenter is not None:
         seg_spec, seg_recorded = _add_segmenter(segmenter, out)
@@ -643,9 +647,14 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
     bundle = rb.load_bundle(out)
     files: dict[str, bytes | str | Path] = {
         name: (out / name).read_bytes() for name in bundle.manifest.files
-        if name not in (rb.CHECK_NAME, "segmenter.onnx")}
+        if name not in (rb.CHECK_NAME, "segmenter.onnx", rb.INT8_NAME)}
+    if rb.INT8_NAME in bundle.manifest.files:
+        log.warning("%s: %s was made from the segmenter being replaced and is removed; "
+                    "`cade-export quantize-segmenter` makes one for the new one", out,
+                    rb.INT8_NAME)
     if segmenter.bundle is not None:
-        seg_spec, seg_recorded, files["segmenter.onnx"] = _bundle_segmenter(segmenter.bundle)
+        seg_spec, seg_recorded, seg_files = _bundle_segmenter(segmenter.bundle)
+        files.update(seg_files)
     else:
         with tempfile.TemporaryDirectory(prefix="cade-seg-") as tmp:
             seg_spec, seg_recorded = _add_segmenter(segmenter, Path(tmp))
@@ -659,6 +668,8 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
         files[rb.CHECK_NAME] = buf.getvalue()
     manifest = bundle.manifest.model_copy(update={"segmenter": seg_spec})
     rbw.write_bundle(out, files, manifest)
+    if rb.INT8_NAME not in files:  # a twin of the replaced segmenter goes with it
+        (out / rb.INT8_NAME).unlink(missing_ok=True)
     report = rbc.check_bundle(out)
     if not report.ok:
         raise RuntimeError("bundle with the new segmenter fails its check:\n" + report.text())
@@ -688,8 +699,10 @@ def set_water_rule(bundle_dir: str | Path, frames: int | None) -> Path:
     return out
 
 
-def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarray], bytes]:
-    """Another bundle's segmenter: its manifest section, recorded check entries and ONNX."""
+def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarray],
+                                           dict[str, bytes]]:
+    """Another bundle's segmenter: its manifest section, recorded check entries and ONNX files
+    (``segmenter.onnx`` and, when it has one, its 8-bit twin)."""
     src = rb.load_bundle(path)
     if not src.has_segmenter or src.manifest.segmenter is None:
         raise ValueError(f"{path}: bundle has no segmenter")
@@ -697,7 +710,8 @@ def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarra
     if rb.CHECK_NAME in src.manifest.files:
         with np.load(src.root / rb.CHECK_NAME) as z:
             recorded = {k: z[k] for k in z.files if k.startswith("segmenter/")}
-    return src.manifest.segmenter, recorded, (src.root / "segmenter.onnx").read_bytes()
+    names = ["segmenter.onnx"] + ([rb.INT8_NAME] if rb.INT8_NAME in src.manifest.files else [])
+    return src.manifest.segmenter, recorded, {n: (src.root / n).read_bytes() for n in names}
 
 
 def _segmenter_frames() -> np.ndarray:

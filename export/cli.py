@@ -8,6 +8,7 @@ Sub-commands::
                           [--init SEG.pt | SEG.onnx | BUNDLE] [training options]
     cade-export set-segmenter BUNDLE (--segmenter-checkpoint SEG.pt | --segmenter SEG.onnx |
                               --from-bundle OTHER)
+    cade-export quantize-segmenter BUNDLE [--data DIR --split FILE] [--renders 64]
     cade-export set-water-rule BUNDLE (--frames N | --off)
     cade-export perception BUNDLE --data DIR --out OUT [--split FILE --part test]
                            [--subset NAME=STEMS.txt ...]
@@ -87,7 +88,9 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
 def _build_parser() -> argparse.ArgumentParser:
     from cade.export.cost_model import CostModelArgs
     from cade.export.default_bundle import DefaultBundleArgs
+    from cade.export.quantize import QuantizeArgs
     from cade.export.segmenter import SegmenterArgs
+    from cade.runtime.models import SEGMENTER_PRECISIONS
 
     p = argparse.ArgumentParser(prog="cade-export", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -129,6 +132,11 @@ def _build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--from-bundle", type=Path, help="another bundle whose segmenter (with its "
                     "manifest section: IoU, what it was trained on) to take")
 
+    q = sub.add_parser("quantize-segmenter", help="add the segmenter's 8-bit twin "
+                       "(segmenter_int8.onnx, which the runtime then runs) to a bundle directory")
+    q.add_argument("bundle", type=Path, help="bundle directory (rewritten in place)")
+    add_dataclass_args(q, QuantizeArgs, skip=("bundle",))
+
     w = sub.add_parser("set-water-rule", help="turn the shield's water rule of a bundle "
                        "directory on or off, keeping its models")
     w.add_argument("bundle", type=Path, help="bundle directory (rewritten in place)")
@@ -148,6 +156,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="which part of --split to evaluate (default: %(default)s)")
     e.add_argument("--subset", action="append", default=[], metavar="NAME=FILE",
                    help="also report the images listed (one stem a line) in FILE as NAME")
+    e.add_argument("--segmenter-precision", default="auto", choices=SEGMENTER_PRECISIONS,
+                   help="which segmenter: auto = the 8-bit twin when the bundle has one (what "
+                   "the runtime runs), else segmenter.onnx (default: %(default)s)")
 
     d = sub.add_parser("default-bundle", help="(re)build the bundle shipped in runtime/bundles/"
                        "default (interim behaviour cloning unless --checkpoint is given)")
@@ -207,6 +218,18 @@ def _cmd_set_segmenter(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_quantize_segmenter(ns: argparse.Namespace) -> int:
+    from cade.export.quantize import QuantizeArgs, quantize_segmenter
+
+    r = quantize_segmenter(QuantizeArgs(**{f.name: getattr(ns, f.name)
+                                           for f in fields(QuantizeArgs)}))
+    print(f"wrote {ns.bundle}/segmenter_int8.onnx (bundle check: ok): water masks agree with "
+          f"segmenter.onnx on {r['mask_agreement']:.2%} of the held-out pixels (lowest frame "
+          f"{r['min_mask_agreement']:.2%}); {r['fp32_ms']:.2f} -> {r['int8_ms']:.2f} ms a frame "
+          "here")
+    return 0
+
+
 def _water_frames(text: str) -> int:
     if not text.isdigit() or not 1 <= int(text) <= WATER_FRAMES_MAX:
         raise argparse.ArgumentTypeError(
@@ -232,9 +255,11 @@ def _cmd_perception(ns: argparse.Namespace) -> int:
         if not sep or not name or not path:
             raise ValueError(f"--subset {item!r}: expected NAME=FILE")
         subsets[name] = path
-    summary = run(ns.bundle, ns.data, ns.out, ns.split, ns.part, subsets)
+    summary = run(ns.bundle, ns.data, ns.out, ns.split, ns.part, subsets,
+                  ns.segmenter_precision)
     from cade.export.perception_eval import table
 
+    print(f"segmenter: {summary['segmenter']}")
     print(table(summary["rows"]), end="")
     print(f"wrote {ns.out}/summary.md, per_image.csv, strips.png")
     return 0
@@ -277,6 +302,7 @@ def _cmd_parity(ns: argparse.Namespace) -> int:
 COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
                             "perception": _cmd_perception, "set-segmenter": _cmd_set_segmenter,
                             "set-water-rule": _cmd_set_water_rule,
+                            "quantize-segmenter": _cmd_quantize_segmenter,
                             "default-bundle": _cmd_default_bundle, "parity": _cmd_parity,
                             "cost-model": _cmd_cost_model}
 

@@ -132,10 +132,11 @@ def summarise(results: list[ImageResult]) -> dict[str, float]:
     return out
 
 
-def evaluate_folder(bundle: Bundle, directory: str | Path, stems: list[str] | None = None
-                    ) -> list[ImageResult]:
-    """Per-image results of a bundle on a folder (only ``stems`` when given)."""
-    seg = Perception(Segmenter(bundle))
+def evaluate_folder(bundle: Bundle, directory: str | Path, stems: list[str] | None = None,
+                    precision: str = "auto") -> list[ImageResult]:
+    """Per-image results of a bundle on a folder (only ``stems`` when given), with the
+    segmenter the runtime would run (``precision``: :class:`cade.runtime.models.Segmenter`)."""
+    seg = Perception(Segmenter(bundle, precision))
     gt = Perception(None)
     policy = Policy(bundle) if "policy" in bundle.sessions else None
     pairs = data.folder_pairs(directory)
@@ -205,14 +206,15 @@ def strips(results: list[ImageResult], columns: int = STRIP_COLUMNS) -> np.ndarr
 
 def run(bundle_path: str | Path, directory: str | Path, out: str | Path,
         split: str | None = None, part: str = "test",
-        subsets: dict[str, str] | None = None) -> dict[str, Any]:
+        subsets: dict[str, str] | None = None, precision: str = "auto") -> dict[str, Any]:
     """The whole command; returns the summary (also written to ``OUT/summary.json``)."""
     stems = data.read_split(split, part) if split else None
     subset_stems = {name: data.read_stem_list(path) for name, path in (subsets or {}).items()}
     bundle = load_bundle(bundle_path)
     if not bundle.has_segmenter:
         raise ValueError(f"{bundle_path}: bundle has no segmenter")
-    results = evaluate_folder(bundle, directory, stems)
+    model = Segmenter(bundle, precision).precision
+    results = evaluate_folder(bundle, directory, stems, precision)
     label = f"{part} split" if split else "all"
     rows = {label: summarise(results)}
     for name, keep in subset_stems.items():
@@ -228,8 +230,9 @@ def run(bundle_path: str | Path, directory: str | Path, out: str | Path,
             w.writerow([r.stem, *(f"{r.values[k]:.4f}" if k in r.values else "" for k in METRICS)])
     summary = {"bundle": str(bundle_path), "data": Path(directory).name,
                "split": Path(split).name if split else None, "part": part if split else None,
-               "rows": rows}
+               "segmenter": model, "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "summary.md").write_text(table(rows))
+    name = "segmenter_int8.onnx (8-bit)" if model == "int8" else "segmenter.onnx (float)"
+    (out / "summary.md").write_text(f"segmenter: {name}\n\n" + table(rows))
     cv2.imwrite(str(out / "strips.png"), cv2.cvtColor(strips(results), cv2.COLOR_RGB2BGR))
     return summary

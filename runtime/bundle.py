@@ -1,7 +1,9 @@
 """Loading a model bundle: a directory, or a ``.tar`` / ``.tar.gz`` / ``.zip`` archive of one.
 
 A bundle holds the models of :mod:`cade.runtime.signatures` (``policy.onnx``, ``sdm.onnx``,
-``cost.onnx``, optionally ``imagine.onnx`` and ``segmenter.onnx``), optionally ``check.npz``
+``cost.onnx``, optionally ``imagine.onnx``, ``segmenter.onnx`` and its 8-bit twin
+``segmenter_int8.onnx``, which must name that ``segmenter.onnx``'s hash as its source in the
+manifest: a stale twin is refused), optionally ``check.npz``
 (recorded inputs and the outputs the training code produced for them, keyed
 ``"<model>/<tensor>"``; ``cade-runtime check`` re-runs the models on them), and
 ``manifest.json`` (:class:`cade.manifest.Manifest`, with the SHA-256 of every other file).
@@ -46,10 +48,12 @@ from cade.runtime.signatures import (
     check_signature,
 )
 
-__all__ = ["Bundle", "BundleError", "CHECK_NAME", "default_bundle_path", "load_bundle",
+__all__ = ["Bundle", "BundleError", "CHECK_NAME", "INT8_NAME", "default_bundle_path", "load_bundle",
            "make_session", "sha256_file"]
 
 CHECK_NAME = "check.npz"
+INT8_NAME = "segmenter_int8.onnx"
+"""The segmenter's 8-bit twin; the runtime runs it instead of ``segmenter.onnx`` when present."""
 """Optional recorded inputs/outputs for ``cade-runtime check``."""
 PROBE_STEPS = 2
 """Horizon steps of the probe (and synthetic) ``imagine`` inputs."""
@@ -162,6 +166,13 @@ def _check_listing(manifest: Manifest, what: str) -> None:
             raise BundleError(f"{what}: manifest.json does not list required file {name}")
     if "segmenter.onnx" in manifest.files and manifest.segmenter is None:
         raise BundleError(f"{what}: segmenter.onnx is listed but manifest 'segmenter' is null")
+    int8 = None if manifest.segmenter is None else manifest.segmenter.int8
+    if (INT8_NAME in manifest.files) != (int8 is not None):
+        raise BundleError(f"{what}: {INT8_NAME} and the manifest's 'segmenter.int8' come "
+                          "together (one of them is missing)")
+    if int8 is not None and int8.source_sha256 != manifest.files.get("segmenter.onnx"):
+        raise BundleError(f"{what}: {INT8_NAME} was quantized from another segmenter.onnx "
+                          "(stale): run `cade-export quantize-segmenter` on the bundle again")
 
 
 def _check_hashes(root: Path, manifest: Manifest, what: str) -> None:

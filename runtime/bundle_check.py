@@ -3,7 +3,8 @@
 On the recorded ``check.npz`` inputs the outputs are compared with the recorded ones within
 :data:`CHECK_TOLERANCE`; without them, synthetic inputs check shapes, finiteness and value
 ranges. ``imagine.onnx`` is held to the composition of the three models it fuses, and the
-numpy warp to the SDM graph's own ``next_obs``. Every item is one line of the report.
+numpy warp to the SDM graph's own ``next_obs``; an 8-bit segmenter twin to the recorded
+segmenter outputs (mask agreement). Every item is one line of the report.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from cade.contract import WATER_PROB_THRESHOLD
 from cade.manifest import BundleError, Manifest
 from cade.runtime.bundle import (
     CHECK_NAME,
@@ -31,7 +33,12 @@ from cade.shield.warp import GridWarper
 
 CHECK_TOLERANCE = 1e-4
 """Max abs difference between recorded outputs and the ONNX run (the parity contract)."""
-TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "imagine": 10, "segmenter": 1}
+INT8_MIN_AGREEMENT = 0.98
+"""Least mean share of pixels whose water mask the 8-bit segmenter shares with the recorded
+float one (the shipped twin: 99.6 % on the recorded renders, 99.0 % on real test photographs;
+``docs/perception.md``)."""
+TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "imagine": 10, "segmenter": 1,
+                "segmenter_int8": 1}
 """Batch per timed call: the shield's rows (2N, N = 10) for its models, one pass of N = 10
 trajectories for ``imagine``, one frame to segment."""
 
@@ -172,11 +179,34 @@ def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckRep
     rng = np.random.default_rng(0)
     for model in bundle.sessions:
         _check_model(report, bundle, model, recorded, rng)
+    if "segmenter_int8" in bundle.sessions:
+        ok, detail = _int8_agreement(bundle, recorded)
+        report.add("segmenter_int8 follows segmenter", ok, detail)
     if "imagine" in bundle.sessions:
         err = _imagine_composition_error(bundle, recorded, rng)
         report.add("imagine = sdm, cost, policy composed", err <= CHECK_TOLERANCE,
                    f"max|err| {err:.1e}")
     return report
+
+
+def _int8_agreement(bundle: Bundle, recorded: dict[str, np.ndarray]) -> tuple[bool, str]:
+    """The 8-bit twin's water masks (probability > 0.5) against the recorded ``segmenter``
+    outputs: the mean share of equal pixels must reach :data:`INT8_MIN_AGREEMENT`. Without
+    recorded segmenter frames the twin cannot be held to anything, and fails."""
+    if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
+        return False, (f"{CHECK_NAME} holds no segmenter frames to hold it to (`cade-export "
+                       "quantize-segmenter` records them)")
+    rgb = recorded["segmenter/rgb"].astype(np.float32)
+    got = np.concatenate([bundle.sessions["segmenter_int8"].run(["water_prob"],
+                                                                {"rgb": rgb[i:i + 1]})[0]
+                          for i in range(len(rgb))])
+    want = recorded["segmenter/water_prob"]
+    agreement = ((got > WATER_PROB_THRESHOLD) == (want > WATER_PROB_THRESHOLD)).mean(
+        axis=(1, 2, 3))
+    mean = float(agreement.mean())
+    return mean >= INT8_MIN_AGREEMENT, (
+        f"water masks agree on {mean:.2%} of the pixels of {len(rgb)} recorded frames "
+        f"(lowest frame {agreement.min():.2%}; needs >= {INT8_MIN_AGREEMENT:.0%})")
 
 
 def _imagine_composition_error(bundle: Bundle, recorded: dict[str, np.ndarray],

@@ -71,14 +71,29 @@ class Policy:
                           fault=None)
 
 
-class Segmenter:
-    """``segmenter.onnx``: RGB frames -> water probability at 128x128."""
+SEGMENTER_PRECISIONS = ("auto", "int8", "fp32")
+"""``auto``: the 8-bit twin ``segmenter_int8.onnx`` when the bundle ships one, else
+``segmenter.onnx``; ``int8`` / ``fp32``: that one (``int8`` needs the twin)."""
 
-    def __init__(self, bundle: Bundle) -> None:
+
+class Segmenter:
+    """``segmenter.onnx`` (or its 8-bit twin): RGB frames -> water probability at 128x128."""
+
+    def __init__(self, bundle: Bundle, precision: str = "auto") -> None:
         spec = bundle.manifest.segmenter
         if spec is None or "segmenter" not in bundle.sessions:
             raise ValueError(f"bundle {bundle.source} has no segmenter")
-        self.session = bundle.sessions["segmenter"]
+        if precision not in SEGMENTER_PRECISIONS:
+            raise ValueError(f"segmenter precision must be one of {SEGMENTER_PRECISIONS}, "
+                             f"got {precision!r}")
+        has_int8 = "segmenter_int8" in bundle.sessions
+        if precision == "int8" and not has_int8:
+            raise ValueError(f"bundle {bundle.source} has no segmenter_int8.onnx (make one "
+                             "with `cade-export quantize-segmenter`)")
+        self.precision = "int8" if has_int8 and precision != "fp32" else "fp32"
+        """The model that runs: ``int8`` (``segmenter_int8.onnx``) or ``fp32``."""
+        self.session = bundle.sessions["segmenter_int8" if self.precision == "int8"
+                                       else "segmenter"]
         self.spec = spec
         self.mean = np.asarray(spec.mean, np.float32).reshape(3, 1, 1)
         self.inv_std = (1.0 / np.asarray(spec.std, np.float32)).reshape(3, 1, 1)

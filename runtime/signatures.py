@@ -49,11 +49,13 @@ MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
         {"water_prob": (B, 1, MASK_SIZE, MASK_SIZE)},
     ),
 }
+MODEL_SIGNATURES["segmenter_int8"] = MODEL_SIGNATURES["segmenter"]
+"""The segmenter's 8-bit twin: the same contract (float32 in and out, quantized inside)."""
 """Input and output names and shapes of every model; all tensors are float32."""
 OPTIONAL_OUTPUTS: dict[str, frozenset[str]] = {"sdm": frozenset({"next_obs"})}
 """Outputs a model may omit."""
 REQUIRED_MODELS = ("policy", "sdm", "cost")
-OPTIONAL_MODELS = ("segmenter", "imagine")
+OPTIONAL_MODELS = ("segmenter", "segmenter_int8", "imagine")
 
 
 def _shape_problem(name: str, kind: str, tensor: Any, expected: tuple) -> str | None:

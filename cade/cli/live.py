@@ -28,6 +28,7 @@ from cade.runtime.flightpath import SpeedLimits
 from cade.runtime.live import PROG, LiveConfig, LiveRunner
 from cade.runtime.loop import DecisionLoop
 from cade.runtime.mcap_record import McapRecorder
+from cade.runtime.models import SEGMENTER_PRECISIONS
 from cade.runtime.output import OutputError, prepare_out_dir, write_atomic
 from cade.runtime.record import DecisionRecorder, RecordSink, RecordTee
 from cade.runtime.state import RuntimeState
@@ -87,6 +88,9 @@ def parser() -> argparse.ArgumentParser:
     add_shield_arguments(p)
     add_options(p, ServerOptions)
     add_options(p, LogOptions)
+    p.add_argument("--segmenter-precision", choices=SEGMENTER_PRECISIONS, default="auto",
+                   help="which segmenter runs: auto = the bundle's 8-bit twin "
+                   "(segmenter_int8.onnx) when it has one, else segmenter.onnx")
     p.add_argument("--seed", type=int, default=0)
     add_zenoh_arguments(p)
     return p
@@ -158,8 +162,9 @@ def main(argv: list[str]) -> int:
     if not args.gt_mask and not bundle.has_segmenter:
         return fail(ExitCode.BUNDLE, f"bundle {bundle_path} has no segmenter.onnx: RGB frames need "
                     "one (or pass --gt-mask in simulation)")
-    seg = Segmenter(bundle) if bundle.has_segmenter and not args.gt_mask else None
     try:
+        seg = (Segmenter(bundle, args.segmenter_precision)
+               if bundle.has_segmenter and not args.gt_mask else None)
         shield = build_shield(args, bundle)
     except ValueError as e:
         return fail(ExitCode.USAGE, str(e))

@@ -60,7 +60,7 @@ from cade.runtime.imageio import DEFAULT_MAX_PIXELS, ImageLimits
 from cade.runtime.loop import Decision, DecisionLoop
 from cade.runtime.mcap_record import McapRecorder
 from cade.runtime.mcap_source import McapImageSource
-from cade.runtime.models import Policy, Segmenter
+from cade.runtime.models import SEGMENTER_PRECISIONS, Policy, Segmenter
 from cade.runtime.output import OutputError, describe, prepare_out_dir, write_atomic
 from cade.runtime.perception import Perception
 from cade.runtime.record import DecisionRecorder, RecordSink, RecordTee, View
@@ -113,6 +113,9 @@ class VideoOptions(ShieldOptions, BundleOptions, ServerOptions, LogOptions):
     """resample the input to this frame rate"""
     max_pixels: int = field(default=DEFAULT_MAX_PIXELS, metadata=opt(parse=positive_int))
     """refuse images and video frames of more pixels, read from the header before decoding"""
+    segmenter_precision: str = field(default="auto", metadata=opt(choices=SEGMENTER_PRECISIONS))
+    """which segmenter runs: auto = the bundle's 8-bit twin (segmenter_int8.onnx) when it has
+    one, else segmenter.onnx; int8 / fp32: that one"""
     carry_gru: bool = False
     """carry the GRU state across frames (default: reset per frame)"""
     sample_actions: bool = False
@@ -341,16 +344,18 @@ def open_inputs(o: VideoOptions) -> OpenLoop:
     except CliError:
         source.close()
         raise
-    log.info("input %s (%s), bundle %s, outputs in %s", o.input, source.info().get("kind"),
-             bundle.info().get("source"), out)
+    seg = loop.perception.segmenter
+    log.info("input %s (%s), bundle %s (segmenter %s), outputs in %s", o.input,
+             source.info().get("kind"), bundle.info().get("source"),
+             "none" if seg is None else seg.precision, out)
     return OpenLoop(source, bundle, loop, out)
 
 
 def build_loop(o: VideoOptions, bundle: Bundle) -> DecisionLoop:
     """The decision loop of the options (``CliError`` exit 2 for shield values out of the
     manifest's bounds)."""
-    seg = Segmenter(bundle) if bundle.has_segmenter else None
     try:
+        seg = Segmenter(bundle, o.segmenter_precision) if bundle.has_segmenter else None
         shield = build_shield(o, bundle)
     except ValueError as e:
         raise CliError(ExitCode.USAGE, str(e)) from None
@@ -507,6 +512,8 @@ def summary_dict(o: VideoOptions, run: OpenLoop, result: RunResult,
         "settings": {
             "shield": o.shield, "carry_gru": o.carry_gru, "fps": o.fps,
             "sample_actions": o.sample_actions,
+            "segmenter": None if run.loop.perception.segmenter is None
+            else run.loop.perception.segmenter.precision,
             "shield_params": None if sh is None else sh.params,
             "seed": o.seed,
         },

@@ -165,6 +165,24 @@ def test_rgb_input_needs_a_segmenter(video: Path, tmp_path: Path, capsys) -> Non
     assert code == ExitCode.BUNDLE and "no segmenter.onnx" in err
 
 
+def test_segmenter_precision_picks_the_model_and_is_recorded(video: Path, tmp_path: Path,
+                                                             capsys) -> None:
+    from tests.runtime.bundle_factory import recorded_segmenter_frames, segmenter_onnx
+
+    twin = make_bundle(tmp_path / "twin", int8=segmenter_onnx(gain=10.0),
+                       extra_files={"check.npz": recorded_segmenter_frames()})
+    for flags, want in (([], "int8"), (["--segmenter-precision", "fp32"], "fp32")):
+        out = tmp_path / f"o-{want}"
+        code, _, _ = _run(capsys, "--video", str(video), "--bundle", str(twin), "--out", str(out),
+                          "--quiet", "--no-video-out", *flags)
+        assert code == 0
+        assert json.loads((out / "summary.json").read_text())["settings"]["segmenter"] == want
+    plain = make_bundle(tmp_path / "plain")
+    code, _, err = _run(capsys, "--video", str(video), "--bundle", str(plain), "--quiet",
+                        "--segmenter-precision", "int8")
+    assert code == ExitCode.USAGE and "has no segmenter_int8.onnx" in err
+
+
 @pytest.mark.parametrize("argv", [["--fps", "0"], ["--horizon", "-1"], ["--mode", "greedy"],
                                   ["--http", "localhost"], []])
 def test_bad_arguments(bundle: Path, video: Path, argv: list[str], capsys) -> None:

@@ -23,7 +23,7 @@ DEFAULT = Path(__file__).resolve().parents[2] / "runtime" / "bundles" / "default
 
 def test_shipped_bundle_is_valid_small_and_marked() -> None:
     b = load_bundle(DEFAULT)
-    assert set(b.sessions) == {"policy", "sdm", "cost", "imagine", "segmenter"}
+    assert set(b.sessions) == {"policy", "sdm", "cost", "imagine", "segmenter", "segmenter_int8"}
     m = b.manifest
     assert m.training.env == "RiverFollow-v0"
     if m.interim.is_interim:
@@ -41,12 +41,14 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
     assert m.action.step_sizes.block_backward is True
     report = check_bundle(DEFAULT)  # replays the recorded torch outputs (check.npz)
     assert report.ok, report.text()
+    assert m.segmenter.int8 is not None and "real" in m.segmenter.int8.calibration
     size = sum(p.stat().st_size for p in DEFAULT.iterdir())
-    assert size < 3_000_000
+    assert size < 4_000_000  # 3.4 MB: the float segmenter 1.6 MB, its 8-bit twin 0.5 MB
 
 
-def test_shipped_segmenter_finds_water_in_unseen_renders() -> None:
-    sess = load_bundle(DEFAULT).sessions["segmenter"]
+@pytest.mark.parametrize("model", ["segmenter", "segmenter_int8"])
+def test_shipped_segmenter_finds_water_in_unseen_renders(model: str) -> None:
+    sess = load_bundle(DEFAULT).sessions[model]
     rgb, mask = render_chunk(4, 0, 24)  # a render set no segmenter trains on
     x = np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
     prob = sess.run(None, {"rgb": x})[0]

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.runtime.bundle_factory import realistic_bundle
+from tests.runtime.bundle_factory import make_bundle, realistic_bundle, segmenter_onnx
 
 BLUE, RED = (0, 0, 255), (255, 0, 0)  # RGB; the test segmenter calls blue water
 
@@ -66,6 +66,23 @@ def test_iou_baselines_and_agreement_on_hand_made_masks(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-2000:]
     rows = json.loads((tmp_path / "out2" / "summary.json").read_text())["rows"]
     assert rows["test split"]["images"] == 1 and rows["test split"]["pixel_iou"] == 1.0
+
+
+def test_the_evaluation_runs_the_segmenter_the_runtime_runs(tmp_path: Path) -> None:
+    # a (crafted, wrong) 8-bit twin that calls red water: the default evaluates it, as the
+    # runtime would run it; --segmenter-precision fp32 evaluates segmenter.onnx
+    bundle = make_bundle(tmp_path / "bundle", int8=segmenter_onnx(gain=-20.0))
+    left = np.zeros((128, 128), bool)
+    left[:, :64] = True
+    _pair(tmp_path / "data", "b", True, left)
+    for flags, model, want in (([], "int8", 0.0), (["--segmenter-precision", "fp32"], "fp32", 1.0)):
+        out = tmp_path / model
+        r = _cli(str(bundle), "--data", str(tmp_path / "data"), "--out", str(out), *flags)
+        assert r.returncode == 0, r.stderr[-2000:]
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["segmenter"] == model and summary["rows"]["all"]["pixel_iou"] == want
+        assert f"segmenter: segmenter{'_int8' if model == 'int8' else ''}.onnx" in \
+            (out / "summary.md").read_text()
 
 
 def test_policy_sensitivity_perturbs_the_truth_by_a_few_pixels(tmp_path: Path) -> None:

@@ -3,7 +3,8 @@
 * policy: ``logits = obs @ Wo + prev_action @ Wa + h @ Wh + b``, ``h_next = tanh(obs @ Ho)``;
 * sdm: ``next_obs = obs`` (identity prediction), ``offsets = action @ S`` (zero by default);
 * cost: ``cost = obs @ c + c0``;
-* segmenter (optional): ``water_prob = sigmoid(k * (blue - red))`` as a 1x1 convolution.
+* segmenter (optional): ``water_prob = sigmoid(k * (blue - red))`` as a 1x1 convolution (and,
+  optionally, a crafted ``segmenter_int8.onnx`` twin).
 
 Weights can be given to craft behaviour (e.g. a policy that always prefers one action, a cost
 that is high whenever a given cell is water); ``nan_policy`` makes the logits NaN.
@@ -11,6 +12,8 @@ that is high whenever a given cell is water); ``nan_policy`` makes the logits Na
 
 from __future__ import annotations
 
+import hashlib
+import io
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,7 @@ from onnx import TensorProto, helper, numpy_helper
 from cade.contract import NOOP, OBS_DIM, ONE_HOT_DIM, StepSizes, one_hot
 from cade.manifest import (
     GRU_HIDDEN,
+    Int8Spec,
     Interim,
     Producer,
     SegmenterSpec,
@@ -136,6 +140,18 @@ def segmenter_onnx(gain: float = 20.0) -> bytes:
                   {"k": k})
 
 
+def recorded_segmenter_frames() -> bytes:
+    """``check.npz`` with two segmenter frames (half blue, half red) and the factory
+    segmenter's outputs on them."""
+    rgb = np.zeros((2, 3, 128, 128), np.float32)
+    rgb[:, 2, 64:] = 1.0  # lower half blue: water
+    rgb[:, 0, :64] = 1.0
+    prob = 1 / (1 + np.exp(-20.0 * (rgb[:, 2:3] - rgb[:, 0:1])))
+    buf = io.BytesIO()
+    np.savez(buf, **{"segmenter/rgb": rgb, "segmenter/water_prob": prob.astype(np.float32)})
+    return buf.getvalue()
+
+
 def make_bundle(
     directory: Path,
     *,
@@ -146,8 +162,11 @@ def make_bundle(
     shield: ShieldParams | None = None,
     step_sizes: StepSizes | None = None,
     extra_files: dict[str, bytes] | None = None,
+    int8: bytes | None = None,
+    int8_source: str | None = None,
 ) -> Path:
-    """Write a valid bundle into ``directory`` and return it."""
+    """Write a valid bundle into ``directory`` and return it. ``int8``: a ``segmenter_int8.onnx``
+    (with a manifest section naming ``int8_source``, default the segmenter's hash)."""
     files: dict[str, bytes] = {
         "policy.onnx": policy if policy is not None else policy_onnx(),
         "sdm.onnx": sdm if sdm is not None else sdm_onnx(),
@@ -156,12 +175,18 @@ def make_bundle(
     if segmenter:
         files["segmenter.onnx"] = segmenter_onnx()
     files.update(extra_files or {})
+    twin = None
+    if int8 is not None:
+        files["segmenter_int8.onnx"] = int8
+        source = int8_source or hashlib.sha256(files["segmenter.onnx"]).hexdigest()
+        twin = Int8Spec(source_sha256=source, mask_agreement=1.0, min_mask_agreement=1.0,
+                        measured_on={"crafted": True}, calibration={"crafted": True})
     manifest = build_manifest(
         producer=Producer(name="tests.bundle_factory", version="0"),
         training=TrainingInfo(env="none", difficulty="easy", method="crafted", steps=0, seed=0),
         step_sizes=step_sizes,
         shield=shield,
-        segmenter=SegmenterSpec(heldout_iou=None) if segmenter else None,
+        segmenter=SegmenterSpec(heldout_iou=None, int8=twin) if segmenter else None,
         interim=Interim(is_interim=True, note="crafted test bundle, not trained"),
     )
     write_bundle(directory, files, manifest)

@@ -14,7 +14,16 @@ import pytest
 from cade.manifest import BundleError, Manifest, ShieldParams
 from cade.runtime.bundle import load_bundle, sha256_file
 from cade.runtime.bundle_check import check_bundle
-from tests.runtime.bundle_factory import cost_onnx, make_bundle, policy_onnx, sdm_onnx
+from cade.runtime.bundle_write import write_bundle
+from cade.runtime.models import Segmenter
+from tests.runtime.bundle_factory import (
+    cost_onnx,
+    make_bundle,
+    policy_onnx,
+    recorded_segmenter_frames,
+    sdm_onnx,
+    segmenter_onnx,
+)
 
 
 @pytest.fixture(scope="module")
@@ -237,3 +246,51 @@ def test_check_catches_warp_convention_mismatch(tmp_path: Path) -> None:
     r = check_bundle(root)
     assert not r.ok
     assert "numpy warp of offsets differs from next_obs" in r.text()
+
+
+def test_an_int8_twin_runs_by_default_and_is_held_to_the_recorded_segmenter(
+        tmp_path: Path) -> None:
+    root = make_bundle(tmp_path / "b", int8=segmenter_onnx(gain=10.0),
+                       extra_files={"check.npz": recorded_segmenter_frames()})
+    b = load_bundle(root)
+    assert Segmenter(b).precision == "int8"
+    assert Segmenter(b).session is b.sessions["segmenter_int8"]
+    assert Segmenter(b, "fp32").session is b.sessions["segmenter"]
+    r = check_bundle(root)
+    assert r.ok, r.text()
+    assert "segmenter_int8 follows segmenter: water masks agree on 100.00%" in r.text()
+
+
+def test_an_int8_twin_that_disagrees_or_has_nothing_to_follow_fails_the_check(
+        tmp_path: Path) -> None:
+    wrong = make_bundle(tmp_path / "wrong", int8=segmenter_onnx(gain=-20.0),  # red is water
+                        extra_files={"check.npz": recorded_segmenter_frames()})
+    r = check_bundle(wrong)
+    assert not r.ok and "segmenter_int8 follows segmenter: water masks agree on 0.00%" in r.text()
+    bare = make_bundle(tmp_path / "bare", int8=segmenter_onnx(gain=10.0))
+    r = check_bundle(bare)
+    assert not r.ok and "holds no segmenter frames to hold it to" in r.text()
+
+
+def test_a_stale_or_unlisted_int8_twin_is_refused(good: Path, tmp_path: Path) -> None:
+    with pytest.raises(BundleError, match="quantized from another segmenter.onnx"):
+        make_bundle(tmp_path / "stale", int8=segmenter_onnx(), int8_source="0" * 64)
+    root = make_bundle(tmp_path / "b", int8=segmenter_onnx())
+    manifest = load_bundle(root).manifest
+    files = {n: (root / n).read_bytes() for n in manifest.files if n != "segmenter_int8.onnx"}
+    with pytest.raises(BundleError, match="come together"):  # section without its file
+        write_bundle(tmp_path / "no-file", files, manifest)
+    root2 = _copy(good, tmp_path / "no-section")
+    (root2 / "segmenter_int8.onnx").write_bytes(segmenter_onnx())
+    _edit_manifest(root2, lambda d: d["files"].update(
+        {"segmenter_int8.onnx": sha256_file(root2 / "segmenter_int8.onnx")}))
+    with pytest.raises(BundleError, match="come together"):  # file without its section
+        load_bundle(root2)
+
+
+def test_int8_precision_needs_the_twin(good: Path) -> None:
+    with pytest.raises(ValueError, match="has no segmenter_int8.onnx"):
+        Segmenter(load_bundle(good), "int8")
+    assert Segmenter(load_bundle(good)).precision == "fp32"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Segmenter(load_bundle(good), "fp16")
