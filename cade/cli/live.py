@@ -224,7 +224,9 @@ def _summary(out: Path, runner: LiveRunner, code: int) -> int:
             {"stats": s, "stop_reason": runner.stop_reason, "error": runner.error,
              "exit_code": code, "flight_state": str(runner.flight_state),
              "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
-             "watchdog": runner.supervisor.info()}, indent=2) + "\n")
+             "watchdog": runner.supervisor.info(),
+             "segmenter": None if runner.loop.perception.segmenter is None
+             else runner.loop.perception.segmenter.precision}, indent=2) + "\n")
     except OutputError as e:
         print(f"{PROG}: error: {e} (no summary.json)", file=sys.stderr)
     lat = s["tick_ms"]

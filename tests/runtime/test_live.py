@@ -263,6 +263,7 @@ def test_cli_sigint_holds_then_exits_cleanly(tmp_path: Path, forward_bundle: Pat
     assert abs(first["vehicle"]["pose"]["yaw_deg"] - 45.0) <= 5.0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stop_reason"] == "signal SIGINT" and summary["error"] is None
+    assert summary["segmenter"] is None  # --gt-mask: no segmenter runs
     last = json.loads(vehicle_log.read_text().splitlines()[-1])
     assert last["mode"] == "AUTO.LOITER" and last["armed"] and last["altitude"] > 4.0
 
