@@ -15,7 +15,8 @@ held to it. The manifest's ``segmenter.int8`` records the SHA-256 of the ``segme
 was made from (a bundle whose segmenter has changed since is refused at load), the calibration
 frames, and the share of water-mask pixels the twin shares with the float model on held-out
 frames (renders of another set and, with ``--split``, the folder's test images); below
-:data:`cade.runtime.bundle_check.INT8_MIN_AGREEMENT` the command refuses to write it. The
+:data:`cade.runtime.bundle.INT8_MIN_AGREEMENT` the command refuses to write it (and
+``load_bundle`` refuses a twin below it on the recorded frames of ``check.npz``). The
 runtime runs the twin when the bundle has one (``cade-runtime --segmenter-precision``).
 """
 
@@ -35,7 +36,6 @@ import cade.manifest as mf
 import cade.runtime.bundle as rb
 import cade.runtime.bundle_check as rbc
 import cade.runtime.bundle_write as rbw
-from cade.contract import WATER_PROB_THRESHOLD
 from cade.export import segmenter_data as data
 from cade.progress import progress
 
@@ -85,12 +85,6 @@ def _run(session: Any, frames: np.ndarray) -> np.ndarray:
     """Water probability of every frame, one frame a call (as the runtime calls it)."""
     return np.concatenate([session.run(["water_prob"], {"rgb": frames[i:i + 1]})[0]
                            for i in range(len(frames))])
-
-
-def mask_agreement(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per frame, the share of pixels whose water mask (probability > 0.5) is equal."""
-    return ((a > WATER_PROB_THRESHOLD) == (b > WATER_PROB_THRESHOLD)).mean(
-        axis=tuple(range(1, a.ndim)))
 
 
 def _median_ms(session: Any, frame: np.ndarray, calls: int = 100) -> float:
@@ -189,7 +183,7 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
         int8_path = Path(tmp) / rb.INT8_NAME
         quantize(out / "segmenter.onnx", int8_path, np.concatenate(calib))
         int8_session = rb.make_session(int8_path)
-        agreement = mask_agreement(_run(int8_session, heldout), _run(float_session, heldout))
+        agreement = rb.mask_agreement(_run(int8_session, heldout), _run(float_session, heldout))
         times = {"fp32_ms": _median_ms(float_session, heldout[:1]),
                  "int8_ms": _median_ms(int8_session, heldout[:1])}
         int8_bytes = int8_path.read_bytes()
@@ -197,10 +191,10 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
                           mask_agreement=float(agreement.mean()),
                           min_mask_agreement=float(agreement.min()),
                           measured_on=measured_on, calibration=calibration)
-    if section.mask_agreement < rbc.INT8_MIN_AGREEMENT:
+    if section.mask_agreement < rb.INT8_MIN_AGREEMENT:
         raise ValueError(f"the 8-bit segmenter's water masks agree with segmenter.onnx's on "
                          f"only {section.mask_agreement:.2%} of the held-out pixels (needs >= "
-                         f"{rbc.INT8_MIN_AGREEMENT:.0%}): not written")
+                         f"{rb.INT8_MIN_AGREEMENT:.0%}): not written")
     files: dict[str, bytes | str | Path] = {
         name: (out / name).read_bytes() for name in bundle.manifest.files if name != rb.INT8_NAME}
     files[rb.INT8_NAME] = int8_bytes

@@ -11,16 +11,20 @@ manifest: a stale twin is refused), optionally ``check.npz``
 :func:`load_bundle` checks, in order: the path and its containment
 (:mod:`cade.runtime.bundle_archive`: plain files only, no links, size and count limits), the
 manifest (read with a size limit, validated field by field), the files it lists and their
-hashes, the bundle digest when one is pinned, every model's signature, and one probe run of
+hashes, the bundle digest when one is pinned, every model's signature, one probe run of
 every model (a model whose output is not finite on the probe, e.g. one with NaN weights, is
-refused). Any problem raises :class:`BundleError` with one line naming it. The module needs
-numpy and onnxruntime only (no torch).
+refused), and that an 8-bit segmenter twin follows its float segmenter on the recorded
+frames of ``check.npz`` (:func:`int8_agreement`: quantized arithmetic stays finite whatever its
+scales, so the probe alone would pass a corrupt twin). Any problem raises
+:class:`BundleError` with one line naming it. The module needs numpy and onnxruntime only (no
+torch).
 """
 
 from __future__ import annotations
 
 import hashlib
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -29,7 +33,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from cade.contract import one_hot
+from cade.contract import WATER_PROB_THRESHOLD, one_hot
 from cade.manifest import (
     MANIFEST_MAX_BYTES,
     MANIFEST_NAME,
@@ -48,12 +52,18 @@ from cade.runtime.signatures import (
     check_signature,
 )
 
-__all__ = ["Bundle", "BundleError", "CHECK_NAME", "INT8_NAME", "default_bundle_path", "load_bundle",
+__all__ = ["Bundle", "BundleError", "CHECK_NAME", "INT8_MIN_AGREEMENT", "INT8_NAME",
+           "default_bundle_path", "int8_agreement", "load_bundle", "mask_agreement",
+           "recorded_frames",
            "make_session", "sha256_file"]
 
 CHECK_NAME = "check.npz"
 INT8_NAME = "segmenter_int8.onnx"
 """The segmenter's 8-bit twin; the runtime runs it instead of ``segmenter.onnx`` when present."""
+INT8_MIN_AGREEMENT = 0.98
+"""Least mean share of pixels whose water mask the 8-bit segmenter shares with the recorded
+float one (the shipped twin: 99.6 % on the recorded renders, 99.0 % on real test photographs;
+``docs/perception.md``)."""
 """Optional recorded inputs/outputs for ``cade-runtime check``."""
 PROBE_STEPS = 2
 """Horizon steps of the probe (and synthetic) ``imagine`` inputs."""
@@ -214,6 +224,50 @@ def _open_models(root: Path, manifest: Manifest) -> dict[str, ort.InferenceSessi
     return sessions
 
 
+def recorded_frames(root: Path, manifest: Manifest) -> dict[str, np.ndarray]:
+    """The arrays of the bundle's ``check.npz`` (empty without one); ``BundleError`` when it
+    cannot be read."""
+    if CHECK_NAME not in manifest.files:
+        return {}
+    try:
+        with np.load(root / CHECK_NAME, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise BundleError(f"{CHECK_NAME}: cannot read it: {e}") from None
+
+
+def int8_agreement(session: ort.InferenceSession, recorded: dict[str, np.ndarray]
+                   ) -> np.ndarray:
+    """Per recorded segmenter frame, the share of pixels whose water mask (probability > 0.5)
+    the 8-bit twin ``session`` shares with the recorded float outputs; ``BundleError`` when
+    ``recorded`` holds no segmenter frames (the twin then has nothing to be held to)."""
+    if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
+        raise BundleError(f"{INT8_NAME}: {CHECK_NAME} holds no segmenter frames to hold it to "
+                          "(`cade-export quantize-segmenter` records them)")
+    rgb = recorded["segmenter/rgb"].astype(np.float32)
+    got = np.concatenate([session.run(["water_prob"], {"rgb": rgb[i:i + 1]})[0]
+                          for i in range(len(rgb))])
+    return mask_agreement(got, recorded["segmenter/water_prob"])
+
+
+def mask_agreement(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per frame (first axis), the share of pixels whose water mask (probability > 0.5) is the
+    same in ``a`` and ``b``."""
+    return ((a > WATER_PROB_THRESHOLD) == (b > WATER_PROB_THRESHOLD)).mean(
+        axis=tuple(range(1, a.ndim)))
+
+
+def _check_int8(root: Path, manifest: Manifest, sessions: dict[str, ort.InferenceSession]
+                ) -> None:
+    if "segmenter_int8" not in sessions:
+        return
+    agreement = int8_agreement(sessions["segmenter_int8"], recorded_frames(root, manifest))
+    if agreement.mean() < INT8_MIN_AGREEMENT:
+        raise BundleError(f"{INT8_NAME}: its water masks agree with the recorded segmenter "
+                          f"outputs on only {agreement.mean():.2%} of the pixels (needs >= "
+                          f"{INT8_MIN_AGREEMENT:.0%}): corrupt or not this segmenter's twin")
+
+
 def _root_of(source: Path) -> tuple[Path, tempfile.TemporaryDirectory | None]:
     if not source.exists() and not source.is_symlink():
         raise BundleError(f"{source}: no such bundle directory or archive")
@@ -239,6 +293,7 @@ def load_bundle(path: str | Path, expect_digest: str | None = None) -> Bundle:
             raise BundleError(f"{what}: bundle digest {digest} is not the pinned "
                               f"{expect_digest.strip().lower()}")
         sessions = _open_models(root, manifest)
+        _check_int8(root, manifest, sessions)
     except BundleError:
         if tmp is not None:
             tmp.cleanup()

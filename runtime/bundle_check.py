@@ -10,21 +10,21 @@ segmenter outputs (mask agreement). Every item is one line of the report.
 from __future__ import annotations
 
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from cade.contract import WATER_PROB_THRESHOLD
 from cade.manifest import BundleError, Manifest
 from cade.runtime.bundle import (
-    CHECK_NAME,
+    INT8_MIN_AGREEMENT,
     PROBE_STEPS,
     Bundle,
     concrete_shape,
+    int8_agreement,
     load_bundle,
+    recorded_frames,
     synthetic_inputs,
 )
 from cade.runtime.signatures import MODEL_SIGNATURES
@@ -33,10 +33,6 @@ from cade.shield.warp import GridWarper
 
 CHECK_TOLERANCE = 1e-4
 """Max abs difference between recorded outputs and the ONNX run (the parity contract)."""
-INT8_MIN_AGREEMENT = 0.98
-"""Least mean share of pixels whose water mask the 8-bit segmenter shares with the recorded
-float one (the shipped twin: 99.6 % on the recorded renders, 99.0 % on real test photographs;
-``docs/perception.md``)."""
 TIMING_BATCH = {"policy": 20, "sdm": 20, "cost": 20, "imagine": 10, "segmenter": 1,
                 "segmenter_int8": 1}
 """Batch per timed call: the shield's rows (2N, N = 10) for its models, one pass of N = 10
@@ -139,13 +135,7 @@ def _check_model(report: CheckReport, bundle: Bundle, model: str,
 
 
 def _recorded(bundle: Bundle) -> dict[str, np.ndarray]:
-    if CHECK_NAME not in bundle.manifest.files:
-        return {}
-    try:
-        with np.load(bundle.root / CHECK_NAME, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise BundleError(f"{CHECK_NAME}: cannot read it: {e}") from None
+    return recorded_frames(bundle.root, bundle.manifest)
 
 
 def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckReport:
@@ -190,22 +180,15 @@ def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckRep
 
 
 def _int8_agreement(bundle: Bundle, recorded: dict[str, np.ndarray]) -> tuple[bool, str]:
-    """The 8-bit twin's water masks (probability > 0.5) against the recorded ``segmenter``
-    outputs: the mean share of equal pixels must reach :data:`INT8_MIN_AGREEMENT`. Without
-    recorded segmenter frames the twin cannot be held to anything, and fails."""
-    if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
-        return False, (f"{CHECK_NAME} holds no segmenter frames to hold it to (`cade-export "
-                       "quantize-segmenter` records them)")
-    rgb = recorded["segmenter/rgb"].astype(np.float32)
-    got = np.concatenate([bundle.sessions["segmenter_int8"].run(["water_prob"],
-                                                                {"rgb": rgb[i:i + 1]})[0]
-                          for i in range(len(rgb))])
-    want = recorded["segmenter/water_prob"]
-    agreement = ((got > WATER_PROB_THRESHOLD) == (want > WATER_PROB_THRESHOLD)).mean(
-        axis=(1, 2, 3))
+    """The 8-bit twin against the recorded segmenter outputs (``load_bundle`` refused the
+    bundle already when it falls short; this reports the figure)."""
+    try:
+        agreement = int8_agreement(bundle.sessions["segmenter_int8"], recorded)
+    except BundleError as e:
+        return False, str(e)
     mean = float(agreement.mean())
     return mean >= INT8_MIN_AGREEMENT, (
-        f"water masks agree on {mean:.2%} of the pixels of {len(rgb)} recorded frames "
+        f"water masks agree on {mean:.2%} of the pixels of {len(agreement)} recorded frames "
         f"(lowest frame {agreement.min():.2%}; needs >= {INT8_MIN_AGREEMENT:.0%})")
 
 

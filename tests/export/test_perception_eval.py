@@ -12,7 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.runtime.bundle_factory import make_bundle, realistic_bundle, segmenter_onnx
+from tests.runtime.bundle_factory import (
+    make_bundle,
+    realistic_bundle,
+    recorded_segmenter_frames,
+    segmenter_onnx,
+)
 
 BLUE, RED = (0, 0, 255), (255, 0, 0)  # RGB; the test segmenter calls blue water
 
@@ -69,15 +74,24 @@ def test_iou_baselines_and_agreement_on_hand_made_masks(tmp_path: Path) -> None:
 
 
 def test_the_evaluation_runs_the_segmenter_the_runtime_runs(tmp_path: Path) -> None:
-    # a (crafted, wrong) 8-bit twin that calls red water: the default evaluates it, as the
-    # runtime would run it; --segmenter-precision fp32 evaluates segmenter.onnx
-    bundle = make_bundle(tmp_path / "bundle", int8=segmenter_onnx(gain=-20.0))
+    # a crafted 8-bit twin that also calls green water (the recorded frames it is held to have
+    # no green): the default evaluates it, as the runtime would run it; --segmenter-precision
+    # fp32 evaluates segmenter.onnx
+    bundle = make_bundle(tmp_path / "bundle", int8=segmenter_onnx(green=40.0),
+                         extra_files={"check.npz": recorded_segmenter_frames()})
     left = np.zeros((128, 128), bool)
     left[:, :64] = True
-    _pair(tmp_path / "data", "b", True, left)
-    for flags, model, want in (([], "int8", 0.0), (["--segmenter-precision", "fp32"], "fp32", 1.0)):
+    data = tmp_path / "data"
+    (data / "images").mkdir(parents=True)
+    (data / "masks").mkdir()
+    img = np.zeros((128, 128, 3), np.uint8)
+    img[:, :64] = BLUE
+    img[:, 64:] = (0, 255, 0)  # green land: water for the twin only
+    cv2.imwrite(str(data / "images" / "b.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(data / "masks" / "b.png"), left.astype(np.uint8) * 255)
+    for flags, model, want in (([], "int8", 0.5), (["--segmenter-precision", "fp32"], "fp32", 1.0)):
         out = tmp_path / model
-        r = _cli(str(bundle), "--data", str(tmp_path / "data"), "--out", str(out), *flags)
+        r = _cli(str(bundle), "--data", str(data), "--out", str(out), *flags)
         assert r.returncode == 0, r.stderr[-2000:]
         summary = json.loads((out / "summary.json").read_text())
         assert summary["segmenter"] == model and summary["rows"]["all"]["pixel_iou"] == want

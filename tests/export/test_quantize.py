@@ -12,12 +12,19 @@ import cv2
 import numpy as np
 import pytest
 
-import cade.runtime.bundle_check as rbc
+import cade.runtime.bundle as rb
 from cade.export.bundle import SegmenterSource, replace_segmenter
 from cade.export.cli import main
-from cade.export.quantize import FLOAT_CONVS, mask_agreement
+from cade.export.quantize import FLOAT_CONVS
 from cade.export.segmenter_data import render_chunk
-from cade.runtime.bundle import INT8_NAME, default_bundle_path, load_bundle, sha256_file
+from cade.runtime.bundle import (
+    INT8_MIN_AGREEMENT,
+    INT8_NAME,
+    default_bundle_path,
+    load_bundle,
+    mask_agreement,
+    sha256_file,
+)
 from cade.runtime.bundle_check import check_bundle
 from cade.runtime.bundle_write import write_bundle
 from cade.runtime.models import Segmenter
@@ -69,7 +76,7 @@ def test_quantize_writes_a_twin_the_runtime_runs_and_records_its_making(twin: Pa
                                              "split": "split.json", "part": "train"}
     assert spec.int8.measured_on["real"]["images"] == 1
     assert f"the first {FLOAT_CONVS} convolutions float" in spec.int8.calibration["scheme"]
-    assert spec.int8.mask_agreement >= rbc.INT8_MIN_AGREEMENT
+    assert spec.int8.mask_agreement >= INT8_MIN_AGREEMENT
     assert Segmenter(b).precision == "int8"
     r = check_bundle(twin)
     assert r.ok, r.text()
@@ -109,7 +116,7 @@ def test_a_twin_below_the_agreement_floor_is_not_written(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     bundle = _without_twin(tmp_path / "bundle")
     before = (bundle / "manifest.json").read_bytes()
-    monkeypatch.setattr(rbc, "INT8_MIN_AGREEMENT", 1.01)  # nothing can reach it
+    monkeypatch.setattr(rb, "INT8_MIN_AGREEMENT", 1.01)  # nothing can reach it
     code = main(["quantize-segmenter", str(bundle), "--renders", "2", "--heldout-renders", "2"])
     err = capsys.readouterr().err
     assert code == 2 and "not written" in err.strip().splitlines()[-1]
@@ -126,3 +133,26 @@ def test_bad_options_end_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     code = main(["quantize-segmenter", str(default_bundle_path()), *argv])
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_twin_with_a_nan_scale_is_refused_at_load(twin: Path, tmp_path: Path) -> None:
+    import onnx
+    from onnx import numpy_helper
+
+    from cade.manifest import BundleError
+
+    model = onnx.load(str(twin / INT8_NAME))
+    scale = next(i for i in model.graph.initializer
+                 if i.name.endswith("_scale") and i.data_type == onnx.TensorProto.FLOAT)
+    bad = numpy_helper.to_array(scale).copy()
+    bad[...] = np.nan
+    scale.CopyFrom(numpy_helper.from_array(bad, scale.name))
+    dst = tmp_path / "bundle"
+    b = load_bundle(twin)
+    files = {n: (twin / n).read_bytes() for n in b.manifest.files}
+    files[INT8_NAME] = model.SerializeToString()
+    # quantized arithmetic stays finite whatever the scale: the load's probe passes it, the
+    # twin's agreement with the recorded float outputs does not
+    with pytest.raises(BundleError, match="segmenter_int8.onnx: its water masks agree with the "
+                       "recorded segmenter outputs on only"):
+        write_bundle(dst, files, b.manifest)

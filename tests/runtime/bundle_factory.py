@@ -4,7 +4,8 @@
 * sdm: ``next_obs = obs`` (identity prediction), ``offsets = action @ S`` (zero by default);
 * cost: ``cost = obs @ c + c0``;
 * segmenter (optional): ``water_prob = sigmoid(k * (blue - red))`` as a 1x1 convolution (and,
-  optionally, a crafted ``segmenter_int8.onnx`` twin).
+  optionally, a crafted ``segmenter_int8.onnx`` twin, held at load to the recorded frames of
+  :func:`recorded_segmenter_frames`, which have no green).
 
 Weights can be given to craft behaviour (e.g. a policy that always prefers one action, a cost
 that is high whenever a given cell is water); ``nan_policy`` makes the logits NaN.
@@ -129,9 +130,10 @@ def cost_onnx(weights: np.ndarray | None = None, bias: float = 0.0,
                   {"w": w.reshape(obs_dim, 1), "c0": np.array([bias])})
 
 
-def segmenter_onnx(gain: float = 20.0) -> bytes:
-    """``water_prob = sigmoid(gain * (blue - red))``: blue-ish pixels are water."""
-    k = np.array([-gain, 0.0, gain]).reshape(1, 3, 1, 1)
+def segmenter_onnx(gain: float = 20.0, green: float = 0.0) -> bytes:
+    """``water_prob = sigmoid(gain * (blue - red) + green * green)``: blue-ish pixels are water
+    (and green ones too with ``green > 0``)."""
+    k = np.array([-gain, green, gain]).reshape(1, 3, 1, 1)
     nodes = [
         helper.make_node("Conv", ["rgb", "k"], ["z"]),
         helper.make_node("Sigmoid", ["z"], ["water_prob"]),

@@ -261,21 +261,21 @@ def test_an_int8_twin_runs_by_default_and_is_held_to_the_recorded_segmenter(
     assert "segmenter_int8 follows segmenter: water masks agree on 100.00%" in r.text()
 
 
-def test_an_int8_twin_that_disagrees_or_has_nothing_to_follow_fails_the_check(
+def test_an_int8_twin_that_disagrees_or_has_nothing_to_follow_is_refused(
         tmp_path: Path) -> None:
-    wrong = make_bundle(tmp_path / "wrong", int8=segmenter_onnx(gain=-20.0),  # red is water
-                        extra_files={"check.npz": recorded_segmenter_frames()})
-    r = check_bundle(wrong)
-    assert not r.ok and "segmenter_int8 follows segmenter: water masks agree on 0.00%" in r.text()
-    bare = make_bundle(tmp_path / "bare", int8=segmenter_onnx(gain=10.0))
-    r = check_bundle(bare)
-    assert not r.ok and "holds no segmenter frames to hold it to" in r.text()
+    with pytest.raises(BundleError, match="agree with the recorded segmenter outputs on only "
+                       "0.00%"):
+        make_bundle(tmp_path / "wrong", int8=segmenter_onnx(gain=-20.0),  # red is water
+                    extra_files={"check.npz": recorded_segmenter_frames()})
+    with pytest.raises(BundleError, match="holds no segmenter frames to hold it to"):
+        make_bundle(tmp_path / "bare", int8=segmenter_onnx(gain=10.0))
 
 
 def test_a_stale_or_unlisted_int8_twin_is_refused(good: Path, tmp_path: Path) -> None:
     with pytest.raises(BundleError, match="quantized from another segmenter.onnx"):
         make_bundle(tmp_path / "stale", int8=segmenter_onnx(), int8_source="0" * 64)
-    root = make_bundle(tmp_path / "b", int8=segmenter_onnx())
+    root = make_bundle(tmp_path / "b", int8=segmenter_onnx(),
+                       extra_files={"check.npz": recorded_segmenter_frames()})
     manifest = load_bundle(root).manifest
     files = {n: (root / n).read_bytes() for n in manifest.files if n != "segmenter_int8.onnx"}
     with pytest.raises(BundleError, match="come together"):  # section without its file
