@@ -619,7 +619,7 @@ def _add_segmenter(src: SegmenterSource, out: Path
     if src.checkpoint is not None:
         model, metrics = seg.load_checkpoint(src.checkpoint)
         seg.export_onnx(model, out / "segmenter.onnx")
-        rgb = _segmenter_frames()
+        rgb = segmenter_frames()
         with torch.no_grad():
             recorded = {"segmenter/rgb": rgb,
                         "segmenter/water_prob": model(torch.from_numpy(rgb)).numpy()}
@@ -714,7 +714,7 @@ def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarra
     return src.manifest.segmenter, recorded, {n: (src.root / n).read_bytes() for n in names}
 
 
-def _segmenter_frames() -> np.ndarray:
+def segmenter_frames() -> np.ndarray:
     """Realistic renders (render set 999) as recorded segmenter inputs ``[N,3,128,128]``."""
     from cade.export.segmenter_data import render_chunk
 

@@ -209,17 +209,14 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
 
 
 def _with_segmenter_frames(out: Path, bundle: rb.Bundle) -> bytes:
-    """``check.npz`` holding recorded segmenter frames (the bundle check holds the twin to
-    them): the bundle's own when it has them, else render set 999 with ``segmenter.onnx``'s
-    outputs added."""
-    from cade.export.bundle import RECORD_SEGMENTER_FRAMES
+    """``check.npz`` holding recorded segmenter frames (the loader holds the twin to them):
+    the bundle's own when it has them, else the exporter's recorded frames
+    (:func:`cade.export.bundle.segmenter_frames`) with ``segmenter.onnx``'s outputs."""
+    from cade.export.bundle import segmenter_frames
 
-    recorded: dict[str, np.ndarray] = {}
-    if rb.CHECK_NAME in bundle.manifest.files:
-        with np.load(out / rb.CHECK_NAME, allow_pickle=False) as z:
-            recorded = {k: z[k] for k in z.files}
+    recorded = rb.recorded_frames(out, bundle.manifest)
     if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
-        rgb = _frames(data.render_chunk(999, 0, RECORD_SEGMENTER_FRAMES)[0])
+        rgb = segmenter_frames()
         recorded["segmenter/rgb"] = rgb
         recorded["segmenter/water_prob"] = _run(bundle.sessions["segmenter"], rgb)
     buf = io.BytesIO()

@@ -4,6 +4,7 @@ the mask)."""
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 from pathlib import Path
@@ -156,3 +157,22 @@ def test_a_twin_with_a_nan_scale_is_refused_at_load(twin: Path, tmp_path: Path) 
     with pytest.raises(BundleError, match="segmenter_int8.onnx: its water masks agree with the "
                        "recorded segmenter outputs on only"):
         write_bundle(dst, files, b.manifest)
+
+
+def test_a_bundle_without_recorded_segmenter_frames_gets_them_with_its_twin(
+        tmp_path: Path) -> None:
+    bundle = _without_twin(tmp_path / "bundle")
+    b = load_bundle(bundle)
+    with np.load(bundle / "check.npz") as z:
+        kept = {k: z[k] for k in z.files if not k.startswith("segmenter/")}
+    buf = io.BytesIO()
+    np.savez(buf, **kept)
+    files = {n: (bundle / n).read_bytes() for n in b.manifest.files}
+    files["check.npz"] = buf.getvalue()
+    write_bundle(bundle, files, b.manifest)  # as a bundle exported with --segmenter SEG.onnx
+    assert main(["quantize-segmenter", str(bundle), "--renders", "8", "--heldout-renders",
+                 "3"]) == 0
+    with np.load(bundle / "check.npz") as z:
+        assert {"segmenter/rgb", "segmenter/water_prob"} <= set(z.files)
+        assert set(kept) <= set(z.files)  # the other models' recorded cases are kept
+    assert Segmenter(load_bundle(bundle)).precision == "int8"
