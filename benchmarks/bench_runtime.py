@@ -105,8 +105,7 @@ def main() -> None:
         seg = Segmenter(bundle, precision)
         loop = DecisionLoop(Perception(seg), Policy(bundle), shield, steps)
         lat, cpu = timed(loop, frames)
-        name = "segmenter_int8.onnx" if precision == "int8" else "segmenter.onnx"
-        print(f"with segmenter {precision} ({name})\n"
+        print(f"with segmenter {precision} ({seg.file})\n"
               f"  total      {pct([x['total'] for x in lat], budget=True)}")
         print(f"  cpu time   {pct(cpu, budget=True)}")
         print(f"  perception {pct([x['perception'] for x in lat])}")

@@ -586,10 +586,7 @@ def export_bundle(
         seg_spec, seg_recorded = _add_segmenter(segmenter, out)
         files["segmenter.onnx"] = out / "segmenter.onnx"
         recorded.update(seg_recorded)
-    buf = io.BytesIO()
-    # numpy's stub types **kwds against its keyword options (allow_pickle)
-    np.savez_compressed(buf, **recorded, **expected)  # type: ignore[arg-type]
-    files[rb.CHECK_NAME] = buf.getvalue()
+    files[rb.CHECK_NAME] = npz_bytes({**recorded, **expected})
     manifest = mf.build_manifest(
         producer=mf.Producer(name=PRODUCER, version=_version()),
         training=training_info(ckpt, **(training_override or {})),
@@ -659,13 +656,11 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
         with tempfile.TemporaryDirectory(prefix="cade-seg-") as tmp:
             seg_spec, seg_recorded = _add_segmenter(segmenter, Path(tmp))
             files["segmenter.onnx"] = (Path(tmp) / "segmenter.onnx").read_bytes()
-    if rb.CHECK_NAME in bundle.manifest.files:
-        with np.load(out / rb.CHECK_NAME) as z:
-            recorded = {k: z[k] for k in z.files if not k.startswith("segmenter/")}
+    if rb.CHECK_NAME in bundle.manifest.files or seg_recorded:  # a twin needs its frames
+        recorded = {k: v for k, v in rb.recorded_frames(out, bundle.manifest).items()
+                    if not k.startswith("segmenter/")}
         recorded.update(seg_recorded)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **recorded)
-        files[rb.CHECK_NAME] = buf.getvalue()
+        files[rb.CHECK_NAME] = npz_bytes(recorded)
     manifest = bundle.manifest.model_copy(update={"segmenter": seg_spec})
     rbw.write_bundle(out, files, manifest)
     if rb.INT8_NAME not in files:  # a twin of the replaced segmenter goes with it
@@ -706,20 +701,25 @@ def _bundle_segmenter(path: Path) -> tuple[mf.SegmenterSpec, dict[str, np.ndarra
     src = rb.load_bundle(path)
     if not src.has_segmenter or src.manifest.segmenter is None:
         raise ValueError(f"{path}: bundle has no segmenter")
-    recorded: dict[str, np.ndarray] = {}
-    if rb.CHECK_NAME in src.manifest.files:
-        with np.load(src.root / rb.CHECK_NAME) as z:
-            recorded = {k: z[k] for k in z.files if k.startswith("segmenter/")}
+    recorded = {k: v for k, v in rb.recorded_frames(src.root, src.manifest).items()
+                if k.startswith("segmenter/")}
     names = ["segmenter.onnx"] + ([rb.INT8_NAME] if rb.INT8_NAME in src.manifest.files else [])
     return src.manifest.segmenter, recorded, {n: (src.root / n).read_bytes() for n in names}
 
 
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """``arrays`` as the bytes of a compressed ``.npz`` (``check.npz``)."""
+    buf = io.BytesIO()
+    # numpy's stub types **kwds against its keyword options (allow_pickle)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
+    return buf.getvalue()
+
+
 def segmenter_frames() -> np.ndarray:
     """Realistic renders (render set 999) as recorded segmenter inputs ``[N,3,128,128]``."""
-    from cade.export.segmenter_data import render_chunk
+    from cade.export.segmenter_data import model_input, render_chunk
 
-    rgb, _ = render_chunk(999, 0, RECORD_SEGMENTER_FRAMES)
-    return np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+    return model_input(render_chunk(999, 0, RECORD_SEGMENTER_FRAMES)[0])
 
 
 def make_archive(directory: Path) -> Path:
@@ -804,10 +804,7 @@ def parity_report(bundle_path: str | Path, checkpoint_path: str | Path) -> rbc.C
     if m.sdm.padding != net.sdm_padding:
         report.add("sdm padding", False, f"manifest says {m.sdm.padding!r}, checkpoint "
                    f"{net.sdm_padding!r}")
-    recorded: dict[str, np.ndarray] = {}
-    if rb.CHECK_NAME in m.files:
-        with np.load(bundle.root / rb.CHECK_NAME) as z:
-            recorded = {k: z[k] for k in z.files}
+    recorded = rb.recorded_frames(bundle.root, m)
     source = "recorded inputs (check.npz)"
     if not all(k in recorded for k in record_inputs_keys()):
         recorded.update(record_inputs(net))

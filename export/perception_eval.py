@@ -133,10 +133,10 @@ def summarise(results: list[ImageResult]) -> dict[str, float]:
 
 
 def evaluate_folder(bundle: Bundle, directory: str | Path, stems: list[str] | None = None,
-                    precision: str = "auto") -> list[ImageResult]:
-    """Per-image results of a bundle on a folder (only ``stems`` when given), with the
-    segmenter the runtime would run (``precision``: :class:`cade.runtime.models.Segmenter`)."""
-    seg = Perception(Segmenter(bundle, precision))
+                    segmenter: Segmenter | None = None) -> list[ImageResult]:
+    """Per-image results of a bundle on a folder (only ``stems`` when given), with
+    ``segmenter`` (default: the one the runtime would run, :class:`Segmenter` ``auto``)."""
+    seg = Perception(segmenter or Segmenter(bundle))
     gt = Perception(None)
     policy = Policy(bundle) if "policy" in bundle.sessions else None
     pairs = data.folder_pairs(directory)
@@ -213,8 +213,8 @@ def run(bundle_path: str | Path, directory: str | Path, out: str | Path,
     bundle = load_bundle(bundle_path)
     if not bundle.has_segmenter:
         raise ValueError(f"{bundle_path}: bundle has no segmenter")
-    model = Segmenter(bundle, precision).precision
-    results = evaluate_folder(bundle, directory, stems, precision)
+    segmenter = Segmenter(bundle, precision)
+    results = evaluate_folder(bundle, directory, stems, segmenter)
     label = f"{part} split" if split else "all"
     rows = {label: summarise(results)}
     for name, keep in subset_stems.items():
@@ -230,9 +230,8 @@ def run(bundle_path: str | Path, directory: str | Path, out: str | Path,
             w.writerow([r.stem, *(f"{r.values[k]:.4f}" if k in r.values else "" for k in METRICS)])
     summary = {"bundle": str(bundle_path), "data": Path(directory).name,
                "split": Path(split).name if split else None, "part": part if split else None,
-               "segmenter": model, "rows": rows}
+               "segmenter": segmenter.precision, "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    name = "segmenter_int8.onnx (8-bit)" if model == "int8" else "segmenter.onnx (float)"
-    (out / "summary.md").write_text(f"segmenter: {name}\n\n" + table(rows))
+    (out / "summary.md").write_text(f"segmenter: {segmenter.file}\n\n" + table(rows))
     cv2.imwrite(str(out / "strips.png"), cv2.cvtColor(strips(results), cv2.COLOR_RGB2BGR))
     return summary

@@ -22,10 +22,8 @@ runtime runs the twin when the bundle has one (``cade-runtime --segmenter-precis
 
 from __future__ import annotations
 
-import io
 import logging
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,31 +68,10 @@ class QuantizeArgs:
     """Renders of another set (:data:`HELDOUT_RENDER_SET`) the agreement is measured on."""
 
 
-def _frames(rgb: np.ndarray) -> np.ndarray:
-    """uint8 ``[N,128,128,3]`` -> the segmenter's input ``[N,3,128,128]`` in [0, 1]."""
-    return np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
-
-
 def _spaced(items: list[str], count: int) -> list[str]:
     if len(items) <= count:
         return items
     return [items[i] for i in np.linspace(0, len(items) - 1, count).round().astype(int)]
-
-
-def _run(session: Any, frames: np.ndarray) -> np.ndarray:
-    """Water probability of every frame, one frame a call (as the runtime calls it)."""
-    return np.concatenate([session.run(["water_prob"], {"rgb": frames[i:i + 1]})[0]
-                           for i in range(len(frames))])
-
-
-def _median_ms(session: Any, frame: np.ndarray, calls: int = 100) -> float:
-    session.run(["water_prob"], {"rgb": frame})
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        session.run(["water_prob"], {"rgb": frame})
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
 
 
 def quantize(src: Path, dst: Path, calibration: np.ndarray) -> None:
@@ -157,8 +134,8 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
                                              f"{FLOAT_CONVS} convolutions float"}
     measured_on: dict[str, Any] = {"renders": {"set": HELDOUT_RENDER_SET,
                                                "frames": args.heldout_renders}}
-    held = [_frames(held_rgb)]
-    calib = [_frames(calib_rgb)]
+    held = [data.model_input(held_rgb)]
+    calib = [data.model_input(calib_rgb)]
     if args.data is not None:
         stems = [s for s, _, _ in data.folder_pairs(args.data)]
         test: list[str] = []
@@ -168,13 +145,13 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
         chosen = _spaced(sorted(stems), args.real)
         if chosen:
             _, rgb, _ = data.load_folder(args.data, chosen, desc="calibration images")
-            calib.append(_frames(rgb))
+            calib.append(data.model_input(rgb))
         calibration["real"] = {"folder": Path(args.data).name, "images": len(chosen),
                                **({"split": Path(args.split).name, "part": "train"}
                                   if args.split is not None else {})}
         if args.split is not None and test:
             _, rgb, _ = data.load_folder(args.data, test, desc="held-out images")
-            held.append(_frames(rgb))
+            held.append(data.model_input(rgb))
             measured_on["real"] = {"folder": Path(args.data).name, "images": len(test),
                                    "split": Path(args.split).name, "part": "test"}
     heldout = np.concatenate(held)
@@ -183,9 +160,10 @@ def quantize_segmenter(args: QuantizeArgs) -> dict[str, Any]:
         int8_path = Path(tmp) / rb.INT8_NAME
         quantize(out / "segmenter.onnx", int8_path, np.concatenate(calib))
         int8_session = rb.make_session(int8_path)
-        agreement = rb.mask_agreement(_run(int8_session, heldout), _run(float_session, heldout))
-        times = {"fp32_ms": _median_ms(float_session, heldout[:1]),
-                 "int8_ms": _median_ms(int8_session, heldout[:1])}
+        agreement = rb.mask_agreement(rb.segment_frames(int8_session, heldout),
+                                      rb.segment_frames(float_session, heldout))
+        times = {"fp32_ms": rbc.median_call_ms(float_session, {"rgb": heldout[:1]}, 100),
+                 "int8_ms": rbc.median_call_ms(int8_session, {"rgb": heldout[:1]}, 100)}
         int8_bytes = int8_path.read_bytes()
     section = mf.Int8Spec(source_sha256=bundle.manifest.files["segmenter.onnx"],
                           mask_agreement=float(agreement.mean()),
@@ -212,14 +190,11 @@ def _with_segmenter_frames(out: Path, bundle: rb.Bundle) -> bytes:
     """``check.npz`` holding recorded segmenter frames (the loader holds the twin to them):
     the bundle's own when it has them, else the exporter's recorded frames
     (:func:`cade.export.bundle.segmenter_frames`) with ``segmenter.onnx``'s outputs."""
-    from cade.export.bundle import segmenter_frames
+    from cade.export.bundle import npz_bytes, segmenter_frames
 
     recorded = rb.recorded_frames(out, bundle.manifest)
     if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
         rgb = segmenter_frames()
         recorded["segmenter/rgb"] = rgb
-        recorded["segmenter/water_prob"] = _run(bundle.sessions["segmenter"], rgb)
-    buf = io.BytesIO()
-    # numpy's stub types **kwds against its keyword options (allow_pickle)
-    np.savez_compressed(buf, **recorded)  # type: ignore[arg-type]
-    return buf.getvalue()
+        recorded["segmenter/water_prob"] = rb.segment_frames(bundle.sessions["segmenter"], rgb)
+    return npz_bytes(recorded)

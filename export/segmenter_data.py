@@ -46,6 +46,11 @@ def render_chunk(seed: int, first: int, count: int) -> tuple[np.ndarray, np.ndar
     return rgb, mask
 
 
+def model_input(rgb: np.ndarray) -> np.ndarray:
+    """uint8 frames ``[N,128,128,3]`` -> the segmenter's input ``[N,3,128,128]`` in [0, 1]."""
+    return np.ascontiguousarray(rgb.transpose(0, 3, 1, 2), dtype=np.float32) / 255.0
+
+
 def chunk_path(cache: Path, seed: int, first: int, count: int = CHUNK) -> Path:
     """Cache file of frames ``first .. first+count-1`` (full chunks: ``<first>.npz``)."""
     tail = "" if count == CHUNK else f"-{count}"

@@ -53,18 +53,17 @@ from cade.runtime.signatures import (
 )
 
 __all__ = ["Bundle", "BundleError", "CHECK_NAME", "INT8_MIN_AGREEMENT", "INT8_NAME",
-           "default_bundle_path", "int8_agreement", "load_bundle", "mask_agreement",
-           "recorded_frames",
-           "make_session", "sha256_file"]
+           "default_bundle_path", "int8_agreement", "load_bundle", "make_session",
+           "mask_agreement", "recorded_frames", "segment_frames", "sha256_file"]
 
 CHECK_NAME = "check.npz"
+"""Optional recorded inputs/outputs for ``cade-runtime check``."""
 INT8_NAME = "segmenter_int8.onnx"
 """The segmenter's 8-bit twin; the runtime runs it instead of ``segmenter.onnx`` when present."""
 INT8_MIN_AGREEMENT = 0.98
 """Least mean share of pixels whose water mask the 8-bit segmenter shares with the recorded
 float one (the shipped twin: 99.6 % on the recorded renders, 99.0 % on real test photographs;
 ``docs/perception.md``)."""
-"""Optional recorded inputs/outputs for ``cade-runtime check``."""
 PROBE_STEPS = 2
 """Horizon steps of the probe (and synthetic) ``imagine`` inputs."""
 
@@ -105,6 +104,9 @@ class Bundle:
     """Model name (``policy``, ``sdm``, ``cost``, maybe ``segmenter``) -> session."""
     digest: str = ""
     """:func:`cade.manifest.bundle_digest` over every file, the manifest included."""
+    int8_agreement: np.ndarray | None = None
+    """Per recorded segmenter frame, the 8-bit twin's mask agreement with the float outputs
+    (:func:`int8_agreement`, checked at load); None without a twin."""
     _tmp: tempfile.TemporaryDirectory | None = field(default=None, repr=False)
 
     @property
@@ -244,10 +246,15 @@ def int8_agreement(session: ort.InferenceSession, recorded: dict[str, np.ndarray
     if "segmenter/rgb" not in recorded or "segmenter/water_prob" not in recorded:
         raise BundleError(f"{INT8_NAME}: {CHECK_NAME} holds no segmenter frames to hold it to "
                           "(`cade-export quantize-segmenter` records them)")
-    rgb = recorded["segmenter/rgb"].astype(np.float32)
-    got = np.concatenate([session.run(["water_prob"], {"rgb": rgb[i:i + 1]})[0]
-                          for i in range(len(rgb))])
+    got = segment_frames(session, recorded["segmenter/rgb"].astype(np.float32))
     return mask_agreement(got, recorded["segmenter/water_prob"])
+
+
+def segment_frames(session: ort.InferenceSession, rgb: np.ndarray) -> np.ndarray:
+    """A segmenter's ``water_prob`` for frames ``rgb[N,3,128,128]``, one frame a call (as the
+    runtime calls it: a quantized model's activation ranges are per call)."""
+    return np.concatenate([session.run(["water_prob"], {"rgb": rgb[i:i + 1]})[0]
+                           for i in range(len(rgb))])
 
 
 def mask_agreement(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -258,14 +265,17 @@ def mask_agreement(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _check_int8(root: Path, manifest: Manifest, sessions: dict[str, ort.InferenceSession]
-                ) -> None:
+                ) -> np.ndarray | None:
+    """The twin's per-frame agreement (None without a twin); ``BundleError`` below
+    :data:`INT8_MIN_AGREEMENT`."""
     if "segmenter_int8" not in sessions:
-        return
+        return None
     agreement = int8_agreement(sessions["segmenter_int8"], recorded_frames(root, manifest))
     if agreement.mean() < INT8_MIN_AGREEMENT:
         raise BundleError(f"{INT8_NAME}: its water masks agree with the recorded segmenter "
                           f"outputs on only {agreement.mean():.2%} of the pixels (needs >= "
                           f"{INT8_MIN_AGREEMENT:.0%}): corrupt or not this segmenter's twin")
+    return agreement
 
 
 def _root_of(source: Path) -> tuple[Path, tempfile.TemporaryDirectory | None]:
@@ -293,13 +303,13 @@ def load_bundle(path: str | Path, expect_digest: str | None = None) -> Bundle:
             raise BundleError(f"{what}: bundle digest {digest} is not the pinned "
                               f"{expect_digest.strip().lower()}")
         sessions = _open_models(root, manifest)
-        _check_int8(root, manifest, sessions)
+        agreement = _check_int8(root, manifest, sessions)
     except BundleError:
         if tmp is not None:
             tmp.cleanup()
         raise
     return Bundle(source=source, root=root, manifest=manifest, sessions=sessions, digest=digest,
-                  _tmp=tmp)
+                  int8_agreement=agreement, _tmp=tmp)
 
 
 def default_bundle_path() -> Path:

@@ -22,7 +22,6 @@ from cade.runtime.bundle import (
     PROBE_STEPS,
     Bundle,
     concrete_shape,
-    int8_agreement,
     load_bundle,
     recorded_frames,
     synthetic_inputs,
@@ -134,17 +133,13 @@ def _check_model(report: CheckReport, bundle: Bundle, model: str,
     report.add(f"time {model}", True, _timing(sess, model, rng))
 
 
-def _recorded(bundle: Bundle) -> dict[str, np.ndarray]:
-    return recorded_frames(bundle.root, bundle.manifest)
-
-
 def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckReport:
     """Load the bundle (:func:`cade.runtime.bundle.load_bundle`, with the pinned digest) and run
     every model (module docstring)."""
     report = CheckReport(str(path))
     try:
         bundle = load_bundle(path, expect_digest=expect_digest)
-        recorded = _recorded(bundle)
+        recorded = recorded_frames(bundle.root, bundle.manifest)
     except BundleError as e:
         report.add("load", False, str(e))
         return report
@@ -169,27 +164,16 @@ def check_bundle(path: str | Path, expect_digest: str | None = None) -> CheckRep
     rng = np.random.default_rng(0)
     for model in bundle.sessions:
         _check_model(report, bundle, model, recorded, rng)
-    if "segmenter_int8" in bundle.sessions:
-        ok, detail = _int8_agreement(bundle, recorded)
-        report.add("segmenter_int8 follows segmenter", ok, detail)
+    if bundle.int8_agreement is not None:  # held to the floor by load_bundle
+        a = bundle.int8_agreement
+        report.add("segmenter_int8 follows segmenter", True,
+                   f"water masks agree on {a.mean():.2%} of the pixels of {len(a)} recorded "
+                   f"frames (lowest frame {a.min():.2%}; needs >= {INT8_MIN_AGREEMENT:.0%})")
     if "imagine" in bundle.sessions:
         err = _imagine_composition_error(bundle, recorded, rng)
         report.add("imagine = sdm, cost, policy composed", err <= CHECK_TOLERANCE,
                    f"max|err| {err:.1e}")
     return report
-
-
-def _int8_agreement(bundle: Bundle, recorded: dict[str, np.ndarray]) -> tuple[bool, str]:
-    """The 8-bit twin against the recorded segmenter outputs (``load_bundle`` refused the
-    bundle already when it falls short; this reports the figure)."""
-    try:
-        agreement = int8_agreement(bundle.sessions["segmenter_int8"], recorded)
-    except BundleError as e:
-        return False, str(e)
-    mean = float(agreement.mean())
-    return mean >= INT8_MIN_AGREEMENT, (
-        f"water masks agree on {mean:.2%} of the pixels of {len(agreement)} recorded frames "
-        f"(lowest frame {agreement.min():.2%}; needs >= {INT8_MIN_AGREEMENT:.0%})")
 
 
 def _imagine_composition_error(bundle: Bundle, recorded: dict[str, np.ndarray],
@@ -215,6 +199,13 @@ def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,
     horizon step, so e.g. a slow SDM shows up here before it shows up in flight)."""
     batch = TIMING_BATCH[model]
     feeds = synthetic_inputs(model, rng, batch)
+    steps = f", {feeds['gumbel'].shape[0]} steps" if "gumbel" in feeds else ""
+    return f"median {median_call_ms(sess, feeds, calls):.3f} ms per call at batch {batch}{steps}"
+
+
+def median_call_ms(sess: ort.InferenceSession, feeds: dict[str, np.ndarray],
+                   calls: int = 30) -> float:
+    """Median wall time of one ``sess.run`` on ``feeds`` in ms (after one warm-up call)."""
     names = [o.name for o in sess.get_outputs()]
     sess.run(names, feeds)
     times = []
@@ -222,7 +213,6 @@ def _timing(sess: ort.InferenceSession, model: str, rng: np.random.Generator,
         t0 = time.perf_counter()
         sess.run(names, feeds)
         times.append(time.perf_counter() - t0)
-    steps = f", {feeds['gumbel'].shape[0]} steps" if "gumbel" in feeds else ""
-    return f"median {np.median(times) * 1e3:.3f} ms per call at batch {batch}{steps}"
+    return float(np.median(times) * 1e3)
 
 

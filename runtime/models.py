@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cade.contract import NOOP, one_hot
-from cade.runtime.bundle import Bundle
+from cade.runtime.bundle import INT8_NAME, Bundle
 from cade.runtime.record import Fault
 from cade.shield.models import OrtCost, OrtImagine, OrtPolicy, OrtSdm, ShieldModels
 from cade.shield.sampling import action_probs, sample_actions
@@ -92,8 +92,9 @@ class Segmenter:
                              "with `cade-export quantize-segmenter`)")
         self.precision = "int8" if has_int8 and precision != "fp32" else "fp32"
         """The model that runs: ``int8`` (``segmenter_int8.onnx``) or ``fp32``."""
-        self.session = bundle.sessions["segmenter_int8" if self.precision == "int8"
-                                       else "segmenter"]
+        self.file = INT8_NAME if self.precision == "int8" else "segmenter.onnx"
+        """The bundle file of the model that runs."""
+        self.session = bundle.sessions[self.file.removesuffix(".onnx")]
         self.spec = spec
         self.mean = np.asarray(spec.mean, np.float32).reshape(3, 1, 1)
         self.inv_std = (1.0 / np.asarray(spec.std, np.float32)).reshape(3, 1, 1)

@@ -116,6 +116,11 @@ class Perception:
         resize = segmenter.spec.resize if segmenter is not None else "area"
         self.interpolation = INTERPOLATION[resize]
 
+    @property
+    def segmenter_precision(self) -> str | None:
+        """``int8`` / ``fp32``: which segmenter model runs; None without a segmenter."""
+        return None if self.segmenter is None else self.segmenter.precision
+
     def from_rgb(self, rgb: np.ndarray) -> Perceived:
         if self.segmenter is None:
             raise ValueError("this bundle has no segmenter: use ground-truth masks (--masks)")

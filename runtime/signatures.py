@@ -28,6 +28,7 @@ B = "B"
 T = "T"
 """Placeholder for the dynamic batch dimension in :data:`MODEL_SIGNATURES` (``T``: the dynamic
 number of horizon steps of ``imagine``)."""
+_SEGMENTER = ({"rgb": (B, 3, MASK_SIZE, MASK_SIZE)}, {"water_prob": (B, 1, MASK_SIZE, MASK_SIZE)})
 MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
     "policy": (
         {"obs": (B, OBS_DIM), "prev_action": (B, ONE_HOT_DIM), "h": (B, GRU_HIDDEN)},
@@ -44,13 +45,9 @@ MODEL_SIGNATURES: dict[str, tuple[dict[str, tuple], dict[str, tuple]]] = {
         {"next_obs": (B, OBS_DIM), "cost": (T, B, 1), "next_action": (B, ONE_HOT_DIM),
          "h_next": (B, GRU_HIDDEN), "logits": (T, B, ONE_HOT_DIM)},
     ),
-    "segmenter": (
-        {"rgb": (B, 3, MASK_SIZE, MASK_SIZE)},
-        {"water_prob": (B, 1, MASK_SIZE, MASK_SIZE)},
-    ),
+    "segmenter": _SEGMENTER,
+    "segmenter_int8": _SEGMENTER,  # the 8-bit twin: float32 in and out, quantized inside
 }
-MODEL_SIGNATURES["segmenter_int8"] = MODEL_SIGNATURES["segmenter"]
-"""The segmenter's 8-bit twin: the same contract (float32 in and out, quantized inside)."""
 """Input and output names and shapes of every model; all tensors are float32."""
 OPTIONAL_OUTPUTS: dict[str, frozenset[str]] = {"sdm": frozenset({"next_obs"})}
 """Outputs a model may omit."""

@@ -225,8 +225,7 @@ def _summary(out: Path, runner: LiveRunner, code: int) -> int:
              "exit_code": code, "flight_state": str(runner.flight_state),
              "landed_by": runner.supervisor.landed_by and str(runner.supervisor.landed_by),
              "watchdog": runner.supervisor.info(),
-             "segmenter": None if runner.loop.perception.segmenter is None
-             else runner.loop.perception.segmenter.precision}, indent=2) + "\n")
+             "segmenter": runner.loop.perception.segmenter_precision}, indent=2) + "\n")
     except OutputError as e:
         print(f"{PROG}: error: {e} (no summary.json)", file=sys.stderr)
     lat = s["tick_ms"]

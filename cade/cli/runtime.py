@@ -344,10 +344,9 @@ def open_inputs(o: VideoOptions) -> OpenLoop:
     except CliError:
         source.close()
         raise
-    seg = loop.perception.segmenter
     log.info("input %s (%s), bundle %s (segmenter %s), outputs in %s", o.input,
              source.info().get("kind"), bundle.info().get("source"),
-             "none" if seg is None else seg.precision, out)
+             loop.perception.segmenter_precision or "none", out)
     return OpenLoop(source, bundle, loop, out)
 
 
@@ -512,8 +511,7 @@ def summary_dict(o: VideoOptions, run: OpenLoop, result: RunResult,
         "settings": {
             "shield": o.shield, "carry_gru": o.carry_gru, "fps": o.fps,
             "sample_actions": o.sample_actions,
-            "segmenter": None if run.loop.perception.segmenter is None
-            else run.loop.perception.segmenter.precision,
+            "segmenter": run.loop.perception.segmenter_precision,
             "shield_params": None if sh is None else sh.params,
             "seed": o.seed,
         },

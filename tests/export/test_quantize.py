@@ -176,3 +176,15 @@ def test_a_bundle_without_recorded_segmenter_frames_gets_them_with_its_twin(
         assert {"segmenter/rgb", "segmenter/water_prob"} <= set(z.files)
         assert set(kept) <= set(z.files)  # the other models' recorded cases are kept
     assert Segmenter(load_bundle(bundle)).precision == "int8"
+
+
+def test_a_bundle_without_check_npz_takes_another_bundles_twin(twin: Path,
+                                                               tmp_path: Path) -> None:
+    bundle = _without_twin(tmp_path / "bundle")
+    b = load_bundle(bundle)
+    files = {n: (bundle / n).read_bytes() for n in b.manifest.files if n != "check.npz"}
+    write_bundle(bundle, files, b.manifest)
+    (bundle / "check.npz").unlink()
+    replace_segmenter(bundle, SegmenterSource(bundle=twin))
+    # the twin's recorded frames come with it, so the loader can hold it to them
+    assert Segmenter(load_bundle(bundle)).precision == "int8"
