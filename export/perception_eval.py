@@ -12,7 +12,9 @@ truth is ``Perception.from_mask`` of the labelled mask (area resize, > 0.5). Rep
   the policy sees); an image with no water in either mask scores 1;
 * the same for two constant guesses: the lower half of the frame is water, all is water;
 * decision agreement: the policy's greedy action from a reset GRU state (zeros, previous
-  action no-op) on the predicted observation equals its action on the true one (all 4 axes);
+  action no-op) on the predicted observation equals its action on the true one (all 4 axes),
+  and per action axis (vertical, yaw, longitudinal, lateral: which choice a segmenter's error
+  moves; from a reset state the vertical one moves most, see docs/perception.md);
 * the policy's sensitivity: the same agreement for the true mask itself shifted by a few
   pixels, eroded and dilated (:data:`PERTURBATIONS`), beside the IoU of each with the truth:
   how much agreement a segmenter can hope for with errors of that size, a limit set by the
@@ -36,7 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cade.contract import MASK_SIZE, NOOP, patchify
+from cade.contract import ACTION_AXES, MASK_SIZE, NOOP, patchify
 from cade.export import segmenter_data as data
 from cade.progress import progress
 from cade.runtime.bundle import Bundle, load_bundle
@@ -65,8 +67,11 @@ PERTURBATIONS: dict[str, tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
 """Perturbations of the true 128x128 mask for the policy-sensitivity figures: errors of the
 size a good segmenter makes at the river's edges (2 px is 1.6 % of the frame)."""
 SENSITIVITY = tuple(f"{k}_{m}" for k in PERTURBATIONS for m in ("pixel_iou", "agrees"))
+AXIS_AGREEMENT = tuple(f"action_agrees_{axis}" for axis in ACTION_AXES)
+"""Per action axis: the policy's choice on that axis equals its choice on the truth."""
 METRICS = ("pixel_iou", "patch_iou", "lower_half_pixel_iou", "lower_half_patch_iou",
-           "all_water_pixel_iou", "all_water_patch_iou", "action_agrees", *SENSITIVITY)
+           "all_water_pixel_iou", "all_water_patch_iou", "action_agrees", *AXIS_AGREEMENT,
+           *SENSITIVITY)
 STRIP_COLUMNS = 4
 """RGB | truth | prediction triplets per row of ``strips.png``."""
 
@@ -112,8 +117,10 @@ def evaluate_image(stem: str, rgb: np.ndarray, water: np.ndarray, seg: Perceptio
         v[f"{name}_pixel_iou"] = iou(guess, true.mask)
         v[f"{name}_patch_iou"] = iou(patchify(guess) > 0.5, true.obs > 0.5)
     if policy is not None:
-        action = _greedy_action(policy, true.obs)
-        v["action_agrees"] = float(_greedy_action(policy, pred.obs) == action)
+        action, predicted = _greedy_action(policy, true.obs), _greedy_action(policy, pred.obs)
+        v["action_agrees"] = float(predicted == action)
+        for key, a, b in zip(AXIS_AGREEMENT, action, predicted, strict=True):
+            v[key] = float(a == b)
         for key, (_, perturb) in PERTURBATIONS.items():
             moved = perturb(true.mask)
             v[f"{key}_pixel_iou"] = iou(moved, true.mask)
@@ -165,7 +172,20 @@ def table(rows: dict[str, dict[str, float]]) -> str:
             f"| {name} | {int(s['images'])} | {s['pixel_iou']:.3f} | {s['patch_iou']:.3f} | "
             f"{s['lower_half_pixel_iou']:.3f} / {s['lower_half_patch_iou']:.3f} | "
             f"{s['all_water_pixel_iou']:.3f} / {s['all_water_patch_iou']:.3f} | {agree} |")
-    return "\n".join(lines) + "\n" + sensitivity_table(rows)
+    return "\n".join(lines) + "\n" + axis_table(rows) + sensitivity_table(rows)
+
+
+def axis_table(rows: dict[str, dict[str, float]]) -> str:
+    """Markdown table of the decision agreement per action axis; empty without a policy."""
+    if not any(AXIS_AGREEMENT[0] in s for s in rows.values()):
+        return ""
+    lines = ["", "Decision agreement per action axis (the policy's choice on the axis from the "
+             "prediction equal to its choice from the truth):", "",
+             "| images | " + " | ".join(ACTION_AXES) + " |",
+             "|---|" + "---:|" * len(ACTION_AXES)]
+    for name, s in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{s[k]:.0%}" for k in AXIS_AGREEMENT) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def sensitivity_table(rows: dict[str, dict[str, float]]) -> str:

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -119,6 +120,47 @@ def test_policy_sensitivity_perturbs_the_truth_by_a_few_pixels(tmp_path: Path) -
     md = (tmp_path / "out" / "summary.md").read_text()
     assert "Policy sensitivity" in md and "| all | 1.000 / 100% |" in md
     assert "Policy sensitivity" in r.stdout
+
+
+class _WaterFractionPolicy:
+    """A stand-in policy: climbs when over half the observation is water, else descends; the
+    other axes hold. Its vertical choice is the only one a segmenter's error can move."""
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(64, np.float32)
+
+    def step(self, obs: np.ndarray, prev: object, h: np.ndarray) -> SimpleNamespace:
+        return SimpleNamespace(action=(0 if obs.mean() > 0.4 else 2, 1, 0, 1))
+
+
+def test_agreement_is_reported_per_action_axis(tmp_path: Path) -> None:
+    """Truth a quarter water, prediction half water: the stand-in policy's vertical choice
+    differs, its other choices agree; the table names each axis."""
+    from cade.export.perception_eval import ImageResult, axis_table, evaluate_image, summarise
+    from cade.runtime.bundle import load_bundle
+    from cade.runtime.models import Segmenter
+    from cade.runtime.perception import Perception
+
+    bundle = load_bundle(make_bundle(tmp_path / "bundle"))
+    img = np.zeros((128, 128, 3), np.uint8)
+    img[:] = RED
+    img[:, :64] = BLUE  # the test segmenter's water: the left half
+    quarter = np.zeros((128, 128), bool)
+    quarter[:32] = True
+    policy = _WaterFractionPolicy()
+    results: list[ImageResult] = []
+    for stem, truth in (("a", quarter), ("b", img[..., 2] > 0)):  # b: truth = prediction
+        results.append(evaluate_image(stem, img, truth, Perception(Segmenter(bundle)),
+                                      Perception(None), policy))  # type: ignore[arg-type]
+    a = results[0].values
+    assert a["action_agrees"] == 0.0 and a["action_agrees_vertical"] == 0.0
+    assert a["action_agrees_yaw"] == a["action_agrees_longitudinal"] == 1.0
+    assert a["action_agrees_lateral"] == 1.0 and results[1].values["action_agrees"] == 1.0
+    s = summarise(results)
+    assert s["action_agrees"] == s["action_agrees_vertical"] == 0.5
+    md = axis_table({"all": s})
+    assert "| images | vertical | yaw | longitudinal | lateral |" in md
+    assert "| all | 50% | 100% | 100% | 100% |" in md
 
 
 @pytest.mark.parametrize("problem", ["missing partner", "wrong size", "not binary"])
