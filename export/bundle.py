@@ -645,10 +645,6 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
     files: dict[str, bytes | str | Path] = {
         name: (out / name).read_bytes() for name in bundle.manifest.files
         if name not in (rb.CHECK_NAME, "segmenter.onnx", rb.INT8_NAME)}
-    if rb.INT8_NAME in bundle.manifest.files:
-        log.warning("%s: %s was made from the segmenter being replaced and is removed; "
-                    "`cade-export quantize-segmenter` makes one for the new one", out,
-                    rb.INT8_NAME)
     if segmenter.bundle is not None:
         seg_spec, seg_recorded, seg_files = _bundle_segmenter(segmenter.bundle)
         files.update(seg_files)
@@ -663,8 +659,11 @@ def replace_segmenter(bundle_dir: str | Path, segmenter: SegmenterSource) -> Pat
         files[rb.CHECK_NAME] = npz_bytes(recorded)
     manifest = bundle.manifest.model_copy(update={"segmenter": seg_spec})
     rbw.write_bundle(out, files, manifest)
-    if rb.INT8_NAME not in files:  # a twin of the replaced segmenter goes with it
-        (out / rb.INT8_NAME).unlink(missing_ok=True)
+    if rb.INT8_NAME in bundle.manifest.files and rb.INT8_NAME not in files:
+        (out / rb.INT8_NAME).unlink()  # the replaced segmenter's twin goes with it
+        log.warning("%s: %s was made from the segmenter being replaced and is removed; "
+                    "`cade-export quantize-segmenter` makes one for the new one", out,
+                    rb.INT8_NAME)
     report = rbc.check_bundle(out)
     if not report.ok:
         raise RuntimeError("bundle with the new segmenter fails its check:\n" + report.text())

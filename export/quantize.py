@@ -76,6 +76,7 @@ def _spaced(items: list[str], count: int) -> list[str]:
 
 def quantize(src: Path, dst: Path, calibration: np.ndarray) -> None:
     """``src`` (float ONNX) -> ``dst`` (QDQ int8), activation ranges from ``calibration``."""
+    import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
         CalibrationMethod,
@@ -98,8 +99,6 @@ def quantize(src: Path, dst: Path, calibration: np.ndarray) -> None:
         # the exporter's graph has shape-dependent nodes that symbolic inference cannot
         # follow; onnx's own shape inference and onnxruntime's fusions are what QDQ needs
         quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-        import onnx
-
         convs = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv"]
         quiet = logging.getLogger().level
         logging.getLogger().setLevel(logging.WARNING)
