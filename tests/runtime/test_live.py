@@ -156,14 +156,31 @@ def _readyz(rig: Rig) -> tuple[int, dict[str, bool]]:
     return r.status_code, r.json()["checks"]
 
 
+READY = (200, {"models_loaded": True, "frame_processed": True, "frames_fresh": True,
+                "vehicle_link": True, "flight_nominal": True})
+
+
+def _wait_ready(rig: Rig, what: str, timeout: float = 10.0) -> None:
+    """Poll ``/readyz`` until every check passes (on a loaded machine a missed frame deadline
+    may hold the flight for a moment); on a timeout the error shows the last answer."""
+    last: list[tuple[int, dict]] = []
+
+    def ready() -> bool:
+        last[:] = [_readyz(rig)]
+        return last[0] == READY
+
+    try:
+        rig.wait_until(ready, timeout, what)
+    except AssertionError as e:
+        raise AssertionError(f"{e}; last /readyz: {last}") from e
+
+
 def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundle: Path):
     rig = _rig(tmp_path, forward_bundle, http=True)
     try:
         rig.wait_flying()
         rig.wait_until(lambda: rig.runner.stats.waypoints >= 2, 20, "two waypoints")
-        assert _readyz(rig) == (200, {"models_loaded": True, "frame_processed": True,
-                                      "frames_fresh": True, "vehicle_link": True,
-                                      "flight_nominal": True})
+        _wait_ready(rig, "ready while flying")
         rig.set_link(False)
         rig.wait_until(lambda: rig.runner.supervisor.state == HOLD, 10, "hold on link loss")
         rig.wait_until(lambda: LINK_LOST in rig.runner.supervisor.faults, 10, "link lost")
@@ -176,7 +193,7 @@ def test_link_loss_holds_and_recovers_on_reconnect(tmp_path: Path, forward_bundl
         assert rig.link.telemetry.flight_mode == "OFFBOARD"
         wps = rig.runner.stats.waypoints
         rig.wait_until(lambda: rig.runner.stats.waypoints > wps, 10, "flying again")
-        assert _readyz(rig)[0] == 200
+        _wait_ready(rig, "ready again")
     finally:
         rig.close()
     faults = {f for t in rig.runner.supervisor.transitions for f in t.faults}
