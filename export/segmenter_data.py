@@ -30,7 +30,7 @@ CHUNK = 500
 """Frames per cached render chunk."""
 RENDER_ASPECT = 1.5
 """Width / height of the rendered field of view (a 720x480 camera)."""
-SCENE_VERSION = 3
+SCENE_VERSION = 4
 """Bumped when the renderer's output changes, so stale caches are not reused."""
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 

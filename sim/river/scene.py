@@ -23,7 +23,7 @@ re-rendered by itself (and in any order, in parallel).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -48,6 +48,19 @@ OFF_RIVER_FRACTION = 0.12
 BRIDGE_PROBABILITY = 0.35
 TRUSS_PROBABILITY = 0.6
 """Chance that a bridge has a truss above its deck."""
+BRIDGE_VIEW_FRACTION = 0.5
+"""Fraction of the views of a scene with a bridge that approach it (:func:`bridge_view`):
+without them 1.7 % of the frames showed a bridge on more than 5 % of the image, so the
+segmenter had hardly seen a deck close up, and called a near deck water (version 4)."""
+BRIDGE_VIEW_DISTANCE_M = (3.0, 4.0)
+"""An approaching view's distance from the deck's near face: log-uniform from the first
+(metres) to the second times the river half-width."""
+BRIDGE_VIEW_YAW_STD_DEG = 20.0
+"""Spread of an approaching view's heading around the river's direction towards the deck."""
+BRIDGE_VIEW_STREAM = 4
+"""The approaching views draw from ``default_rng([seed, index, BRIDGE_VIEW_STREAM])``, a
+stream of their own, so every other draw of a frame (scene, view, look, noise) is version
+3's: a frame that does not approach its bridge is the version-3 frame bit for bit."""
 TREE_LINED_PROBABILITY = 0.7
 """Chance that the banks are lined with trees (else scattered trees or buildings)."""
 URBAN_PROBABILITY = 0.15
@@ -445,6 +458,33 @@ class View:
         return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
+def bridge_view(rng: np.random.Generator, scene: Scene, view: View) -> View:
+    """``view`` moved along the river to approach the scene's bridge: its deck's near face
+    :data:`BRIDGE_VIEW_DISTANCE_M` ahead, from upstream or downstream alike, heading towards
+    it along the river (spread :data:`BRIDGE_VIEW_YAW_STD_DEG`). The view keeps its altitude,
+    pitch, roll, field of view and its offset from the centre line (over the water, the bank
+    or a person's spot beside it), so decks are seen from above, level and below; as in
+    :meth:`View.sample` it is moved towards the centre line when that would put it inside a
+    tree."""
+    b = scene.bridge
+    if b is None:
+        raise ValueError("the scene has no bridge to approach")
+    lo, hi = BRIDGE_VIEW_DISTANCE_M
+    ahead = b.deck_width_m / 2 + _log_uniform(rng, lo, max(hi * scene.half_width_m, lo))
+    upstream = rng.random() < 0.5
+    x = b.x_m - ahead if upstream else b.x_m + ahead
+    offset = view.y_m - float(scene.centre(np.array([view.x_m]))[0])
+    centre = float(scene.centre(np.array([x]))[0])
+    y = centre + offset
+    for shrink in (0.8, 0.0):
+        if scene.canopy(np.array([x]), np.array([y]))[0] <= view.altitude_m - 1.0:
+            break
+        y = centre + shrink * (y - centre)
+    yaw = scene.heading(x) + (0.0 if upstream else math.pi) + rng.normal(
+        0.0, math.radians(BRIDGE_VIEW_YAW_STD_DEG))
+    return replace(view, x_m=float(x), y_m=float(y), yaw_rad=float(yaw))
+
+
 @dataclass(frozen=True)
 class Look:
     """Camera appearance: exposure, white balance, gamma, vignetting, blur, noise, JPEG."""
@@ -822,13 +862,26 @@ def apply_look(img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndar
     return np.ascontiguousarray(out)
 
 
-def render_sample(seed: int, index: int, width: int, height: int, effects: bool = True,
-                  aspect: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Frame ``index`` of data set ``seed``: a fresh scene, view and look from
-    ``default_rng([seed, index])``; ``effects=False`` renders the same frame with
-    :meth:`Look.plain` (same geometry, same mask)."""
+def frame_draws(seed: int, index: int) -> tuple[Scene, View, Look, np.random.Generator, bool]:
+    """The scene, view and look of frame ``index`` of data set ``seed`` (from
+    ``default_rng([seed, index])``; for :data:`BRIDGE_VIEW_FRACTION` of the scenes with a
+    bridge the view then approaches it, :func:`bridge_view`), the generator the render goes on
+    with (its noise), and whether the view approaches the bridge."""
     rng = np.random.default_rng([seed, index])
     scene = Scene.sample(rng)
     view = View.sample(rng, scene)
     look = Look.sample(rng)
+    side = np.random.default_rng([seed, index, BRIDGE_VIEW_STREAM])
+    approach = scene.bridge is not None and side.random() < BRIDGE_VIEW_FRACTION
+    if approach:
+        view = bridge_view(side, scene, view)
+    return scene, view, look, rng, approach
+
+
+def render_sample(seed: int, index: int, width: int, height: int, effects: bool = True,
+                  aspect: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Frame ``index`` of data set ``seed`` (:func:`frame_draws`): any frame renders alone;
+    ``effects=False`` renders the same frame with :meth:`Look.plain` (same geometry, same
+    mask)."""
+    scene, view, look, rng, _ = frame_draws(seed, index)
     return render(scene, view, look if effects else Look.plain(), width, height, rng, aspect)

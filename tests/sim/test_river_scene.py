@@ -144,3 +144,50 @@ def test_some_views_stand_on_the_bank_at_person_height() -> None:
             s.half_width(np.array([v.x_m]))[0])
         standing += beside and v.altitude_m <= sc.STANDING_HEIGHT_M[1]
     assert 0.1 < standing / 300 < 0.3
+
+
+def test_bridge_views_approach_the_deck_and_show_it() -> None:
+    """Version 4: a share of the frames of scenes with a bridge approach it, so a close deck
+    is in the training data (before: 1.7 % of the frames showed a bridge on > 5 % of the
+    image)."""
+    shown, approached, towards = [], 0, 0
+    for i in range(300):
+        s, v, _, _, approach = sc.frame_draws(0, i)
+        if approach:
+            approached += 1
+            b = s.bridge
+            assert b is not None
+            ahead = abs(v.x_m - b.x_m) - b.deck_width_m / 2
+            assert sc.BRIDGE_VIEW_DISTANCE_M[0] <= ahead
+            assert ahead <= sc.BRIDGE_VIEW_DISTANCE_M[1] * s.half_width_m
+            towards += math.cos(v.yaw_rad) * (b.x_m - v.x_m) > 0  # facing the deck
+        label = sc.render_labels(s, v, 48, 32, 1.5)[0]
+        shown.append((label == sc.BRIDGE).mean())
+    assert 0.1 < approached / 300 < 0.3 and towards / approached > 0.9
+    assert np.mean(np.array(shown) > 0.05) > 0.08
+
+
+def test_frames_that_do_not_approach_a_bridge_are_unchanged_by_bridge_views() -> None:
+    """The approaching views draw from a stream of their own: a frame without one has the
+    scene, view and look drawn without the rule, and so renders as before it."""
+    kept = 0
+    for i in range(40):
+        rng = np.random.default_rng([5, i])
+        s = sc.Scene.sample(rng)
+        v = sc.View.sample(rng, s)
+        look = sc.Look.sample(rng)
+        if sc.frame_draws(5, i)[4]:
+            assert sc.frame_draws(5, i)[1] != v
+            continue
+        kept += 1
+        rgb, mask = sc.render(s, v, look, 32, 24, rng)
+        got_rgb, got_mask = sc.render_sample(5, i, 32, 24)
+        assert np.array_equal(rgb, got_rgb) and np.array_equal(mask, got_mask)
+    assert 25 < kept < 40
+
+
+def test_a_bridge_view_needs_a_bridge() -> None:
+    s = _scene(bridge=None)
+    v = sc.View.sample(np.random.default_rng(0), s)
+    with pytest.raises(ValueError, match="no bridge"):
+        sc.bridge_view(np.random.default_rng(0), s, v)
