@@ -16,8 +16,9 @@ JPEG) change colours only, never which pixel is water.
 
 Randomisation is explicit and seeded: :meth:`Scene.sample`, :meth:`View.sample` and
 :meth:`Look.sample` draw from one ``numpy.random.Generator``; :func:`render_sample` renders
-frame ``i`` of a data set seed from ``default_rng([seed, i])`` alone, so any frame can be
-re-rendered by itself (and in any order, in parallel).
+frame ``i`` of a data set seed from ``default_rng([seed, i])`` and the bridge approaches'
+``default_rng([seed, i, BRIDGE_VIEW_STREAM])`` alone (:func:`frame_draws`), so any frame can
+be re-rendered by itself (and in any order, in parallel).
 """
 
 from __future__ import annotations
