@@ -51,7 +51,7 @@ TRUSS_PROBABILITY = 0.6
 """Chance that a bridge has a truss above its deck."""
 BRIDGE_VIEW_FRACTION = 0.5
 """Fraction of the views of a scene with a bridge that approach it (:func:`bridge_view`):
-without them 1.7 % of the frames showed a bridge on more than 5 % of the image, so the
+without them 2.3 % of the frames showed a bridge on more than 5 % of the image, so the
 segmenter had hardly seen a deck close up, and called a near deck water (version 4)."""
 BRIDGE_VIEW_DISTANCE_M = (3.0, 4.0)
 """An approaching view's distance from the deck's near face: log-uniform from the first

@@ -148,7 +148,7 @@ def test_some_views_stand_on_the_bank_at_person_height() -> None:
 
 def test_bridge_views_approach_the_deck_and_show_it() -> None:
     """Version 4: a share of the frames of scenes with a bridge approach it, so a close deck
-    is in the training data (before: 1.7 % of the frames showed a bridge on > 5 % of the
+    is in the training data (before: 2.3 % of the frames showed a bridge on > 5 % of the
     image)."""
     shown, approached, towards = [], 0, 0
     for i in range(300):
