@@ -55,7 +55,7 @@ def bridge_frames(seed: int = 2, count: int = 8) -> list[int]:
     found: list[int] = []
     i = 0
     while len(found) < count:
-        if frame_draws(seed, i)[4]:
+        if frame_draws(seed, i).approaches_bridge:
             found.append(i)
         i += 1
     return found

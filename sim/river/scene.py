@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -422,10 +423,7 @@ class View:
             alt = float(rng.uniform(*STANDING_HEIGHT_M))
             pitch = rng.uniform(*STANDING_PITCH_DEG)
             rel_yaw = towards_river(rng, side, 10.0, 90.0)
-        if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:
-            y = centre + 0.8 * (y - centre)  # not inside a tree: over the water's edge
-            if scene.canopy(np.array([x]), np.array([y]))[0] > alt - 1.0:
-                y = centre
+        y = _out_of_trees(scene, x, float(y), alt, centre)
         return View(
             x_m=x,
             y_m=float(y),
@@ -459,14 +457,24 @@ class View:
         return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _out_of_trees(scene: Scene, x: float, y: float, alt: float, centre: float) -> float:
+    """``y`` of a camera at ``(x, y)``, ``alt`` metres up, moved towards the centre line
+    ``centre`` when it would be inside a tree (canopy within 1 m below it): to 0.8 of its
+    offset (over the water's edge), else onto the centre line."""
+    for shrink in (0.8, 0.0):
+        if scene.canopy(np.array([x]), np.array([y]))[0] <= alt - 1.0:
+            break
+        y = centre + shrink * (y - centre)
+    return y
+
+
 def bridge_view(rng: np.random.Generator, scene: Scene, view: View) -> View:
     """``view`` moved along the river to approach the scene's bridge: its deck's near face
     :data:`BRIDGE_VIEW_DISTANCE_M` ahead, from upstream or downstream alike, heading towards
     it along the river (spread :data:`BRIDGE_VIEW_YAW_STD_DEG`). The view keeps its altitude,
     pitch, roll, field of view and its offset from the centre line (over the water, the bank
-    or a person's spot beside it), so decks are seen from above, level and below; as in
-    :meth:`View.sample` it is moved towards the centre line when that would put it inside a
-    tree."""
+    or a person's spot beside it), so decks are seen from above, level and below; like
+    :meth:`View.sample` it is moved out of the trees (:func:`_out_of_trees`)."""
     b = scene.bridge
     if b is None:
         raise ValueError("the scene has no bridge to approach")
@@ -476,11 +484,7 @@ def bridge_view(rng: np.random.Generator, scene: Scene, view: View) -> View:
     x = b.x_m - ahead if upstream else b.x_m + ahead
     offset = view.y_m - float(scene.centre(np.array([view.x_m]))[0])
     centre = float(scene.centre(np.array([x]))[0])
-    y = centre + offset
-    for shrink in (0.8, 0.0):
-        if scene.canopy(np.array([x]), np.array([y]))[0] <= view.altitude_m - 1.0:
-            break
-        y = centre + shrink * (y - centre)
+    y = _out_of_trees(scene, x, centre + offset, view.altitude_m, centre)
     yaw = scene.heading(x) + (0.0 if upstream else math.pi) + rng.normal(
         0.0, math.radians(BRIDGE_VIEW_YAW_STD_DEG))
     return replace(view, x_m=float(x), y_m=float(y), yaw_rad=float(yaw))
@@ -863,11 +867,22 @@ def apply_look(img: np.ndarray, look: Look, rng: np.random.Generator) -> np.ndar
     return np.ascontiguousarray(out)
 
 
-def frame_draws(seed: int, index: int) -> tuple[Scene, View, Look, np.random.Generator, bool]:
-    """The scene, view and look of frame ``index`` of data set ``seed`` (from
+class FrameDraws(NamedTuple):
+    """What frame ``index`` of data set ``seed`` is drawn from (:func:`frame_draws`)."""
+
+    scene: Scene
+    view: View
+    look: Look
+    rng: np.random.Generator
+    """The generator the render goes on with (its noise)."""
+    approaches_bridge: bool
+    """The view was moved to approach the scene's bridge (:func:`bridge_view`)."""
+
+
+def frame_draws(seed: int, index: int) -> FrameDraws:
+    """The scene, view and look of frame ``index`` of data set ``seed`` from
     ``default_rng([seed, index])``; for :data:`BRIDGE_VIEW_FRACTION` of the scenes with a
-    bridge the view then approaches it, :func:`bridge_view`), the generator the render goes on
-    with (its noise), and whether the view approaches the bridge."""
+    bridge the view then approaches it (:func:`bridge_view`)."""
     rng = np.random.default_rng([seed, index])
     scene = Scene.sample(rng)
     view = View.sample(rng, scene)
@@ -876,7 +891,7 @@ def frame_draws(seed: int, index: int) -> tuple[Scene, View, Look, np.random.Gen
     approach = scene.bridge is not None and side.random() < BRIDGE_VIEW_FRACTION
     if approach:
         view = bridge_view(side, scene, view)
-    return scene, view, look, rng, approach
+    return FrameDraws(scene, view, look, rng, approach)
 
 
 def render_sample(seed: int, index: int, width: int, height: int, effects: bool = True,

@@ -176,8 +176,9 @@ def test_frames_that_do_not_approach_a_bridge_are_unchanged_by_bridge_views() ->
         s = sc.Scene.sample(rng)
         v = sc.View.sample(rng, s)
         look = sc.Look.sample(rng)
-        if sc.frame_draws(5, i)[4]:
-            assert sc.frame_draws(5, i)[1] != v
+        draws = sc.frame_draws(5, i)
+        if draws.approaches_bridge:
+            assert draws.view != v
             continue
         kept += 1
         rgb, mask = sc.render(s, v, look, 32, 24, rng)
