@@ -48,11 +48,15 @@ dry) nothing is rolled out and the action that holds the horizontal position is 
 hover, or with the envelope the first of hold, climb, descend it allows): reason
 ``"no_allowed"``; a barred action is never executed.
 
-Two passes: the check rows roll out first, the candidates only when every check trajectory
-is unsafe (rule 3 needs them only then), so a kept action costs ``N`` trajectories. Each pass
-is one batched model call per horizon step (:meth:`ShieldModels.step`: the bundle's
-``imagine.onnx`` when it has one, else SDM, cost and policy and numpy sampling); the last step
-runs SDM and cost only.
+Two passes: check row 0 rolls out alone first; when it is safe (and allowed) ``a*`` is kept,
+as rule 2 keeps it for any safe check row, so the usual decision costs one trajectory. Only
+otherwise do the other check rows and the candidates roll out, together in a second pass (the
+candidates are needed unless another check row is safe, and a call's cost grows far less than
+its rows: ``imagine.onnx`` at 10 rows and 10 steps costs about twice one row's). The verdict is
+rule 2 and 3's on every row's cost, the same as one pass over all rows would give. Each pass
+is one :meth:`ShieldModels.rollout` call over the horizon (the bundle's ``imagine.onnx`` when
+it has one, else SDM, cost and policy per step with numpy sampling) unless a deadline splits
+it.
 
 Randomness: the candidates' first actions are drawn first, then one ``(H, rows, 12)`` block
 of Gumbel noise (step ``t`` of row ``r`` samples the next action with ``noise[t, r]``, unused
@@ -61,11 +65,12 @@ at the last step; the check rows come first; ``cade.shield.sampling``). The draw
 decision with horizon ``k`` (what ``cade-runtime replay`` relies on).
 
 Deadline: the clock is read before each horizon step; a step that would end past the
-deadline (judged by the slowest step so far) is not started, and while the check pass runs,
-time for the candidate pass to reach the same horizon is held back (``_Clock``). The rule is
-then applied with the horizon ``k`` that every pass it needed finished (``deadline_hit``; the
-check's costs are cut to ``k`` steps too); with no finished step the proposed action is
-returned with reason ``"deadline"``.
+deadline (judged by the slowest step so far) is not started, and while the first pass runs,
+time for the second pass to reach the same horizon is held back (``_Clock``). The rule is
+then applied with the horizon ``k`` that every pass it needed finished (``deadline_hit``; row
+0's costs are cut to ``k`` steps too, and judged first again, as the horizon-``k`` decision
+judges them); with no finished step the proposed action is returned with reason
+``"deadline"``.
 
 Fail closed: any rollout output (imagined observation, cost, GRU state, logits) with a NaN or an
 infinity ends the decision with reason ``"not_finite"`` and no costs; the runtime holds with a
@@ -94,7 +99,7 @@ from cade.contract import (
 from cade.manifest import ShieldParams
 from cade.shield.models import ShieldModels
 from cade.shield.reasons import ShieldReason
-from cade.shield.sampling import gumbel_noise, sample_actions, sample_with_noise
+from cade.shield.sampling import gumbel_noise, sample_actions
 from cade.shield.water import WaterRule
 
 MODES = ("sampled", "exhaustive")
@@ -123,13 +128,14 @@ class Verdict:
     """The policy's action ``a*``."""
     reason: ShieldReason
     predicted_costs: np.ndarray
-    """Costs of the evaluated trajectories ``(rows,)``: the check rows, then the candidates
-    when the check failed (sums over ``steps_completed`` steps; empty with reason
-    ``"deadline"``)."""
+    """Costs of the evaluated trajectories ``(rows,)``: check row 0 alone when it kept ``a*``,
+    else every row, the check rows, then the candidates (sums over ``steps_completed`` steps;
+    empty with reason ``"deadline"``)."""
     first_actions: np.ndarray
     """First action of every evaluated row ``(rows, 4)``."""
     check_rows: int
-    """The first ``check_rows`` rows are the check trajectories (all start with ``a*``)."""
+    """The first ``check_rows`` rows (``N``) are the check trajectories (all start with
+    ``a*``; only row 0 is evaluated when it kept ``a*``)."""
     trajectories_evaluated: int
     steps_completed: int
     """Horizon steps that finished (``H`` unless the deadline stopped the rollout)."""
@@ -209,6 +215,9 @@ class Shield:
         self.discount, self.mode, self.revert_noop = float(discount), mode, revert_noop
         self.deadline_s = deadline_s
         self._weights = self.discount ** np.arange(horizon)  # γ^h of the horizon's steps
+        self._rest_scale = 1.0
+        """Second-pass step time over first-pass step time, last measured (the deadline's
+        reserve, :class:`_Clock`)."""
 
     @classmethod
     def from_params(cls, models: ShieldModels, params: ShieldParams,
@@ -277,8 +286,8 @@ class Shield:
         envelope_barred, dry = self._barred(first, base_altitude), self._dry(first, base_pose)
         barred = envelope_barred | dry
         rows = len(first)
-        clock = _Clock(None if budget is None else t0 + budget, max(1.0, (rows - n) / n))
-        k = 0  # horizon steps every needed pass finished (set after the check pass)
+        clock = _Clock(None if budget is None else t0 + budget, self._rest_scale)
+        k = 0  # horizon steps every needed pass finished (set after the first pass)
 
         def verdict(act: np.ndarray, reason: ShieldReason, costs: np.ndarray) -> Verdict:
             return Verdict(
@@ -296,37 +305,23 @@ class Shield:
         # step t of row r samples its next action with noise[t, r]; one draw, so the first k
         # steps' draws are those of a horizon-k decision
         noise = gumbel_noise(rng, (self.horizon, rows))
+        allowed = not barred[0]  # the check rows share a*, so they share its barring
         try:
-            check = _bar(self._rollout(obs, h, first[:n], noise[:, :n], self.horizon, clock),
-                         barred[:n])
+            head, rest, k = self._passes(obs, h, first, noise, barred, clock)
         except _NotFinite:
             return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
                                self.envelope is not None)
-        k = len(check)
-
-        def unchecked() -> Verdict:  # no finished step: a*, unless the envelope bars it
+        if k == 0:  # no finished step: a*, unless the envelope bars it
             act = first[int(np.flatnonzero(~barred)[0])] if barred[0] else proposed
             return verdict(act, ShieldReason.DEADLINE, np.zeros(0))
-
-        if k == 0:
-            return unchecked()
-        check_total = self._total(check, k)
-        if np.any((check_total <= self.threshold) & ~barred[:n]):
-            return verdict(proposed, ShieldReason.KEPT, check_total)
-        clock.start_candidates()
-        try:
-            cand = _bar(self._rollout(obs, h, first[n:], noise[:, n:], k, clock), barred[n:])
-        except _NotFinite:
-            return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
-                               self.envelope is not None)
-        if len(cand) < k:  # cut by the deadline: the rule with the horizon both passes reached
-            k = len(cand)
-            if k == 0:
-                return unchecked()
-            check_total = self._total(check, k)
-            if np.any((check_total <= self.threshold) & ~barred[:n]):
-                return verdict(proposed, ShieldReason.KEPT, check_total)
-        total = np.concatenate([check_total, self._total(cand, k)])
+        head_total = self._total(head, k)
+        # a safe row 0 keeps a* (also when the second pass's cut shortened the horizon: then
+        # row 0 is judged again at it, as the horizon-k decision judges it)
+        if rest is None or (allowed and head_total[0] <= self.threshold):
+            return verdict(proposed, ShieldReason.KEPT, head_total)
+        total = np.concatenate([head_total, self._total(rest, k)])
+        if allowed and np.any(total[:n] <= self.threshold):
+            return verdict(proposed, ShieldReason.KEPT, total)
         choice = self._choice(first, proposed, total, ~barred,  # not all barred (decided above)
                               closest=bool(envelope_barred[0] and not dry[0]))
         if choice is None:
@@ -335,6 +330,28 @@ class Shield:
         if self.revert_noop and tuple(chosen) == NOOP and not barred[0]:
             return verdict(proposed, ShieldReason.REVERTED_NOOP, total)
         return verdict(chosen, ShieldReason.OVERRIDDEN, total)
+
+    def _passes(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,
+                barred: np.ndarray, clock: _Clock,
+                ) -> tuple[list[np.ndarray], list[np.ndarray] | None, int]:
+        """The rollouts in two passes: check row 0 alone, then, unless it keeps ``a*`` (any
+        safe check row does, so a safe row 0 decides: the usual decision costs one
+        trajectory), every other row in one pass (the other check rows and the candidates at
+        once: rule 3 needs the candidates unless another check row is safe, and one call of
+        all of them costs little more than one of the check rows). Returns the first pass's
+        step costs, the second's (None when it did not run) and the horizon every pass that
+        ran reached (0: nothing finished). The costs are barred (:func:`_bar`); ``_NotFinite``
+        when a rollout output is not finite."""
+        head = _bar(self._rollout(obs, h, first[:1], noise[:, :1], self.horizon, clock),
+                    barred[:1])
+        k = len(head)
+        if k == 0 or (not barred[0] and self._total(head, k)[0] <= self.threshold):
+            return head, None, k
+        clock.start_rest()
+        rest = _bar(self._rollout(obs, h, first[1:], noise[:, 1:], k, clock), barred[1:])
+        if clock.rest_step_s > 0.0:
+            self._rest_scale = max(1.0, clock.rest_step_s / clock.head_step_s)
+        return head, rest, len(rest)
 
     def _choice(self, first: np.ndarray, proposed: np.ndarray, total: np.ndarray,
                 pool: np.ndarray, closest: bool) -> int | None:
@@ -428,35 +445,18 @@ class Shield:
 
         The steps run as few :meth:`ShieldModels.rollout` calls as the deadline allows (one
         without a deadline; with one, :meth:`_Clock.fit` sizes each call from the slowest step
-        so far). Without the fused rollout (``imagine``), when every row starts with the same
-        action (the check pass) the first step is one row: its prediction, cost and GRU state
-        are shared, and the rows' second actions are sampled from its logits in numpy (the rule
-        of ``imagine.onnx``). With it the check pass is one call: a call's cost hardly depends
-        on its rows (fixed per-node costs), so the shared step would only add a call (0.1 ms of
-        a 2 ms H = 10 decision; the same costs to the bit, docs/performance.md)."""
+        so far)."""
         rows = len(first)
-        models = self.models
         costs: list[np.ndarray] = []
-        if rows > 1 and models.imagine is None and (first == first[0]).all():
-            if not clock.fit(0, 1):
-                return costs
-            t = time.perf_counter()
-            states, cost, _, hidden, logits = _finite(*models.rollout(obs, h, one_hot(first[:1]),
-                                                                      noise[:1, :1]))
-            onehot = one_hot(sample_with_noise(np.repeat(logits, rows, 0), noise[0]))
-            states, hidden = np.repeat(states, rows, 0), np.repeat(hidden, rows, 0)
-            costs.append(np.repeat(cost[0], rows))
-            clock.done(time.perf_counter() - t, 1)
-        else:
-            states, hidden, onehot = np.repeat(obs, rows, 0), np.repeat(h, rows, 0), one_hot(first)
+        states, hidden, onehot = np.repeat(obs, rows, 0), np.repeat(h, rows, 0), one_hot(first)
         while len(costs) < horizon:
             step = len(costs)
             steps = clock.fit(step, horizon - step)
             if not steps:
                 break
             t = time.perf_counter()
-            states, cost, onehot, hidden, _ = _finite(*models.rollout(states, hidden, onehot,
-                                                                      noise[step:step + steps]))
+            states, cost, onehot, hidden, _ = _finite(*self.models.rollout(
+                states, hidden, onehot, noise[step:step + steps]))
             costs.extend(cost)
             clock.done(time.perf_counter() - t, steps)
         return costs
@@ -497,23 +497,29 @@ def _finite(*outputs: np.ndarray) -> tuple[np.ndarray, ...]:
 
 class _Clock:
     """The deadline of one decision. The slowest step so far predicts how many more steps fit.
-    While the check pass runs, time for the candidate pass to reach the same horizon is held
-    back (its steps estimated as the check's slowest times the row ratio :attr:`scale`), so an
-    unsafe check still leaves room to look for a safer action; the candidate pass starts from
-    that estimate (:meth:`start_candidates`)."""
+    While the first pass (check row 0) runs, time for the second pass (every other row) to
+    reach the same horizon is held back, its steps estimated as the first pass's slowest times
+    :attr:`scale` (what the second pass cost per step against the first in the shield's last
+    decision that ran both, 1 before one has), so an unsafe row 0 still leaves room to judge
+    the rest; the second pass starts from that estimate (:meth:`start_rest`)."""
 
     def __init__(self, end: float | None, scale: float) -> None:
         self.end, self.scale, self.slowest, self.hit = end, scale, 0.0, False
         self.reserve = True
+        self.head_step_s = 0.0
+        """Slowest step of the first pass (seconds)."""
+        self.rest_step_s = 0.0
+        """Slowest step of the second pass as measured (0 until one ran)."""
 
-    def start_candidates(self) -> None:
+    def start_rest(self) -> None:
         self.reserve = False
+        self.head_step_s = self.slowest
         self.slowest *= self.scale
 
     def fit(self, step: int, want: int) -> int:
         """How many of the next ``want`` steps (from step ``step``, 0-based) may run in one
         call: all without a deadline; one while no step has been timed; else as many as the
-        slowest step so far says end in time (with the candidates' reserve)."""
+        slowest step so far says end in time (with the second pass's reserve)."""
         if self.end is None:
             return want
         left = self.end - time.perf_counter()
@@ -529,4 +535,7 @@ class _Clock:
         return min(fits, want)
 
     def done(self, elapsed: float, steps: int) -> None:
-        self.slowest = max(self.slowest, elapsed / steps)
+        per_step = elapsed / steps
+        self.slowest = max(self.slowest, per_step)
+        if not self.reserve:
+            self.rest_step_s = max(self.rest_step_s, per_step)

@@ -69,11 +69,58 @@ def test_keeps_safe_action() -> None:
                                                   np.random.default_rng(0))
     assert v.reason == "kept" and not v.overridden
     np.testing.assert_array_equal(v.action, A_STAR)
-    assert v.trajectories_evaluated == 10 and v.steps_completed == 1
+    assert v.trajectories_evaluated == 1 and v.steps_completed == 1
     assert v.min_check_cost == pytest.approx(0.3)
-    # the candidates are rolled out only when every check trajectory is unsafe; the check
-    # rows share their first action, so their first step is one row
+    # a safe first check row decides: the other rows are not rolled out
     assert f.calls == [("sdm", 1), ("cost", 1), ("policy", 1)]
+
+
+def test_a_later_safe_check_row_keeps_the_action() -> None:
+    # H = 2: the check rows share a* and differ by their sampled second action; row 0 unsafe,
+    # another check row safe -> kept, after every row was rolled out in the second pass
+    table = np.random.default_rng(8).random(81)
+    table[action_code(A_STAR)] = 0.0
+    f = Fakes(table)
+    every = Shield(f.models(), horizon=2, threshold=-1.0).certify(
+        OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
+    c = every.predicted_costs
+    assert c[1:10].min() < c[0]  # the world this test needs
+    tau = (c[0] + c[1:10].min()) / 2
+    f.calls.clear()
+    v = Shield(f.models(), horizon=2, threshold=tau).certify(
+        OBS, H0, A_STAR, f.logits, np.random.default_rng(0))
+    assert v.reason == "kept"
+    np.testing.assert_array_equal(v.action, A_STAR)
+    np.testing.assert_allclose(v.predicted_costs, c)
+    assert v.trajectories_evaluated == len(c) and v.check_rows == 10
+    assert [rows for _, rows in f.calls] == [1] * 6 + [len(c) - 1] * 6
+
+
+def test_the_two_passes_decide_as_the_plain_rule() -> None:
+    # any check row with cost <= tau keeps a*; else the lowest-cost row (ties: a*, then the
+    # lowest row): judged on every row's cost, for thresholds across the costs' range
+    rng0 = np.random.default_rng(11)
+    for trial in range(40):
+        table = rng0.random(81)
+        f = Fakes(table, logits=rng0.normal(0, 1, 12).astype(np.float32))
+        a_star = ALL_ACTIONS[rng0.integers(81)]
+        seed = int(rng0.integers(1 << 30))
+        every = Shield(f.models(), horizon=3, threshold=-1.0).certify(
+            OBS, H0, a_star, f.logits, np.random.default_rng(seed))
+        c = every.predicted_costs
+        tau = float(rng0.uniform(c.min() - 0.1, c[:10].max() + 0.1))
+        v = Shield(f.models(), horizon=3, threshold=tau).certify(
+            OBS, H0, a_star, f.logits, np.random.default_rng(seed))
+        if (c[:10] <= tau).any():
+            assert v.reason == "kept", trial
+            np.testing.assert_array_equal(v.action, a_star)
+        else:
+            best = np.flatnonzero(c == c.min())
+            same = (every.first_actions[best] == a_star).all(axis=1)
+            assert v.reason == ("no_safer" if same.any() else "overridden"), trial
+            expected = a_star if same.any() else every.first_actions[best[0]]
+            np.testing.assert_array_equal(v.action, expected)
+            np.testing.assert_allclose(v.predicted_costs, c)
 
 
 def test_threshold_is_inclusive() -> None:
@@ -154,11 +201,10 @@ def test_horizon_discounts_and_batches_once_per_model_per_step() -> None:
     # a* costs 1.0 at step 0, then two NOOP steps: 1 + 0.5*0.2 + 0.25*0.2
     np.testing.assert_allclose(v.predicted_costs[:4], 1.0 + 0.5 * 0.2 + 0.25 * 0.2)
     np.testing.assert_allclose(v.predicted_costs[4:], 0.2 + 0.5 * 0.2 + 0.25 * 0.2)
-    # two passes (check, then candidates), each one call per model per step; all rows of a
-    # pass share the first action, so step 0 runs one row
-    per_pass = [("sdm", 1), ("cost", 1), ("policy", 1)] + [("sdm", 4), ("cost", 4),
-                                                           ("policy", 4)] * 2
-    assert f.calls == per_pass + per_pass
+    # two passes (check row 0, then the other check rows and the candidates), each one call
+    # per model per step
+    assert f.calls == ([("sdm", 1), ("cost", 1), ("policy", 1)] * 3
+                       + [("sdm", 7), ("cost", 7), ("policy", 7)] * 3)
 
 
 def _reference_costs(models: ShieldModels, obs, h, first, horizon, discount, noise
