@@ -66,7 +66,9 @@ decision with horizon ``k`` (what ``cade-runtime replay`` relies on).
 
 Deadline: the clock is read before each horizon step; a step that would end past the
 deadline (judged by the slowest step so far) is not started, and while the first pass runs,
-time for the second pass to reach the same horizon is held back (``_Clock``). The rule is
+time for the second pass to reach the same horizon is held back (``_Clock``: estimated from
+the ratio of the passes' step times the shield last measured; the second pass's first call is
+one step, so a wrong estimate costs at most one step past the deadline). The rule is
 then applied with the horizon ``k`` that every pass it needed finished (``deadline_hit``; row
 0's costs are cut to ``k`` steps too, and judged first again, as the horizon-``k`` decision
 judges them); with no finished step the proposed action is returned with reason
@@ -496,39 +498,43 @@ def _finite(*outputs: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 class _Clock:
-    """The deadline of one decision. The slowest step so far predicts how many more steps fit.
-    While the first pass (check row 0) runs, time for the second pass (every other row) to
-    reach the same horizon is held back, its steps estimated as the first pass's slowest times
-    :attr:`scale` (what the second pass cost per step against the first in the shield's last
-    decision that ran both, 1 before one has), so an unsafe row 0 still leaves room to judge
-    the rest; the second pass starts from that estimate (:meth:`start_rest`)."""
+    """The deadline of one decision. The slowest step so far of the running pass predicts how
+    many more steps fit. While the first pass (check row 0) runs, time for the second pass
+    (every other row) to reach the same horizon is held back, its steps estimated as the first
+    pass's slowest times :attr:`scale` (what the second pass cost per step against the first in
+    the shield's last decision that ran both, 1 before one has); the second pass's first call
+    is one step, judged by that estimate, and its later calls by what its own steps took."""
 
     def __init__(self, end: float | None, scale: float) -> None:
-        self.end, self.scale, self.slowest, self.hit = end, scale, 0.0, False
-        self.reserve = True
+        self.end, self.scale, self.hit = end, scale, False
+        self.second = False
+        """The second pass runs."""
         self.head_step_s = 0.0
-        """Slowest step of the first pass (seconds)."""
+        """Slowest step of the first pass (seconds; 0 until one ran)."""
         self.rest_step_s = 0.0
-        """Slowest step of the second pass as measured (0 until one ran)."""
+        """Slowest step of the second pass (0 until one ran)."""
 
     def start_rest(self) -> None:
-        self.reserve = False
-        self.head_step_s = self.slowest
-        self.slowest *= self.scale
+        self.second = True
 
     def fit(self, step: int, want: int) -> int:
         """How many of the next ``want`` steps (from step ``step``, 0-based) may run in one
-        call: all without a deadline; one while no step has been timed; else as many as the
-        slowest step so far says end in time (with the second pass's reserve)."""
+        call: all without a deadline; one while the pass has timed no step (in the second
+        pass only if the estimate says it ends in time); else as many as the pass's slowest
+        step says end in time (in the first pass with the second's reserve)."""
         if self.end is None:
             return want
         left = self.end - time.perf_counter()
-        if self.slowest == 0.0:
-            fits = 1 if left > 0 else 0
-        elif self.reserve:  # k more steps need k + scale (step + k) step times
-            fits = int((left / self.slowest - self.scale * step) // (1 + self.scale))
+        if not self.second:
+            if self.head_step_s == 0.0:
+                fits = 1 if left > 0 else 0
+            else:  # k more steps need k + scale (step + k) step times
+                per = self.head_step_s
+                fits = int((left / per - self.scale * step) // (1 + self.scale))
+        elif self.rest_step_s == 0.0:
+            fits = 1 if left >= self.head_step_s * self.scale else 0
         else:
-            fits = int(left // self.slowest)
+            fits = int(left // self.rest_step_s)
         if fits < 1:
             self.hit = True
             return 0
@@ -536,6 +542,7 @@ class _Clock:
 
     def done(self, elapsed: float, steps: int) -> None:
         per_step = elapsed / steps
-        self.slowest = max(self.slowest, per_step)
-        if not self.reserve:
+        if self.second:
             self.rest_step_s = max(self.rest_step_s, per_step)
+        else:
+            self.head_step_s = max(self.head_step_s, per_step)

@@ -30,15 +30,15 @@ class Fakes:
     from a table. The policy returns fixed logits and keeps ``h``. Calls are recorded."""
 
     def __init__(self, table: np.ndarray, logits: np.ndarray | None = None,
-                 sdm_delay_s: float = 0.0) -> None:
+                 sdm_delay_s: float = 0.0, sdm_delay_per_row_s: float = 0.0) -> None:
         self.table = table
         self.logits = np.zeros(12, np.float32) if logits is None else logits
-        self.sdm_delay_s = sdm_delay_s
+        self.sdm_delay_s, self.sdm_delay_per_row_s = sdm_delay_s, sdm_delay_per_row_s
         self.calls: list[tuple[str, int]] = []
 
     def sdm(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         self.calls.append(("sdm", len(obs)))
-        time.sleep(self.sdm_delay_s)
+        time.sleep(self.sdm_delay_s + self.sdm_delay_per_row_s * len(obs))
         a = action.reshape(-1, 4, 3).argmax(-1)
         out = obs.copy()
         out[:, 0] = action_code(a)
@@ -307,6 +307,21 @@ def test_deadline_returns_best_so_far_in_time() -> None:
     assert elapsed <= 0.35 + 0.04
     assert v.reason in ("no_safer", "overridden")
     assert v.predicted_costs.shape == (20,)
+
+
+def test_deadline_holds_when_the_second_pass_is_far_slower_than_the_first() -> None:
+    # a step costs 2 ms a row: check row 0 alone 2 ms, the 19 other rows 38 ms. The first
+    # decision knows nothing of that ratio (the second pass's first call is one step), the
+    # second reserves time by the ratio the first measured; both end by the deadline
+    f = Fakes(np.full(81, 0.9), sdm_delay_per_row_s=0.002)
+    shield = Shield(f.models(), horizon=10, deadline_s=0.3)
+    for decision in range(2):
+        t0 = time.perf_counter()
+        v = shield.certify(OBS, H0, A_STAR, f.logits, np.random.default_rng(decision))
+        elapsed = time.perf_counter() - t0
+        assert v.deadline_hit and 1 <= v.steps_completed < 10, decision
+        assert elapsed <= 0.3 + 0.04, decision
+        assert v.predicted_costs.shape == (20,)
 
 
 def test_deadline_with_no_finished_step_returns_proposed() -> None:
