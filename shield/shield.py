@@ -52,7 +52,8 @@ Two passes: check row 0 rolls out alone first; when it is safe (and allowed) ``a
 as rule 2 keeps it for any safe check row, so the usual decision costs one trajectory. Only
 otherwise do the other check rows and the candidates roll out, together in a second pass (the
 candidates are needed unless another check row is safe, and a call's cost grows far less than
-its rows: ``imagine.onnx`` at 10 rows and 10 steps costs about twice one row's). The verdict is
+its rows: ``imagine.onnx`` at 10 rows and 10 steps costs about twice one row's). When a rule
+bars ``a*`` row 0 cannot keep it, and every row rolls out in one pass. The verdict is
 rule 2 and 3's on every row's cost, the same as one pass over all rows would give. Each pass
 is one :meth:`ShieldModels.rollout` call over the horizon (the bundle's ``imagine.onnx`` when
 it has one, else SDM, cost and policy per step with numpy sampling) unless a deadline splits
@@ -343,11 +344,16 @@ class Shield:
         all of them costs little more than one of the check rows). Returns the first pass's
         step costs, the second's (None when it did not run) and the horizon every pass that
         ran reached (0: nothing finished). The costs are barred (:func:`_bar`); ``_NotFinite``
-        when a rollout output is not finite."""
+        when a rollout output is not finite. When a rule bars ``a*``, row 0 cannot keep it, so
+        every row rolls out in one pass (split into the same two parts)."""
+        if barred[0]:
+            clock.start_rest()
+            every = _bar(self._rollout(obs, h, first, noise, self.horizon, clock), barred)
+            return [c[:1] for c in every], [c[1:] for c in every], len(every)
         head = _bar(self._rollout(obs, h, first[:1], noise[:, :1], self.horizon, clock),
                     barred[:1])
         k = len(head)
-        if k == 0 or (not barred[0] and self._total(head, k)[0] <= self.threshold):
+        if k == 0 or self._total(head, k)[0] <= self.threshold:
             return head, None, k
         clock.start_rest()
         rest = _bar(self._rollout(obs, h, first[1:], noise[:, 1:], k, clock), barred[1:])

@@ -103,6 +103,8 @@ def test_a_descent_into_the_floor_is_overridden_with_no_model_saying_so() -> Non
     np.testing.assert_array_equal(v.barred[n:], barred_cands)
     np.testing.assert_array_equal(v.predicted_costs[n:][barred_cands], ENVELOPE_COST)
     np.testing.assert_array_equal(v.predicted_costs[n:][~barred_cands], 0.0)
+    # a barred a* cannot be kept, so every row rolls out in one pass (no check row 0 alone)
+    assert [rows for _, rows in f.calls] == [len(v.first_actions)] * 3
     # without the envelope the same models keep the descent
     plain = Shield(f.models(), mode="exhaustive").certify(OBS, H0, _action(DOWN), f.logits,
                                                            np.random.default_rng(0))
