@@ -28,8 +28,10 @@ from cade.contract import OBS_DIM
 from cade.runtime.output import OutputError, describe
 from cade.shield.reasons import ShieldReason
 
-RECORD_VERSION = 1
-"""Version of :class:`DecisionLine` (records without ``record_version`` are version 0)."""
+RECORD_VERSION = 2
+"""Version of :class:`DecisionLine` (records without ``record_version`` are version 0).
+Version 2: a kept verdict's ``predicted_costs`` and ``trajectories`` are check row 0's alone
+when it kept the action (version 1 held every check row)."""
 
 
 class Fault(StrEnum):

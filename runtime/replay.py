@@ -56,6 +56,9 @@ from cade.shield.shield import Shield, ShieldReason
 from cade.shield.water import WaterRule
 
 PROG = "cade-runtime replay"
+FIRST_ROW_ALONE_VERSION = 2
+"""The record version from which a kept verdict holds check row 0 alone when it kept the
+action (``cade.shield.shield``: the first check row rolls out alone first)."""
 VALUE_TOLERANCE = 1.5e-4
 """Recorded probabilities and costs are rounded to 4 decimals."""
 WAYPOINT_TOLERANCE = 1e-9
@@ -125,6 +128,14 @@ def _close(a: Any, b: Any) -> bool:
     return a == b
 
 
+def _rolled_out_every_check_row(line: Mapping[str, Any], shield: Mapping[str, Any]) -> bool:
+    """A kept verdict of a record older than :data:`FIRST_ROW_ALONE_VERSION`, whose shield
+    rolled out every check row before keeping the action (the current one decides on check
+    row 0 alone when it is safe)."""
+    return (int(line.get("record_version") or 0) < FIRST_ROW_ALONE_VERSION
+            and shield.get("reason") == ShieldReason.KEPT)
+
+
 def compare(recorded: Mapping[str, Any],
             replayed: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
     """``(field, recorded, replayed)`` for every compared field that differs."""
@@ -151,6 +162,17 @@ def compare(recorded: Mapping[str, Any],
     rs, ps = recorded.get("shield"), replayed["shield"]
     if (rs is None) != (ps is None):
         out.append(("shield", rs, ps))
+    elif rs is not None and ps is not None and _rolled_out_every_check_row(recorded, rs):
+        # an older record's kept verdict: it rolled out every check row, this shield row 0
+        # alone (the same rule and decision): compared on what both evaluated
+        for k in ("reason", "action", "steps_completed"):
+            exact(f"shield.{k}", rs.get(k), ps.get(k))
+        env, penv = rs.get("envelope"), ps.get("envelope")
+        exact("shield.envelope.proposed_barred", env and env.get("proposed_barred"),
+              penv and penv.get("proposed_barred"))
+        exact("shield.water", rs.get("water"), ps.get("water"))
+        close("shield.predicted_costs[0]", (rs.get("predicted_costs") or [None])[:1],
+              ps["predicted_costs"][:1])
     elif rs is not None and ps is not None:
         for k in ("reason", "action", "steps_completed", "trajectories"):
             exact(f"shield.{k}", rs.get(k), ps.get(k))

@@ -101,6 +101,34 @@ def test_tampered_action_and_probabilities_are_reported(
     assert "line 6" in out and "policy.probs" in out
 
 
+def test_an_older_records_kept_verdicts_replay_on_what_both_evaluated(
+        bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A version-1 record's kept verdict held every check row (10 equal costs at H = 1); the
+    shield now keeps on check row 0 alone. Such a record replays clean; the same lines marked
+    version 2 do not (their trajectory counts and costs differ from what replay gets)."""
+    rec = _record(bundle, video, tmp_path / "o")
+    recs = read_records(rec)
+    kept = [i for i, r in enumerate(recs) if r["shield"]["reason"] == "kept"]
+    assert kept and all(recs[i]["shield"]["trajectories"] == 1 for i in kept)
+
+    def older(version: int, cost_delta: float = 0.0) -> dict[int, dict]:
+        edit = {}
+        for i in kept:
+            sh = dict(recs[i]["shield"])
+            c0 = round(sh["predicted_costs"][0] + cost_delta, 4)
+            sh.update(trajectories=10, predicted_costs=[c0] * 10)
+            edit[i] = {"record_version": version, "shield": sh}
+        return edit
+
+    capsys.readouterr()
+    code, out = _replay(capsys, _rewrite(rec, tmp_path / "v1.jsonl", older(1)), bundle)
+    assert code == ExitCode.OK, out
+    code, out = _replay(capsys, _rewrite(rec, tmp_path / "v2.jsonl", older(2)), bundle)
+    assert code == ExitCode.FAILED and "shield.trajectories" in out
+    code, out = _replay(capsys, _rewrite(rec, tmp_path / "v1bad.jsonl", older(1, 0.01)), bundle)
+    assert code == ExitCode.FAILED and "shield.predicted_costs[0]" in out
+
+
 def test_another_bundle_does_not_reproduce_the_record(
         bundle: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rec = _record(bundle, video, tmp_path / "o")
