@@ -310,19 +310,18 @@ class Shield:
         noise = gumbel_noise(rng, (self.horizon, rows))
         allowed = not barred[0]  # the check rows share a*, so they share its barring
         try:
-            head, rest, k = self._passes(obs, h, first, noise, barred, clock)
+            head_total, rest_total, k = self._passes(obs, h, first, noise, barred, clock)
         except _NotFinite:
             return _no_verdict(proposed, n, ShieldReason.NOT_FINITE, clock.hit, t0,
                                self.envelope is not None)
         if k == 0:  # no finished step: a*, unless the envelope bars it
             act = first[int(np.flatnonzero(~barred)[0])] if barred[0] else proposed
             return verdict(act, ShieldReason.DEADLINE, np.zeros(0))
-        head_total = self._total(head, k)
         # a safe row 0 keeps a* (also when the second pass's cut shortened the horizon: then
         # row 0 is judged again at it, as the horizon-k decision judges it)
-        if rest is None or (allowed and head_total[0] <= self.threshold):
+        if rest_total is None or (allowed and head_total[0] <= self.threshold):
             return verdict(proposed, ShieldReason.KEPT, head_total)
-        total = np.concatenate([head_total, self._total(rest, k)])
+        total = np.concatenate([head_total, rest_total])
         if allowed and np.any(total[:n] <= self.threshold):
             return verdict(proposed, ShieldReason.KEPT, total)
         choice = self._choice(first, proposed, total, ~barred,  # not all barred (decided above)
@@ -336,30 +335,41 @@ class Shield:
 
     def _passes(self, obs: np.ndarray, h: np.ndarray, first: np.ndarray, noise: np.ndarray,
                 barred: np.ndarray, clock: _Clock,
-                ) -> tuple[list[np.ndarray], list[np.ndarray] | None, int]:
+                ) -> tuple[np.ndarray, np.ndarray | None, int]:
         """The rollouts in two passes: check row 0 alone, then, unless it keeps ``a*`` (any
         safe check row does, so a safe row 0 decides: the usual decision costs one
         trajectory), every other row in one pass (the other check rows and the candidates at
         once: rule 3 needs the candidates unless another check row is safe, and one call of
-        all of them costs little more than one of the check rows). Returns the first pass's
-        step costs, the second's (None when it did not run) and the horizon every pass that
-        ran reached (0: nothing finished). The costs are barred (:func:`_bar`); ``_NotFinite``
-        when a rollout output is not finite. When a rule bars ``a*``, row 0 cannot keep it, so
-        every row rolls out in one pass (split into the same two parts)."""
+        all of them costs little more than one of the check rows). Returns row 0's total cost
+        ``(1,)``, the other rows' (None when the second pass did not run), both over the
+        horizon ``k`` every pass that ran reached (0: nothing finished, the totals empty), and
+        ``k``. The costs are barred (:func:`_bar`); ``_NotFinite`` when a rollout output is
+        not finite. When a rule bars ``a*``, row 0 cannot keep it, so every row rolls out in
+        one pass."""
         if barred[0]:
             clock.start_rest()
             every = _bar(self._rollout(obs, h, first, noise, self.horizon, clock), barred)
-            return [c[:1] for c in every], [c[1:] for c in every], len(every)
+            k = len(every)
+            total = self._total(every, k) if k else np.zeros(0)
+            return total[:1], total[1:], k
         head = _bar(self._rollout(obs, h, first[:1], noise[:, :1], self.horizon, clock),
                     barred[:1])
         k = len(head)
-        if k == 0 or self._total(head, k)[0] <= self.threshold:
-            return head, None, k
+        if k == 0:
+            return np.zeros(0), None, 0
+        head_total = self._total(head, k)
+        if head_total[0] <= self.threshold:
+            return head_total, None, k
         clock.start_rest()
         rest = _bar(self._rollout(obs, h, first[1:], noise[:, 1:], k, clock), barred[1:])
         if clock.rest_step_s > 0.0:
             self._rest_scale = max(1.0, clock.rest_step_s / clock.head_step_s)
-        return head, rest, len(rest)
+        if len(rest) < k:  # cut by the deadline: both at the horizon the second pass reached
+            k = len(rest)
+            if k == 0:
+                return np.zeros(0), np.zeros(0), 0
+            head_total = self._total(head, k)
+        return head_total, self._total(rest, k), k
 
     def _choice(self, first: np.ndarray, proposed: np.ndarray, total: np.ndarray,
                 pool: np.ndarray, closest: bool) -> int | None:
