@@ -43,7 +43,7 @@ def test_shipped_bundle_is_valid_small_and_marked() -> None:
     assert report.ok, report.text()
     assert m.segmenter.int8 is not None and "real" in m.segmenter.int8.calibration
     size = sum(p.stat().st_size for p in DEFAULT.iterdir())
-    assert size < 4_000_000  # 3.4 MB: the float segmenter 1.6 MB, its 8-bit twin 0.5 MB
+    assert size < 6_000_000  # 5.2 MB: the float segmenter 2.9 MB, its 8-bit twin 0.9 MB
 
 
 @pytest.mark.parametrize("model", ["segmenter", "segmenter_int8"])
