@@ -43,7 +43,8 @@ HELDOUT_RENDER_SET = 997
 """Render set of the held-out renders the agreement is measured on."""
 FLOAT_CONVS = 2
 """The first convolutions (in graph order) stay float: in the ``TinyUNet`` the first stage,
-which turns the image's colours into features at 64x64. All int8, the shipped segmenter's masks
+which turns the image's colours into features at 64x64 (in the ``LiteFPN`` the stem and the
+first block's depthwise convolution, also at 64x64). All int8, the shipped segmenter's masks
 followed the float ones on 99.2 % of held-out pixels, but on 85 % only on a white-balanced
 pink render and on 93 % on the worst real photograph; with these two float, 99.8 % / 99.7 %
 (lowest frame 98.8 % / 96.1 %) at 2.34 instead of 2.25 ms a frame."""
