@@ -574,9 +574,11 @@ def train(args: SegmenterArgs, log: Any = print) -> tuple[SegNet, dict[str, Any]
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     init = load_init(args.init) if args.init else None
+    network: dict[str, Any] = {}  # the network's record, checked before any data loads
+    model = _model(args, init, network)
     d = _load_data(args, out, init)
+    d.trained_on.update(network)
     t_data = time.perf_counter() - t0
-    model = _model(args, init, d.trained_on)
     init_eval = _evaluate(model, d) if init is not None else {}
     if init_eval:  # where fine-tuning starts, to compare the checkpoints with
         log(f"step 0 eval {json.dumps(init_eval)}")
