@@ -202,6 +202,22 @@ def arch_of(model: SegNet) -> str:
     return lite.ARCH if isinstance(model, lite.LiteFPN) else ARCH
 
 
+def _network(arch: object, width: int, frozen_bn: bool, where: str) -> SegNet:
+    """A fresh network of the architecture tag ``arch`` (``width``: the TinyUNet's);
+    ``ValueError`` naming ``where`` for a tag this version does not read."""
+    if arch == ARCH:
+        return TinyUNet(width, frozen_bn)
+    if arch == lite.ARCH:
+        return lite.LiteFPN(frozen_bn)
+    raise _unknown_arch(arch, where)
+
+
+def _unknown_arch(arch: object, where: str) -> ValueError:
+    return ValueError(f"{where}: segmenter of architecture {arch!r}, this version reads "
+                      f"{' or '.join(map(repr, ARCHS.values()))} (retrain with cade-export "
+                      "segmenter)")
+
+
 def _new_model(args: SegmenterArgs) -> tuple[SegNet, dict[str, Any]]:
     """The network of a run without ``--init`` and, with ``--pretrained``, the encoder's
     provenance (``trained_on.encoder``)."""
@@ -650,16 +666,8 @@ def load_checkpoint(path: str | Path) -> tuple[SegNet, dict]:
         raise ValueError(f"{path}: cannot read segmenter checkpoint: {e}") from None
     if not isinstance(ck, dict) or "state_dict" not in ck or "width" not in ck:
         raise ValueError(f"{path}: not a segmenter checkpoint (written by cade-export segmenter)")
-    frozen = bool(ck.get("frozen_bn", False))
-    model: SegNet
-    if ck.get("arch") == ARCH:
-        model = TinyUNet(int(ck["width"]), frozen)
-    elif ck.get("arch") == lite.ARCH:
-        model = lite.LiteFPN(frozen)
-    else:
-        raise ValueError(f"{path}: segmenter checkpoint of architecture {ck.get('arch')!r}, "
-                         f"this version reads {' or '.join(map(repr, ARCHS.values()))} "
-                         "(retrain with cade-export segmenter)")
+    model = _network(ck.get("arch"), int(ck["width"]), bool(ck.get("frozen_bn", False)),
+                     str(path))
     model.load_state_dict(ck["state_dict"])
     return model.eval(), dict(ck.get("metrics", {}))
 
@@ -680,8 +688,9 @@ def load_onnx(path: str | Path, session: Any = None) -> SegNet:
     ``frozen_bn``; a ``LiteFPN`` when the file's metadata :data:`ARCH_KEY` says so, else a
     ``TinyUNet``), so that a bundle's segmenter can be fine-tuned without its checkpoint.
 
-    The export folded every BatchNorm into the convolution before it: each convolution (found
-    by the module path in its node name) gets the folded weight and bias, its BatchNorm the
+    The export folded every BatchNorm into the convolution before it: each convolution (the
+    graph's convolutions in order, matched to the network's in the order a forward pass runs
+    them) gets the folded weight and bias, its BatchNorm the
     identity. ``ValueError`` when the file is not such an export: checked by running the
     recovered network and the file (onnxruntime; ``session``, when given, is the file's
     already open one) on one test batch."""
@@ -698,8 +707,7 @@ def load_onnx(path: str | Path, session: Any = None) -> SegNet:
     graph = proto.graph
     arch = {p.key: p.value for p in proto.metadata_props}.get(ARCH_KEY, ARCH)
     if arch not in ARCHS.values():
-        raise ValueError(f"{path}: segmenter of architecture {arch!r}, this version reads "
-                         f"{' or '.join(map(repr, ARCHS.values()))}")
+        raise _unknown_arch(arch, str(path))
     kind = "LiteFPN" if arch == lite.ARCH else "TinyUNet"
     weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
     for node in graph.node:  # repeated tensors are written once, the others as aliases
@@ -711,8 +719,7 @@ def load_onnx(path: str | Path, session: Any = None) -> SegNet:
     first = weights.get(convs[0].input[1]) if convs else None
     if first is None or first.ndim != 4:
         raise ValueError(f"{path}: not a {kind} segmenter export (no convolution weights)")
-    model: SegNet = (lite.LiteFPN(frozen_bn=True) if arch == lite.ARCH
-                     else TinyUNet(int(first.shape[0]), frozen_bn=True))
+    model = _network(arch, int(first.shape[0]), True, str(path))
     modules = dict(model.named_modules())
     order = _conv_order(model)
     if len(convs) != len(order):
