@@ -3,8 +3,9 @@
     python benchmarks/bench_runtime.py [--bundle DIR] [--offsets-only] [--frames 600]
 
 Frame-to-waypoint = resize + segment + patchify + policy + shield + waypoint (decode
-excluded), per frame; the segmenter alone (onnxruntime on a 128x128 frame) is timed too, for
-the bundle's 8-bit twin (``segmenter_int8.onnx``, what the runtime runs when present) and for the
+excluded), per frame over ``--frames`` decisions (a short clip is played again); the segmenter
+alone (onnxruntime on a 128x128 frame) is timed too, for the bundle's 8-bit twin
+(``segmenter_int8.onnx``, what the runtime runs when present) and for the
 float ``segmenter.onnx``, with their ratio.
 Throughput runs the real ``cade-runtime --video`` on a generated 720x480
 mp4v clip (``sim/assets/sample_river.mp4`` when present), with and without the annotated video.
@@ -27,6 +28,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -59,6 +61,17 @@ def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[flo
     return lat, cpu
 
 
+def clip_frames(video: Path, count: int) -> list[Frame]:
+    """``count`` frames of ``video``, the clip played again from its start as often as needed
+    (ids and capture times run on), so that a p99 rests on ``count`` decisions, not on a short
+    clip's (the sample video has 150 frames: its p99 would be its second-slowest frame)."""
+    clip = list(VideoSource(video))
+    dt = clip[1].t_capture - clip[0].t_capture if len(clip) > 1 else 1 / 30
+    return [replace(clip[i % len(clip)], id=i, t_capture=i * dt,
+                    meta={"pass": i // len(clip), "clip_frames": len(clip)})
+            for i in range(count)]
+
+
 LATENCY_BUDGET_MS = 10.0
 """Frame-to-waypoint p99 budget with the segmenter (docs/contracts.md §7)."""
 SEGMENTER_BUDGET_MS = 5.0
@@ -80,7 +93,8 @@ def main() -> None:
     ap.add_argument("--bundle", type=Path)
     ap.add_argument("--offsets-only", action="store_true",
                     help="prune sdm.onnx to its offsets output first (bundle directories only)")
-    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--frames", type=int, default=600,
+                    help="decisions timed per model (the clip is played again as needed)")
     args = ap.parse_args()
     bundle, label = open_bundle(args.bundle, args.offsets_only)
     print(f"bundle: {label}")
@@ -95,8 +109,9 @@ def main() -> None:
         video = write_video(tmp / "clip.mp4", frames=args.frames, width=720, height=480,
                             fps=30.0)
     print(f"video: {video.name if video == SAMPLE else 'generated'}")
-    frames = [f for _, f in zip(range(args.frames), VideoSource(video), strict=False)]
-    print(f"frames: {len(frames)} of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}")
+    frames = clip_frames(video, args.frames)
+    print(f"frames: {len(frames)} decisions of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}"
+          f" ({frames[-1].meta['clip_frames']}-frame clip, {frames[-1].meta['pass'] + 1} passes)")
     steps = bundle.manifest.action.step_sizes
     shield = Shield.from_params(shield_models(bundle), bundle.manifest.shield, steps=steps)
     precisions = (["int8"] if "segmenter_int8" in bundle.sessions else []) + ["fp32"]
