@@ -132,6 +132,18 @@ def _build_parser() -> argparse.ArgumentParser:
     rs.add_argument("--from-bundle", type=Path, help="another bundle whose segmenter (with its "
                     "manifest section: IoU, what it was trained on) to take")
 
+    a = sub.add_parser("average-segmenters", help="one segmenter whose weights are the mean of "
+                       "several fine-tuned from one start (a model soup; docs/perception.md)")
+    a.add_argument("inputs", type=Path, nargs="+",
+                   help="segmenter.onnx files or bundle directories (two or more)")
+    a.add_argument("--out", type=Path, required=True,
+                   help="output folder: segmenter.onnx and metrics.json")
+    a.add_argument("--weights", type=float, nargs="+", default=[],
+                   help="one weight per input (> 0; default: all equal)")
+    a.add_argument("--data", type=Path, help="labelled folder whose --split test images "
+                   "measure the result (recorded for set-segmenter)")
+    a.add_argument("--split", type=Path, help="split file of --data")
+
     q = sub.add_parser("quantize-segmenter", help="add the segmenter's 8-bit twin "
                        "(segmenter_int8.onnx, which the runtime then runs) to a bundle directory")
     q.add_argument("bundle", type=Path, help="bundle directory (rewritten in place)")
@@ -215,6 +227,17 @@ def _cmd_set_segmenter(ns: argparse.Namespace) -> int:
     path = replace_segmenter(ns.bundle, SegmenterSource(checkpoint=ns.segmenter_checkpoint,
                                                         onnx=ns.segmenter, bundle=ns.from_bundle))
     print(f"wrote the segmenter into {path} (bundle check: ok)")
+    return 0
+
+
+def _cmd_average_segmenters(ns: argparse.Namespace) -> int:
+    from cade.export.segmenter_average import AverageArgs, average_segmenters
+
+    m = average_segmenters(AverageArgs(ns.inputs, ns.out, ns.weights, ns.data, ns.split))
+    test = m.get("real_test")
+    iou = (f"; test split pixel IoU {test['pixel_iou']:.3f}, patch IoU {test['patch_iou']:.3f}"
+           if test else "")
+    print(f"wrote {ns.out}/segmenter.onnx and metrics.json (mean of {len(ns.inputs)}){iou}")
     return 0
 
 
@@ -303,6 +326,7 @@ COMMANDS: dict[str, Any] = {"bundle": _cmd_bundle, "segmenter": _cmd_segmenter,
                             "perception": _cmd_perception, "set-segmenter": _cmd_set_segmenter,
                             "set-water-rule": _cmd_set_water_rule,
                             "quantize-segmenter": _cmd_quantize_segmenter,
+                            "average-segmenters": _cmd_average_segmenters,
                             "default-bundle": _cmd_default_bundle, "parity": _cmd_parity,
                             "cost-model": _cmd_cost_model}
 
