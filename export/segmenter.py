@@ -792,23 +792,30 @@ class Init:
     """Recorded as ``trained_on.init``."""
 
 
+def bundle_segmenter(bundle_dir: Path, where: str) -> Init:
+    """A bundle directory's segmenter (the bundle checked as the runtime loads it), recovered
+    by :func:`load_onnx`, with the manifest's ``segmenter.trained_on``; ``ValueError`` starting
+    with ``where`` when the bundle does not load or has no segmenter."""
+    from cade.runtime.bundle import BundleError, load_bundle
+
+    try:
+        bundle = load_bundle(bundle_dir)
+    except BundleError as e:
+        raise ValueError(f"{where}: {e}") from None
+    if not bundle.has_segmenter or bundle.manifest.segmenter is None:
+        raise ValueError(f"{where}: the bundle has no segmenter")
+    return Init(load_onnx(bundle_dir / "segmenter.onnx", bundle.sessions["segmenter"]),
+                dict(bundle.manifest.segmenter.trained_on or {}),
+                f"{bundle_dir.name}/segmenter.onnx")
+
+
 def load_init(path: str | Path) -> Init:
     """``--init``: a ``segmenter.pt`` checkpoint, a ``segmenter.onnx`` (its ``metrics.json``
     sibling, if any, says what it was trained on) or a bundle directory (checked like the
     runtime loads it; its segmenter and the manifest's ``segmenter.trained_on``)."""
     p = Path(path)
     if p.is_dir():
-        from cade.runtime.bundle import BundleError, load_bundle
-
-        try:
-            bundle = load_bundle(p)
-        except BundleError as e:
-            raise ValueError(f"--init {p}: {e}") from None
-        if not bundle.has_segmenter or bundle.manifest.segmenter is None:
-            raise ValueError(f"--init {p}: the bundle has no segmenter")
-        return Init(load_onnx(p / "segmenter.onnx", bundle.sessions["segmenter"]),
-                    dict(bundle.manifest.segmenter.trained_on or {}),
-                    f"{p.name}/segmenter.onnx")
+        return bundle_segmenter(p, f"--init {p}")
     if not p.is_file():
         raise ValueError(f"--init {p}: no such file or bundle directory")
     if p.suffix == ".onnx":

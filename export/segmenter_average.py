@@ -67,17 +67,8 @@ class _Input:
 
 def _read(path: Path) -> _Input:
     if path.is_dir():
-        from cade.runtime.bundle import BundleError, load_bundle
-
-        try:
-            bundle = load_bundle(path)
-        except BundleError as e:
-            raise ValueError(f"{path}: {e}") from None
-        if not bundle.has_segmenter or bundle.manifest.segmenter is None:
-            raise ValueError(f"{path}: the bundle has no segmenter")
-        return _Input(path, f"{path.name}/segmenter.onnx",
-                      seg.load_onnx(path / "segmenter.onnx", bundle.sessions["segmenter"]),
-                      dict(bundle.manifest.segmenter.trained_on or {}))
+        init = seg.bundle_segmenter(path, str(path))
+        return _Input(path, init.name, init.model, init.trained_on)
     if not path.is_file():
         raise ValueError(f"{path}: no such file or bundle directory")
     if path.suffix != ".onnx":

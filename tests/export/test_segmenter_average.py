@@ -113,3 +113,17 @@ def test_what_cannot_be_averaged_is_refused_in_one_line(
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and named in err, (args, err)
     assert not (tmp_path / "out" / "segmenter.onnx").exists()
+
+
+def test_a_bundle_directory_is_an_input(tmp_path: Path) -> None:
+    default = ROOT / "runtime" / "bundles" / "default"
+    out = tmp_path / "avg"
+    assert main(["average-segmenters", str(default), str(default), "--out", str(out)]) == 0
+    src = _weights(default / "segmenter.onnx")
+    for name, m in _weights(out / "segmenter.onnx").items():  # the mean of one network twice
+        np.testing.assert_allclose(m, src[name], atol=1e-6)
+    record = load_bundle(default).manifest.segmenter
+    assert record is not None and record.trained_on is not None
+    trained_on = json.loads((out / "metrics.json").read_text())["trained_on"]
+    assert trained_on["renders"] == record.trained_on["renders"]
+    assert [p["segmenter"] for p in trained_on["average_of"]] == ["default/segmenter.onnx"] * 2
