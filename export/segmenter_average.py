@@ -24,6 +24,7 @@ its weight, and ``real_test`` with ``--data``), which ``set-segmenter --segmente
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,8 +78,8 @@ def _read(path: Path) -> _Input:
                          "segmenter.onnx beside it)")
     try:
         model = seg.load_onnx(path)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    except ValueError as e:  # name the file once
+        raise ValueError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
     return _Input(path, f"{path.resolve().parent.name}/{path.name}", model,
                   dict(seg.sibling_metrics(path).get("trained_on") or {}))
 
@@ -89,8 +90,8 @@ def _weights(args: AverageArgs) -> list[float]:
     w = list(args.weights) or [1.0] * len(args.inputs)
     if len(w) != len(args.inputs):
         raise ValueError(f"--weights: {len(w)} weights for {len(args.inputs)} segmenters")
-    if not all(x > 0 for x in w):  # also refuses NaN
-        raise ValueError(f"--weights must all be > 0, got {w}")
+    if not all(math.isfinite(x) and x > 0 for x in w):
+        raise ValueError(f"--weights must all be finite and > 0, got {w}")
     return [x / sum(w) for x in w]
 
 
@@ -118,6 +119,9 @@ def average_state(inputs: list[_Input], weights: list[float]) -> dict[str, torch
         for inp, w in zip(inputs, weights, strict=True):
             acc += w * inp.model.state_dict()[key].double()
         out[key] = acc.to(t.dtype)
+        if not torch.isfinite(out[key]).all():
+            raise ValueError(f"tensor {key} of the average is not finite (NaN or infinity in "
+                             f"{', '.join(str(i.path) for i in inputs)})")
     return out
 
 

@@ -14,6 +14,7 @@ import torch
 from onnx import numpy_helper
 
 from cade.export import segmenter as seg
+from cade.export import segmenter_average as avg
 from cade.export.cli import main
 from cade.runtime.bundle import load_bundle, make_session
 from cade.runtime.signatures import check_signature
@@ -106,6 +107,8 @@ def test_what_cannot_be_averaged_is_refused_in_one_line(
         ([str(a)], "two or more"),
         ([str(a), str(a), "--weights", "1"], "--weights"),
         ([str(a), str(a), "--weights", "1", "0"], "> 0"),
+        ([str(a), str(a), "--weights", "1", "inf"], "finite"),
+        ([str(a), str(a), "--weights", "nan", "1"], "finite"),
         ([str(a), str(a), "--data", str(tmp_path)], "--split"),
     ]
     for args, named in cases:
@@ -127,3 +130,24 @@ def test_a_bundle_directory_is_an_input(tmp_path: Path) -> None:
     trained_on = json.loads((out / "metrics.json").read_text())["trained_on"]
     assert trained_on["renders"] == record.trained_on["renders"]
     assert [p["segmenter"] for p in trained_on["average_of"]] == ["default/segmenter.onnx"] * 2
+
+
+def test_a_weight_that_is_not_finite_is_refused_wherever_it_comes_from(tmp_path: Path) -> None:
+    a = _export(tmp_path / "a" / "segmenter.onnx", 4, 0)
+    proto = onnx.load(str(a))  # a file with an infinite weight: its recovery check refuses it
+    first = proto.graph.initializer[3]
+    arr = numpy_helper.to_array(first).copy()
+    arr.flat[0] = np.inf
+    first.CopyFrom(numpy_helper.from_array(arr, first.name))
+    (tmp_path / "bad").mkdir()
+    onnx.save(proto, str(tmp_path / "bad" / "segmenter.onnx"))
+    with pytest.raises(ValueError, match="bad/segmenter.onnx"):
+        avg.average_segmenters(avg.AverageArgs([a, tmp_path / "bad" / "segmenter.onnx"],
+                                               tmp_path / "out"))
+    # and a network that holds one (past any file check) gives no average
+    good = avg._read(a)
+    broken = seg.load_onnx(a)
+    with torch.no_grad():
+        next(broken.parameters()).view(-1)[0] = float("inf")
+    with pytest.raises(ValueError, match="not finite"):
+        avg.average_state([good, avg._Input(Path("x.onnx"), "x", broken, {})], [0.5, 0.5])
