@@ -61,15 +61,15 @@ def timed(loop: DecisionLoop, frames: list[Frame]) -> tuple[list[dict], list[flo
     return lat, cpu
 
 
-def clip_frames(video: Path, count: int) -> list[Frame]:
+def clip_frames(video: Path, count: int) -> tuple[list[Frame], int]:
     """``count`` frames of ``video``, the clip played again from its start as often as needed
     (ids and capture times run on), so that a p99 rests on ``count`` decisions, not on a short
-    clip's (the sample video has 150 frames: its p99 would be its second-slowest frame)."""
+    clip's (the sample video has 150 frames: its p99 would be its second-slowest frame); and
+    the clip's length."""
     clip = list(VideoSource(video))
     dt = clip[1].t_capture - clip[0].t_capture if len(clip) > 1 else 1 / 30
-    return [replace(clip[i % len(clip)], id=i, t_capture=i * dt,
-                    meta={"pass": i // len(clip), "clip_frames": len(clip)})
-            for i in range(count)]
+    return [replace(clip[i % len(clip)], id=i, t_capture=i * dt)
+            for i in range(count)], len(clip)
 
 
 LATENCY_BUDGET_MS = 10.0
@@ -109,9 +109,9 @@ def main() -> None:
         video = write_video(tmp / "clip.mp4", frames=args.frames, width=720, height=480,
                             fps=30.0)
     print(f"video: {video.name if video == SAMPLE else 'generated'}")
-    frames = clip_frames(video, args.frames)
+    frames, clip = clip_frames(video, args.frames)
     print(f"frames: {len(frames)} decisions of {frames[0].rgb.shape[1]}x{frames[0].rgb.shape[0]}"
-          f" ({frames[-1].meta['clip_frames']}-frame clip, {frames[-1].meta['pass'] + 1} passes)")
+          f" ({clip}-frame clip, {-(-len(frames) // clip)} passes)")
     steps = bundle.manifest.action.step_sizes
     shield = Shield.from_params(shield_models(bundle), bundle.manifest.shield, steps=steps)
     precisions = (["int8"] if "segmenter_int8" in bundle.sessions else []) + ["fp32"]

@@ -56,20 +56,10 @@ class AverageArgs:
     """Split file of ``data`` (JSON with ``train`` and ``test`` stem lists)."""
 
 
-@dataclass(frozen=True)
-class _Input:
-    path: Path
-    """As given (named in errors)."""
-    name: str
-    """As recorded: ``<folder>/segmenter.onnx``."""
-    model: seg.SegNet
-    trained_on: dict[str, Any]
-
-
-def _read(path: Path) -> _Input:
+def _read(path: Path) -> seg.Init:
+    """An input (its ``name``: ``<folder>/segmenter.onnx``, as recorded)."""
     if path.is_dir():
-        init = seg.bundle_segmenter(path, str(path))
-        return _Input(path, init.name, init.model, init.trained_on)
+        return seg.bundle_segmenter(path, str(path))
     if not path.is_file():
         raise ValueError(f"{path}: no such file or bundle directory")
     if path.suffix != ".onnx":
@@ -80,8 +70,8 @@ def _read(path: Path) -> _Input:
         model = seg.load_onnx(path)
     except ValueError as e:  # name the file once
         raise ValueError(str(e) if str(path) in str(e) else f"{path}: {e}") from None
-    return _Input(path, f"{path.resolve().parent.name}/{path.name}", model,
-                  dict(seg.sibling_metrics(path).get("trained_on") or {}))
+    return seg.Init(model, dict(seg.sibling_metrics(path).get("trained_on") or {}),
+                    f"{path.resolve().parent.name}/{path.name}")
 
 
 def _weights(args: AverageArgs) -> list[float]:
@@ -95,33 +85,31 @@ def _weights(args: AverageArgs) -> list[float]:
     return [x / sum(w) for x in w]
 
 
-def average_state(inputs: list[_Input], weights: list[float]) -> dict[str, torch.Tensor]:
-    """The weighted mean of the inputs' state dicts (integer buffers: the first input's).
-    ``ValueError`` naming the input whose architecture, tensors or shapes differ from the
-    first's."""
-    first = inputs[0]
-    ref = first.model.state_dict()
-    for other in inputs[1:]:
-        if seg.arch_of(other.model) != seg.arch_of(first.model):
-            raise ValueError(f"{other.path} is a {seg.arch_of(other.model)} segmenter, "
-                             f"{first.path} a {seg.arch_of(first.model)}: cannot average them")
-        state = other.model.state_dict()
-        for key, t in ref.items():
+def average_state(inputs: list[tuple[Path, seg.SegNet]],
+                  weights: list[float]) -> dict[str, torch.Tensor]:
+    """The weighted mean of the state dicts of the ``(path, network)`` inputs (integer
+    buffers: the first input's). ``ValueError`` naming the input whose architecture, tensors
+    or shapes differ from the first's, or when the mean is not finite."""
+    (first, net), *others = inputs
+    states = [m.state_dict() for _, m in inputs]
+    for (path, other), state in zip(others, states[1:], strict=True):
+        if seg.arch_of(other) != seg.arch_of(net):
+            raise ValueError(f"{path} is a {seg.arch_of(other)} segmenter, {first} a "
+                             f"{seg.arch_of(net)}: cannot average them")
+        for key, t in states[0].items():
             if key not in state or state[key].shape != t.shape:
-                raise ValueError(f"{other.path}: tensor {key} is missing or has another shape "
-                                 f"than in {first.path} (another network size)")
+                raise ValueError(f"{path}: tensor {key} is missing or has another shape "
+                                 f"than in {first} (another network size)")
     out: dict[str, torch.Tensor] = {}
-    for key, t in ref.items():
+    for key, t in states[0].items():
         if not t.is_floating_point():
             out[key] = t.clone()
             continue
-        acc = torch.zeros_like(t, dtype=torch.float64)
-        for inp, w in zip(inputs, weights, strict=True):
-            acc += w * inp.model.state_dict()[key].double()
-        out[key] = acc.to(t.dtype)
+        mean = sum(w * state[key].double() for state, w in zip(states, weights, strict=True))
+        out[key] = torch.as_tensor(mean).to(t.dtype)
         if not torch.isfinite(out[key]).all():
             raise ValueError(f"tensor {key} of the average is not finite (NaN or infinity in "
-                             f"{', '.join(str(i.path) for i in inputs)})")
+                             f"{', '.join(str(p) for p, _ in inputs)})")
     return out
 
 
@@ -132,7 +120,8 @@ def average_segmenters(args: AverageArgs) -> dict[str, Any]:
         raise ValueError("--data and --split go together")
     inputs = [_read(Path(p)) for p in args.inputs]
     model = inputs[0].model
-    model.load_state_dict(average_state(inputs, weights))
+    model.load_state_dict(average_state([(Path(p), i.model) for p, i in
+                                         zip(args.inputs, inputs, strict=True)], weights))
     model.eval()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -145,9 +145,8 @@ def test_a_weight_that_is_not_finite_is_refused_wherever_it_comes_from(tmp_path:
         avg.average_segmenters(avg.AverageArgs([a, tmp_path / "bad" / "segmenter.onnx"],
                                                tmp_path / "out"))
     # and a network that holds one (past any file check) gives no average
-    good = avg._read(a)
     broken = seg.load_onnx(a)
     with torch.no_grad():
         next(broken.parameters()).view(-1)[0] = float("inf")
     with pytest.raises(ValueError, match="not finite"):
-        avg.average_state([good, avg._Input(Path("x.onnx"), "x", broken, {})], [0.5, 0.5])
+        avg.average_state([(a, seg.load_onnx(a)), (Path("x.onnx"), broken)], [0.5, 0.5])
