@@ -249,6 +249,21 @@ def test_random_convolution_scrambles_colour_keeps_layout_and_is_seeded() -> Non
     assert torch.equal(seg.random_convolution(rgb, torch.Generator().manual_seed(3), p=0.0), rgb)
 
 
+def test_texture_noise_is_seeded_and_says_nothing_about_the_label() -> None:
+    rgb = torch.full((64, 3, 128, 128), 0.5)
+    mask = torch.zeros(64, 1, 128, 128)
+    mask[:, :, 64:] = 1.0  # the lower half is water
+    x = seg.texture_noise(rgb, mask, torch.Generator().manual_seed(4), p=1.0)
+    assert torch.equal(x, seg.texture_noise(rgb, mask, torch.Generator().manual_seed(4), 1.0))
+    assert x.shape == rgb.shape and float(x.min()) >= 0.0 and float(x.max()) <= 1.0
+    water, land = x[:, :, 64:].std(dim=(1, 2, 3)), x[:, :, :64].std(dim=(1, 2, 3))
+    assert float(water.max()) > 0.03 and float(land.max()) > 0.03  # texture on both
+    rougher = (water > land).float().mean()  # which region is rougher is a coin toss
+    assert 0.25 < float(rougher) < 0.75
+    assert abs(float(x.mean()) - 0.5) < 0.01  # multiplicative around 1: brightness kept
+    assert torch.equal(seg.texture_noise(rgb, mask, torch.Generator().manual_seed(4), 0.0), rgb)
+
+
 def test_random_crop_warps_image_and_mask_alike() -> None:
     g = torch.Generator().manual_seed(1)
     rgb = torch.zeros(32, 3, 128, 128)
@@ -336,8 +351,10 @@ def test_a_render_only_run_measured_on_a_folder_does_not_claim_its_images(
     args = seg.SegmenterArgs(out=str(tmp_path / "zero"), renders=4, heldout_renders=0,
                              render_cache=str(tmp_path / "cache"), data=str(tmp_path / "data"),
                              real_fraction=0.0, data_source="hand-made bands", steps=2,
-                             batch_size=4, width=2, log_every=1, checkpoint_every=2)
+                             batch_size=4, width=2, log_every=1, checkpoint_every=2,
+                             texture_noise=0.5, randconv=0.5)  # the render-only recipe
     _, metrics, _ = seg.train(args, log=lambda line: None)
+    assert metrics["args"]["texture_noise"] == 0.5  # the recipe is recorded with the run
     trained_on = metrics["trained_on"]
     assert "real" not in trained_on and trained_on["evaluated_on"]["source"] == "hand-made bands"
     assert metrics["real_test"]["images"] == 2  # still measured on the folder's test stems
