@@ -120,8 +120,8 @@ class SegmenterArgs:
     texture_noise: float = 0.0
     """Probability per image of :func:`texture_noise` (after the photometric augmentation,
     before ``randconv``): fine texture of a random amount on the water and, drawn apart, on
-    the rest, so that texture says nothing about the label. 0.5 for render-only training
-    (docs/perception.md); off by default (fine-tuning runs were measured without it)."""
+    the rest, so that texture says nothing about the label. 0.8 for render-only training
+    (docs/perception.md); off by default: fine-tuning on real frames did worse with it."""
     randconv: float = 0.0
     """Probability per image of a random convolution (:func:`random_convolution`, after the
     photometric augmentation): local texture and colour scrambled, shapes kept. 0.5 for
